@@ -1,0 +1,44 @@
+"""Command line: ``python -m fmmjax pairs`` | ``python -m fmmjax bench derivatives``."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m fmmjax", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p_pairs = sub.add_parser("pairs", help="the paper's section 3-4 pair results as tables")
+    p_pairs.add_argument("--max-order", type=int, default=8)
+    p_pairs.add_argument("--seeds", type=int, default=16)
+    p_pairs.add_argument("--float32", action="store_true",
+                         help="leave JAX in its default float32 mode (float32 tables are "
+                              "always included)")
+    p_bench = sub.add_parser("bench", help="benchmarks that print tables")
+    p_bench.add_argument("what", choices=["derivatives"])
+    p_bench.add_argument("--max-order", type=int, default=8)
+    p_bench.add_argument("--n", type=int, default=20000, help="separations per call")
+    p_bench.add_argument("--repeats", type=int, default=7)
+    p_bench.add_argument("--csv", default=None, help="also write the table as CSV here")
+    args = parser.parse_args(argv)
+
+    import jax
+
+    # The CLI is an application, so it may choose the precision (library code never does).
+    if not getattr(args, "float32", False):
+        jax.config.update("jax_enable_x64", True)
+
+    if args.command == "pairs":
+        from .pair_report import pair_report
+
+        print(pair_report(max_order=args.max_order, n_seeds=args.seeds))
+    elif args.command == "bench":
+        from .bench_derivatives import derivative_benchmark
+
+        print(derivative_benchmark(max_order=args.max_order, n=args.n, repeats=args.repeats,
+                                   csv_path=args.csv))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,154 @@
+"""Cartesian multipole algebra in the multi-index notation of the paper's eq. (21)-(28).
+
+Conventions (G = 1, potentials negative, a = -grad Phi):
+
+* separation r = z_A - z_B from the source centre z_B to the receiver centre z_A (both centres of
+  mass); receiver offsets x = position - z_A, source offsets y = position - z_B;
+* multipole moments about z_B:  M_m = sum_(y in B) m_y y^m / m!          (eq. 28 up to the sign
+  (-1)^|m|, which we carry in the M2L instead);
+* local (field-tensor) coefficients about z_A:
+  L_k = sum_m (-1)^|m| M_m d^(k+m) G(r)   over the (|k|, |m|) pairs that the kernel keeps
+  (eq. 21 with eq. 23: d/dy = -d/dr);
+* potential Phi(x) = sum_k L_k x^k / k!, acceleration a_i(x) = -sum_n L_(n + e_i) x^n / n! (eq. 26).
+
+Every function takes compact vectors in the flat multi-index layout of :mod:`fmmjax.multiindex`
+and static orders; all are pure, jit-able and vmap-able. Shapes: moments (num_components(P),),
+locals (num_components(K),), particle positions (n, 3), masses (n,).
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .green import monomials
+from .multiindex import num_components, tables
+
+__all__ = [
+    "centre_of_mass",
+    "p2m",
+    "m2m",
+    "m2l_plan",
+    "m2l",
+    "m2l_mutual",
+    "l2l",
+    "l2p",
+    "local_potential",
+]
+
+
+def centre_of_mass(positions, masses):
+    """Centre of mass sum m x / sum m of (n, 3) positions and (n,) masses; shape (3,).
+
+    A set of zero total mass returns the plain mean (it has no moments to expand).
+    """
+    mtot = jnp.sum(masses)
+    weights = jnp.where(mtot > 0, masses / jnp.where(mtot > 0, mtot, 1.0),
+                        1.0 / masses.shape[0])
+    return weights @ positions
+
+
+def p2m(positions, masses, centre, order: int):
+    """P2M: moments M_m = sum_j m_j (x_j - centre)^m / m! for |m| <= order (eq. 28, 7)."""
+    y = positions - centre
+    mono = jax.vmap(lambda v: monomials(v, order, scaled=True))(y)
+    return masses @ mono
+
+
+@functools.lru_cache(maxsize=None)
+def _shift_plan(order: int):
+    return tables(order).sum_pairs(lambda a, b: True)
+
+
+def m2m(moments, shift, order: int):
+    """M2M: moments about c re-centred on C, shift = c - C (child centre minus parent centre).
+
+    M'_m = sum_(k <= m) M_k shift^(m-k) / (m-k)!  -- exact for the truncated moment set.
+    """
+    ia, ib, iab = _shift_plan(order)
+    dmono = monomials(shift, order, scaled=True)
+    return jax.ops.segment_sum(moments[ia] * dmono[ib], iab, num_segments=num_components(order))
+
+
+def l2l(local, shift, order: int):
+    """L2L: local coefficients about z re-centred on z' = z + shift (exact re-expansion).
+
+    L'_k = sum_j L_(k+j) shift^j / j!.
+    """
+    ia, ib, iab = _shift_plan(order)
+    dmono = monomials(shift, order, scaled=True)
+    return jax.ops.segment_sum(local[iab] * dmono[ib], ia, num_segments=num_components(order))
+
+
+@functools.lru_cache(maxsize=None)
+def m2l_plan(local_order: int, multipole_order: int,
+             allowed: frozenset[tuple[int, int]]) -> tuple[np.ndarray, ...]:
+    """Static M2L terms: (local position k, moment position m, derivative position k+m, sign).
+
+    ``allowed`` holds the order pairs (|k|, |m|) that the kernel keeps; only |k| <= local_order
+    and |m| <= multipole_order are considered.
+    """
+    t = tables(local_order + multipole_order)
+    ik, im, ikm = t.sum_pairs(
+        lambda a, b: a <= local_order and b <= multipole_order and (a, b) in allowed)
+    sign = np.where(t.degree[im] % 2 == 0, 1.0, -1.0)
+    order = np.lexsort((im, ik))
+    return ik[order], im[order], ikm[order], sign[order]
+
+
+def m2l(derivs, moments, plan, local_order: int):
+    """M2L: local coefficients at the receiver from source moments (eq. 27).
+
+    derivs: d^n G(r) at r = z_A - z_B (from :func:`fmmjax.green.green_derivatives`).
+    """
+    ik, im, ikm, sign = plan
+    terms = jnp.asarray(sign, dtype=moments.dtype) * moments[im] * derivs[ikm]
+    return jax.ops.segment_sum(terms, ik, num_segments=num_components(local_order),
+                               indices_are_sorted=True)
+
+
+def m2l_mutual(derivs, moments_a, moments_b, plan, local_order: int):
+    """Both directions of one cell pair from one set of derivatives at r = z_A - z_B.
+
+    Returns (L_A, L_B): A's coefficients from B's moments and B's from A's. Uses
+    d^n G(-r) = (-1)^|n| d^n G(r), so L_B,k = (-1)^|k| sum_m M_A,m d^(k+m) G(r).
+    """
+    ik, im, ikm, sign = plan
+    d = derivs[ikm]
+    n = num_components(local_order)
+    local_a = jax.ops.segment_sum(jnp.asarray(sign, moments_b.dtype) * moments_b[im] * d, ik,
+                                  num_segments=n, indices_are_sorted=True)
+    local_b = jax.ops.segment_sum(moments_a[im] * d, ik, num_segments=n,
+                                  indices_are_sorted=True)
+    out_sign = np.where(tables(local_order).degree % 2 == 0, 1.0, -1.0)
+    return local_a, local_b * jnp.asarray(out_sign, dtype=local_b.dtype)
+
+
+@functools.lru_cache(maxsize=None)
+def _gradient_plan(order: int):
+    """(monomial positions |n| <= order-1, (3, .) positions of n + e_i in the local vector)."""
+    t = tables(order)
+    sel = np.nonzero(t.degree <= order - 1)[0]
+    return sel, t.raise_index[:, sel]
+
+
+def l2p(local, x, order: int):
+    """L2P at offset x (3,) from the expansion centre: (acceleration (3,), potential scalar).
+
+    Phi(x) = sum_k L_k x^k/k!; a_i(x) = -sum_n L_(n+e_i) x^n/n! = -d Phi / d x_i exactly
+    (eq. 26, and eq. 8 for the stepwise kernel).
+    """
+    mono = monomials(x, order, scaled=True)
+    phi = local @ mono
+    if order == 0:
+        return jnp.zeros(3, dtype=local.dtype), phi
+    sel, raised = _gradient_plan(order)
+    acc = -(local[raised] @ mono[sel])
+    return acc, phi
+
+
+def local_potential(local, x, order: int):
+    """Phi(x) of a local expansion (the potential part of :func:`l2p`)."""
+    return local @ monomials(x, order, scaled=True)

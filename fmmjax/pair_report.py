@@ -1,0 +1,178 @@
+"""``python -m fmmjax pairs``: the paper's section 3-4 pair results as measured tables.
+
+Every number printed is measured in the run; the only inputs are the paper's formulas
+(eq. 6-8, 20, 33) and the kernels. Runs in float64 (the CLI enables it) and repeats the pair
+symmetry check in float32 to report that floor.
+"""
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import phantom_m2l
+from .expansion import centre_of_mass
+from .kernels import cell_field, stepwise_kernel, symmetric_kernel
+from .pairs import (convergence_in_p, dropped_source_order, fig2_configuration, fig2_eq33,
+                    fig2_leading_term, jitted_fig2_residual, pair_force_residual,
+                    random_cluster_pair)
+
+__all__ = ["all_kernels", "pair_symmetry_rows", "phantom_formula_rows", "fig2_rows",
+           "fig2_kernel_rows", "log_slope", "pair_report"]
+
+FIG2_R = 10.0
+FIG2_LS = (1.6, 0.8, 0.4, 0.2, 0.1, 0.05)
+FIG2_RS = (5.0, 10.0, 20.0, 40.0, 80.0)
+
+
+def all_kernels(max_order: int = 8):
+    """The stepwise kernel and the symmetric kernels of order 1..max_order."""
+    return [stepwise_kernel()] + [symmetric_kernel(p) for p in range(1, max_order + 1)]
+
+
+def _label(k):
+    return "stepwise" if k.name == "stepwise" else f"symmetric p={k.local_order}"
+
+
+def log_slope(x, y):
+    """Least-squares slope of log|y| against log x (numpy.polyfit)."""
+    return float(np.polyfit(np.log(np.asarray(x)), np.log(np.abs(np.asarray(y))), 1)[0])
+
+
+def pair_symmetry_rows(kernels, n_seeds: int = 16, dtype=jnp.float64):
+    """Max and median over random cluster pairs of |F_A + F_B| / |F| (eq. 20)."""
+    rows = []
+    for k in kernels:
+        fn = jax.jit(lambda *a, _k=k: pair_force_residual(_k, *a)[0])
+        vals = []
+        for seed in range(n_seeds):
+            pa, ma, pb, mb = random_cluster_pair(jax.random.PRNGKey(seed),
+                                                 separation=4.0 + seed % 5, dtype=dtype)
+            vals.append(float(fn(pa, ma, pb, mb)))
+        rows.append(dict(kernel=_label(k), dtype=jnp.dtype(dtype).name,
+                         max=max(vals), median=float(np.median(vals))))
+    return rows
+
+
+def phantom_formula_rows(seed: int = 1):
+    """Stepwise kernel vs PHANTOM's literal eq. (6)-(8), vs the p = 5 series restricted to
+    orders <= 2 (eq. 29-31), and PHANTOM HEAD's M2L vs symmetric p = 3."""
+    pa, ma, pb, mb = random_cluster_pair(jax.random.PRNGKey(seed), separation=4.0)
+    za, zb = centre_of_mass(pa, ma), centre_of_mass(pb, mb)
+    r = za - zb
+    quad = phantom_m2l.traceless_quadrupole(pb - zb, mb)
+    fnode = phantom_m2l.fnode_v2025(r, jnp.sum(mb), quad)
+    ref = jax.vmap(lambda d: phantom_m2l.fnode_l2p(fnode, d))(pa - za)
+    step_acc, _ = cell_field(stepwise_kernel(), (pa, ma), pb, mb)
+    restricted = symmetric_kernel(5).restricted(2, 2, name="p5-restricted")
+    res_acc, _ = cell_field(restricted, (pa, ma), pb, mb)
+    head = phantom_m2l.m2l_head(r, jnp.sum(mb), phantom_m2l.second_moments(pb - zb, mb))
+    head_acc = jax.vmap(lambda d: phantom_m2l.fnode_l2p(head, d))(pa - za)
+    p3_acc, _ = cell_field(symmetric_kernel(3), (pa, ma), pb, mb)
+    # potential at the receiver centre: HEAD keeps M and Q only; symmetric p = 3 adds the
+    # octupole term L_0 <- -M_3 : d^3 G
+    p3_centre = cell_field(symmetric_kernel(3), (za[None], jnp.ones(1)), pb, mb)[1][0]
+
+    def rel(a, b):
+        return float(jnp.max(jnp.linalg.norm(a - b, axis=-1)) / jnp.max(jnp.linalg.norm(b, axis=-1)))
+
+    return [
+        dict(check="stepwise kernel vs PHANTOM compute_fnode, eq. (6)-(8)", rel_diff=rel(step_acc, ref)),
+        dict(check="stepwise kernel vs p=5 series, orders <= 2 (eq. 29-31)", rel_diff=rel(step_acc, res_acc)),
+        dict(check="PHANTOM HEAD compute_M2L vs symmetric p=3 (acceleration)", rel_diff=rel(head_acc, p3_acc)),
+        dict(check="PHANTOM HEAD compute_M2L vs symmetric p=3 (potential at centre)",
+             rel_diff=float(jnp.abs(head[3] - p3_centre) / jnp.abs(p3_centre))),
+    ]
+
+
+def fig2_rows(kernel, ls=FIG2_LS, r=FIG2_R, **config):
+    """Measured net force of eq. (32) against eq. (33) and the leading term, over l at fixed r."""
+    fn = jitted_fig2_residual(kernel)
+    rows = []
+    for l in ls:
+        c = fig2_configuration(l, r, **config)
+        f = np.asarray(fn(c))
+        rows.append(dict(l=l, r=r, measured=float(np.linalg.norm(f)),
+                         eq33=float(jnp.linalg.norm(fig2_eq33(c))),
+                         leading=float(jnp.linalg.norm(fig2_leading_term(kernel, c))),
+                         f1=float(f[0]), f2=float(f[1]), f3=float(f[2])))
+    return rows
+
+
+def fig2_kernel_rows(kernels, l=0.4, r=FIG2_R, ls=FIG2_LS[1:], rs=FIG2_RS, **config):
+    """Per kernel: residual at (l, r), the leading-term prediction, and fitted slopes in l, r."""
+    rows = []
+    for k in kernels:
+        fn = jitted_fig2_residual(k)
+        c = fig2_configuration(l, r, **config)
+        meas = float(jnp.linalg.norm(fn(c)))
+        pred = float(jnp.linalg.norm(fig2_leading_term(k, c)))
+        f_l = [float(jnp.linalg.norm(fn(fig2_configuration(x, r, **config)))) for x in ls]
+        f_r = [float(jnp.linalg.norm(fn(fig2_configuration(l, x, **config)))) for x in rs]
+        q = dropped_source_order(k)
+        rows.append(dict(kernel=_label(k), q=q, measured=meas, leading=pred,
+                         ratio=meas / pred, slope_l=log_slope(ls, f_l), slope_r=log_slope(rs, f_r),
+                         expected_l=q, expected_r=-(q + 2)))
+    return rows
+
+
+def _md_table(rows, columns, formats):
+    head = "| " + " | ".join(columns) + " |"
+    sep = "|" + "|".join("---" for _ in columns) + "|"
+    body = ["| " + " | ".join(f.format(row[c]) if not isinstance(row[c], str) else row[c]
+                              for c, f in zip(columns, formats)) + " |" for row in rows]
+    return "\n".join([head, sep] + body)
+
+
+def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
+    """The full markdown report printed by ``python -m fmmjax pairs``."""
+    t0 = time.perf_counter()
+    kernels = all_kernels(max_order)
+    out = [f"# fmmjax pair results (sections 3-4)\n",
+           f"JAX {jax.__version__}, device {jax.devices()[0].device_kind}, float64 unless stated.\n"]
+
+    out.append("## Section 3: mutual pairs of random clusters, |F_A + F_B| / |F|  (eq. 20)\n")
+    out.append(f"{n_seeds} random pairs of 12-particle clusters, unequal masses, separation 4-8 "
+               "cluster radii; each direction expanded on its own.\n")
+    rows = pair_symmetry_rows(kernels, n_seeds) + pair_symmetry_rows(kernels, n_seeds, jnp.float32)
+    out.append(_md_table(rows, ["kernel", "dtype", "median", "max"], ["{}", "{}", "{:.2e}", "{:.2e}"]))
+
+    out.append("\n## PHANTOM's formulas against the kernels\n")
+    out.append(_md_table(phantom_formula_rows(), ["check", "rel_diff"], ["{}", "{:.2e}"]))
+
+    for k in (stepwise_kernel(), symmetric_kernel(3)):
+        out.append(f"\n## Section 4, Fig. 2: net force of eq. (32), {_label(k)}, r = {FIG2_R}\n")
+        out.append("M_alpha = M_beta = 1, M_b1/M_b2 = 0.5, x at 0.6 rad from the alpha-beta axis; "
+                   "point-mass cells.\n")
+        rows = fig2_rows(k)
+        for row in rows:
+            row["ratio"] = row["measured"] / row["eq33"]
+        out.append(_md_table(rows, ["l", "r", "measured", "eq33", "ratio", "f1", "f2", "f3"],
+                             ["{:g}", "{:g}", "{:.4e}", "{:.4e}", "{:.5f}", "{:.3e}", "{:.3e}", "{:.1e}"]))
+        out.append(f"\nslope in l: {log_slope([r['l'] for r in rows], [r['measured'] for r in rows]):.3f} "
+                   "(eq. 33: 3)")
+
+    out.append("\n## Fig. 2 residual for every kernel (the p = 3 claim of sections 4 and 7)\n")
+    out.append("l = 0.4, r = 10; 'leading' = the first source multipole of order q that the kernel "
+               "drops, acting on alpha's monopole (pairs.fig2_leading_term); slopes fitted over "
+               f"l in {FIG2_LS[1:]} and r in {FIG2_RS}.\n")
+    out.append(_md_table(fig2_kernel_rows(kernels),
+                         ["kernel", "q", "measured", "leading", "ratio", "slope_l", "expected_l",
+                          "slope_r", "expected_r"],
+                         ["{}", "{}", "{:.3e}", "{:.3e}", "{:.4f}", "{:.3f}", "{}", "{:.3f}", "{}"]))
+
+    out.append("\n## Convergence in p: one well-separated pair against direct summation\n")
+    pa, ma, pb, mb = random_cluster_pair(jax.random.PRNGKey(7), n_a=64, n_b=64, separation=6.0)
+    rows = convergence_in_p(kernels, pa, ma, pb, mb)
+    for row in rows:
+        row["kernel"] = row["kernel"] if row["order"] is None else f"symmetric p={row['order']}"
+    out.append("64 + 64 particles in unit balls, centres 6 apart ((s_A + s_B)/r = 1/3).\n")
+    out.append(_md_table(rows, ["kernel", "median", "p99", "max", "phi_rel_l2"],
+                         ["{}", "{:.3e}", "{:.3e}", "{:.3e}", "{:.3e}"]))
+    sym = [r for r in rows if r["order"] is not None]
+    rate = np.exp(np.polyfit([r["order"] for r in sym], np.log([r["max"] for r in sym]), 1)[0])
+    out.append(f"\ngeometric rate of the max error per order: {rate:.3f}")
+    out.append(f"\n(report took {time.perf_counter() - t0:.1f} s)")
+    return "\n".join(out)
