@@ -1,0 +1,30 @@
+"""fmmjax: differentiable JAX fast multipole gravity, built to study Potashov (2024).
+
+This release holds the foundation: Green's-function derivatives by autodiff
+(:mod:`fmmjax.green`), the Cartesian multipole algebra (:mod:`fmmjax.expansion`), the two
+far-field kernels (:mod:`fmmjax.kernels`), PHANTOM's literal formulas
+(:mod:`fmmjax.phantom_m2l`) and the paper's pair experiments (:mod:`fmmjax.pairs`).
+
+Library code never changes JAX's global configuration; call
+``jax.config.update("jax_enable_x64", True)`` yourself for float64.
+"""
+from . import expansion, green, kernels, multiindex, pairs, phantom_m2l
+from .green import green_derivatives, radial_derivatives
+from .kernels import Kernel, get_kernel, stepwise_kernel, symmetric_kernel
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "expansion",
+    "green",
+    "kernels",
+    "multiindex",
+    "pairs",
+    "phantom_m2l",
+    "green_derivatives",
+    "radial_derivatives",
+    "Kernel",
+    "get_kernel",
+    "stepwise_kernel",
+    "symmetric_kernel",
+]
