@@ -38,16 +38,26 @@ def time_derivatives(method: str, order: int, r, green: str = "newtonian", eps=N
     return t_compile, float(np.median(times))
 
 
+JACFWD_MAX_ORDER = 6  # nested jacfwd holds 3^k components per separation: 8 GB at k = 8
+
+
 def derivative_benchmark(max_order: int = 8, n: int = 20000, repeats: int = 7,
                          greens=(("newtonian", None), ("spline", 1.0)), csv_path=None) -> str:
-    """Markdown table: ns per separation and compile time, per method, order and softening."""
+    """Markdown table: ns per separation and compile time, per method, order and softening.
+
+    ``jacfwd`` is timed up to order JACFWD_MAX_ORDER only.
+    """
     rng = np.random.default_rng(0)
     r = jnp.asarray(rng.normal(size=(n, 3)) + np.array([3.0, 0.0, 0.0]))
     rows = []
     for green, eps in greens:
         for order in range(1, max_order + 1):
             for method in DERIVATIVE_METHODS:
+                if method == "jacfwd" and order > JACFWD_MAX_ORDER:
+                    continue
                 tc, tr = time_derivatives(method, order, r, green, eps, repeats)
+                print(f"  {green} order {order} {method}: {1e9 * tr / n:.0f} ns/eval, "
+                      f"compile {tc:.2f} s", flush=True)
                 rows.append(dict(green=green, order=order, components=num_components(order),
                                  method=method, ns_per_eval=1e9 * tr / n, compile_s=tc))
     if csv_path:
@@ -65,8 +75,8 @@ def derivative_benchmark(max_order: int = 8, n: int = 20000, repeats: int = 7,
     for green, _ in greens:
         for order in range(1, max_order + 1):
             sel = {row["method"]: row for row in rows if row["green"] == green and row["order"] == order}
-            lines.append(f"| {green} | {order} | {num_components(order)} | "
-                         + " | ".join(f"{sel[m]['ns_per_eval']:.0f}" for m in DERIVATIVE_METHODS)
-                         + " | " + " | ".join(f"{sel[m]['compile_s']:.2f}" for m in DERIVATIVE_METHODS)
-                         + " |")
+            cost = [f"{sel[m]['ns_per_eval']:.0f}" if m in sel else "-" for m in DERIVATIVE_METHODS]
+            comp = [f"{sel[m]['compile_s']:.2f}" if m in sel else "-" for m in DERIVATIVE_METHODS]
+            lines.append(f"| {green} | {order} | {num_components(order)} | " + " | ".join(cost)
+                         + " | " + " | ".join(comp) + " |")
     return "\n".join(lines)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .green import monomials
-from .multiindex import num_components, tables
+from .multiindex import group_terms, num_components, sum_of_products, tables
 
 __all__ = [
     "centre_of_mass",
@@ -58,8 +58,17 @@ def p2m(positions, masses, centre, order: int):
 
 
 @functools.lru_cache(maxsize=None)
-def _shift_plan(order: int):
-    return tables(order).sum_pairs(lambda a, b: True)
+def _m2m_plan(order: int):
+    """M'_(k+j) = sum M_k d^j / j!: terms (1, k, j) per output k + j."""
+    ia, ib, iab = tables(order).sum_pairs(lambda a, b: True)
+    return group_terms(iab, num_components(order), np.ones(len(ia)), ia, ib)
+
+
+@functools.lru_cache(maxsize=None)
+def _l2l_plan(order: int):
+    """L'_k = sum L_(k+j) d^j / j!: terms (1, k + j, j) per output k."""
+    ia, ib, iab = tables(order).sum_pairs(lambda a, b: True)
+    return group_terms(ia, num_components(order), np.ones(len(ia)), iab, ib)
 
 
 def m2m(moments, shift, order: int):
@@ -67,9 +76,7 @@ def m2m(moments, shift, order: int):
 
     M'_m = sum_(k <= m) M_k shift^(m-k) / (m-k)!  -- exact for the truncated moment set.
     """
-    ia, ib, iab = _shift_plan(order)
-    dmono = monomials(shift, order, scaled=True)
-    return jax.ops.segment_sum(moments[ia] * dmono[ib], iab, num_segments=num_components(order))
+    return sum_of_products(_m2m_plan(order), moments, monomials(shift, order, scaled=True))
 
 
 def l2l(local, shift, order: int):
@@ -77,25 +84,26 @@ def l2l(local, shift, order: int):
 
     L'_k = sum_j L_(k+j) shift^j / j!.
     """
-    ia, ib, iab = _shift_plan(order)
-    dmono = monomials(shift, order, scaled=True)
-    return jax.ops.segment_sum(local[iab] * dmono[ib], ia, num_segments=num_components(order))
+    return sum_of_products(_l2l_plan(order), local, monomials(shift, order, scaled=True))
 
 
 @functools.lru_cache(maxsize=None)
 def m2l_plan(local_order: int, multipole_order: int,
-             allowed: frozenset[tuple[int, int]]) -> tuple[np.ndarray, ...]:
-    """Static M2L terms: (local position k, moment position m, derivative position k+m, sign).
+             allowed: frozenset[tuple[int, int]]) -> tuple:
+    """Static M2L terms per local position k: (one-sided, mutual-second-side), each a tuple of
+    term lists for :func:`fmmjax.multiindex.sum_of_products` over (moments, derivatives).
 
-    ``allowed`` holds the order pairs (|k|, |m|) that the kernel keeps; only |k| <= local_order
-    and |m| <= multipole_order are considered.
+    One-sided: L_k = sum (-1)^|m| M_m d^(k+m) G. Second side of a mutual pair (section 3):
+    L_B,k = (-1)^|k| sum M_A,m d^(k+m) G(r). ``allowed`` holds the kept order pairs (|k|, |m|);
+    only |k| <= local_order and |m| <= multipole_order are considered.
     """
     t = tables(local_order + multipole_order)
     ik, im, ikm = t.sum_pairs(
         lambda a, b: a <= local_order and b <= multipole_order and (a, b) in allowed)
-    sign = np.where(t.degree[im] % 2 == 0, 1.0, -1.0)
-    order = np.lexsort((im, ik))
-    return ik[order], im[order], ikm[order], sign[order]
+    sign_m = np.where(t.degree[im] % 2 == 0, 1.0, -1.0)
+    sign_k = np.where(t.degree[ik] % 2 == 0, 1.0, -1.0)
+    n = num_components(local_order)
+    return group_terms(ik, n, sign_m, im, ikm), group_terms(ik, n, sign_k, im, ikm)
 
 
 def m2l(derivs, moments, plan, local_order: int):
@@ -103,10 +111,7 @@ def m2l(derivs, moments, plan, local_order: int):
 
     derivs: d^n G(r) at r = z_A - z_B (from :func:`fmmjax.green.green_derivatives`).
     """
-    ik, im, ikm, sign = plan
-    terms = jnp.asarray(sign, dtype=moments.dtype) * moments[im] * derivs[ikm]
-    return jax.ops.segment_sum(terms, ik, num_segments=num_components(local_order),
-                               indices_are_sorted=True)
+    return sum_of_products(plan[0], moments, derivs)
 
 
 def m2l_mutual(derivs, moments_a, moments_b, plan, local_order: int):
@@ -115,15 +120,7 @@ def m2l_mutual(derivs, moments_a, moments_b, plan, local_order: int):
     Returns (L_A, L_B): A's coefficients from B's moments and B's from A's. Uses
     d^n G(-r) = (-1)^|n| d^n G(r), so L_B,k = (-1)^|k| sum_m M_A,m d^(k+m) G(r).
     """
-    ik, im, ikm, sign = plan
-    d = derivs[ikm]
-    n = num_components(local_order)
-    local_a = jax.ops.segment_sum(jnp.asarray(sign, moments_b.dtype) * moments_b[im] * d, ik,
-                                  num_segments=n, indices_are_sorted=True)
-    local_b = jax.ops.segment_sum(moments_a[im] * d, ik, num_segments=n,
-                                  indices_are_sorted=True)
-    out_sign = np.where(tables(local_order).degree % 2 == 0, 1.0, -1.0)
-    return local_a, local_b * jnp.asarray(out_sign, dtype=local_b.dtype)
+    return sum_of_products(plan[0], moments_b, derivs), sum_of_products(plan[1], moments_a, derivs)
 
 
 @functools.lru_cache(maxsize=None)

@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import jet
 
-from .multiindex import multi_indices, num_components, tables
+from .multiindex import group_terms, multi_indices, num_components, sum_of_products, tables
 
 __all__ = [
     "GREEN_KINDS",
@@ -182,36 +182,27 @@ def radial_derivatives(s, order: int, eps=None, green: str = "newtonian",
     return jnp.where(q < 1.0, branches[0], jnp.where(q < 2.0, branches[1], branches[2]))
 
 
-@functools.lru_cache(maxsize=None)
-def _monomial_levels(order: int):
-    """Per order k >= 1: (positions, parent positions, axes) for x^n = x^(n - e_axis) x_axis."""
-    t = tables(order)
-    parent, axis = t.monomial_plan()
-    levels = []
-    for k in range(1, order + 1):
-        sel = np.nonzero(t.degree == k)[0]
-        levels.append((sel, parent[sel], axis[sel]))
-    return levels
-
-
 def monomials(x, order: int, scaled: bool = False):
     """All monomials x^n for |n| <= order, shape (num_components(order),); x: (3,).
 
-    With ``scaled=True`` returns x^n / n! instead.
+    With ``scaled=True`` returns x^n / n! instead. Built one multiplication per entry
+    (x^n = x^(n - e_i) x_i), unrolled at trace time.
     """
-    parts = [jnp.ones((1,), dtype=x.dtype)]
-    flat = parts[0]
-    for sel, parent, axis in _monomial_levels(order):
-        level = flat[parent] * x[axis]
-        if scaled:
-            level = level / jnp.asarray(tables(order).exponents[sel, axis], dtype=x.dtype)
-        flat = jnp.concatenate([flat, level])
-    return flat
+    t = tables(order)
+    parent, axis = t.monomial_plan()
+    xs = [x[0], x[1], x[2]]
+    mono = [jnp.ones((), dtype=x.dtype)]
+    for j in range(1, t.size):
+        m = mono[parent[j]] * xs[axis[j]]
+        if scaled and t.exponents[j, axis[j]] > 1:
+            m = m / float(t.exponents[j, axis[j]])
+        mono.append(m)
+    return jnp.stack(mono)
 
 
 @functools.lru_cache(maxsize=None)
 def _closed_form_plan(order: int):
-    """Static terms of the separable formula: (coef, monomial position, D index, output position)."""
+    """Terms (coefficient, monomial position, D index) of the separable formula, per output."""
     from .multiindex import index_of
 
     coef, mono, dk, outp = [], [], [], []
@@ -227,23 +218,22 @@ def _closed_form_plan(order: int):
                     mono.append(index_of(rest, order))
                     dk.append(sum(n) - j1 - j2 - j3)
                     outp.append(j_out)
-    return (np.array(coef), np.array(mono, dtype=np.int64), np.array(dk, dtype=np.int64),
-            np.array(outp, dtype=np.int64))
+    return group_terms(outp, num_components(order), coef, mono, dk)
 
 
 def _closed_form_derivatives(r, order, eps, green):
     s = 0.5 * jnp.dot(r, r)
     d = radial_derivatives(s, order, eps=eps, green=green, method="closed_form")
-    mono = monomials(r, order)
-    coef, mono_i, dk, outp = _closed_form_plan(order)
-    terms = jnp.asarray(coef, dtype=r.dtype) * mono[mono_i] * d[dk]
-    return jax.ops.segment_sum(terms, outp, num_segments=num_components(order),
-                               indices_are_sorted=True)
+    return sum_of_products(_closed_form_plan(order), monomials(r, order), d)
 
 
 @functools.lru_cache(maxsize=None)
 def _product_plan(order: int):
-    """Truncated product of two polynomials, the second without constant term."""
+    """Truncated product p * h of two polynomials, h without constant term: (ia, ib, iab).
+
+    Applied with ``segment_sum``: the Taylor mode is the reference, and unrolling its P
+    products (24k terms at order 8) would cost ~10x the compile time of the closed form.
+    """
     return tables(order).sum_pairs(lambda a, b: b >= 1)
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 from math import factorial
 
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
@@ -24,6 +25,8 @@ __all__ = [
     "index_of",
     "MultiIndexTables",
     "tables",
+    "group_terms",
+    "sum_of_products",
 ]
 
 
@@ -127,3 +130,41 @@ class MultiIndexTables:
 def tables(order: int) -> MultiIndexTables:
     """Cached :class:`MultiIndexTables` for ``order``."""
     return MultiIndexTables(order)
+
+
+
+def group_terms(group, n_groups: int, coef, first, second):
+    """Static term lists per output position: a tuple over outputs of tuples (coef, i, j).
+
+    Input to :func:`sum_of_products`; ``group[t]`` is the output position of term t.
+    """
+    out = [[] for _ in range(n_groups)]
+    for g, c, i, j in zip(np.asarray(group), np.asarray(coef, dtype=float), np.asarray(first),
+                          np.asarray(second)):
+        if c != 0.0:
+            out[int(g)].append((float(c), int(i), int(j)))
+    return tuple(tuple(t) for t in out)
+
+
+def sum_of_products(groups, a, b):
+    """out[g] = sum over (c, i, j) in groups[g] of c * a[i] * b[j], for 1-D arrays a and b.
+
+    The sum is unrolled into scalar operations at trace time, so under ``vmap`` XLA fuses it
+    into one elementwise loop. Measured on the 2-core CPU (ARCHITECTURE.md): 4-8x faster than
+    ``segment_sum`` and 30-100x faster than padded gathers for the M2L of p = 3..8.
+    """
+    a_s = [a[i] for i in range(a.shape[0])]
+    b_s = [b[j] for j in range(b.shape[0])]
+    zero = jnp.zeros((), dtype=jnp.result_type(a, b))
+    out = []
+    for terms in groups:
+        acc = None
+        for c, i, j in terms:
+            t = a_s[i] * b_s[j]
+            if c == -1.0:
+                t = -t
+            elif c != 1.0:
+                t = c * t
+            acc = t if acc is None else acc + t
+        out.append(zero if acc is None else acc)
+    return jnp.stack(out)

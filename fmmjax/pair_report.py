@@ -14,10 +14,10 @@ import numpy as np
 
 from . import phantom_m2l
 from .expansion import centre_of_mass
-from .kernels import cell_field, stepwise_kernel, symmetric_kernel
+from .kernels import stepwise_kernel, symmetric_kernel
 from .pairs import (convergence_in_p, dropped_source_order, fig2_configuration, fig2_eq33,
-                    fig2_leading_term, jitted_fig2_residual, pair_force_residual,
-                    random_cluster_pair)
+                    jitted_cell_field, jitted_fig2_leading_term, jitted_fig2_residual,
+                    jitted_pair_force_residual, random_cluster_pair)
 
 __all__ = ["all_kernels", "pair_symmetry_rows", "phantom_formula_rows", "fig2_rows",
            "fig2_kernel_rows", "log_slope", "pair_report"]
@@ -45,12 +45,12 @@ def pair_symmetry_rows(kernels, n_seeds: int = 16, dtype=jnp.float64):
     """Max and median over random cluster pairs of |F_A + F_B| / |F| (eq. 20)."""
     rows = []
     for k in kernels:
-        fn = jax.jit(lambda *a, _k=k: pair_force_residual(_k, *a)[0])
+        fn = jitted_pair_force_residual(k)
         vals = []
         for seed in range(n_seeds):
             pa, ma, pb, mb = random_cluster_pair(jax.random.PRNGKey(seed),
                                                  separation=4.0 + seed % 5, dtype=dtype)
-            vals.append(float(fn(pa, ma, pb, mb)))
+            vals.append(float(fn(pa, ma, pb, mb)[0]))
         rows.append(dict(kernel=_label(k), dtype=jnp.dtype(dtype).name,
                          max=max(vals), median=float(np.median(vals))))
     return rows
@@ -65,15 +65,15 @@ def phantom_formula_rows(seed: int = 1):
     quad = phantom_m2l.traceless_quadrupole(pb - zb, mb)
     fnode = phantom_m2l.fnode_v2025(r, jnp.sum(mb), quad)
     ref = jax.vmap(lambda d: phantom_m2l.fnode_l2p(fnode, d))(pa - za)
-    step_acc, _ = cell_field(stepwise_kernel(), (pa, ma), pb, mb)
+    step_acc, _ = jitted_cell_field(stepwise_kernel())(pa, ma, pb, mb)
     restricted = symmetric_kernel(5).restricted(2, 2, name="p5-restricted")
-    res_acc, _ = cell_field(restricted, (pa, ma), pb, mb)
+    res_acc, _ = jitted_cell_field(restricted)(pa, ma, pb, mb)
     head = phantom_m2l.m2l_head(r, jnp.sum(mb), phantom_m2l.second_moments(pb - zb, mb))
     head_acc = jax.vmap(lambda d: phantom_m2l.fnode_l2p(head, d))(pa - za)
-    p3_acc, _ = cell_field(symmetric_kernel(3), (pa, ma), pb, mb)
+    p3_acc, _ = jitted_cell_field(symmetric_kernel(3))(pa, ma, pb, mb)
     # potential at the receiver centre: HEAD keeps M and Q only; symmetric p = 3 adds the
     # octupole term L_0 <- -M_3 : d^3 G
-    p3_centre = cell_field(symmetric_kernel(3), (za[None], jnp.ones(1)), pb, mb)[1][0]
+    p3_centre = jitted_cell_field(symmetric_kernel(3))(za[None], jnp.ones(1), pb, mb)[1][0]
 
     def rel(a, b):
         return float(jnp.max(jnp.linalg.norm(a - b, axis=-1)) / jnp.max(jnp.linalg.norm(b, axis=-1)))
@@ -96,7 +96,7 @@ def fig2_rows(kernel, ls=FIG2_LS, r=FIG2_R, **config):
         f = np.asarray(fn(c))
         rows.append(dict(l=l, r=r, measured=float(np.linalg.norm(f)),
                          eq33=float(jnp.linalg.norm(fig2_eq33(c))),
-                         leading=float(jnp.linalg.norm(fig2_leading_term(kernel, c))),
+                         leading=float(jnp.linalg.norm(jitted_fig2_leading_term(kernel)(c))),
                          f1=float(f[0]), f2=float(f[1]), f3=float(f[2])))
     return rows
 
@@ -108,12 +108,17 @@ def fig2_kernel_rows(kernels, l=0.4, r=FIG2_R, ls=FIG2_LS[1:], rs=FIG2_RS, **con
         fn = jitted_fig2_residual(k)
         c = fig2_configuration(l, r, **config)
         meas = float(jnp.linalg.norm(fn(c)))
-        pred = float(jnp.linalg.norm(fig2_leading_term(k, c)))
+        pred = float(jnp.linalg.norm(jitted_fig2_leading_term(k)(c)))
         f_l = [float(jnp.linalg.norm(fn(fig2_configuration(x, r, **config)))) for x in ls]
         f_r = [float(jnp.linalg.norm(fn(fig2_configuration(l, x, **config)))) for x in rs]
+        # drop points within 1000x of the float64 round-off of the pair force M_a M_b / r^2
+        floor = 1e3 * float(jnp.finfo(jnp.float64).eps)
+        keep_l = [(x, f) for x, f in zip(ls, f_l) if f > floor / r**2]
+        keep_r = [(x, f) for x, f in zip(rs, f_r) if f > floor / x**2]
         q = dropped_source_order(k)
         rows.append(dict(kernel=_label(k), q=q, measured=meas, leading=pred,
-                         ratio=meas / pred, slope_l=log_slope(ls, f_l), slope_r=log_slope(rs, f_r),
+                         ratio=meas / pred, slope_l=log_slope(*zip(*keep_l)),
+                         slope_r=log_slope(*zip(*keep_r)), n_l=len(keep_l), n_r=len(keep_r),
                          expected_l=q, expected_r=-(q + 2)))
     return rows
 
@@ -160,8 +165,11 @@ def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
                f"l in {FIG2_LS[1:]} and r in {FIG2_RS}.\n")
     out.append(_md_table(fig2_kernel_rows(kernels),
                          ["kernel", "q", "measured", "leading", "ratio", "slope_l", "expected_l",
-                          "slope_r", "expected_r"],
-                         ["{}", "{}", "{:.3e}", "{:.3e}", "{:.4f}", "{:.3f}", "{}", "{:.3f}", "{}"]))
+                          "n_l", "slope_r", "expected_r", "n_r"],
+                         ["{}", "{}", "{:.3e}", "{:.3e}", "{:.4f}", "{:.3f}", "{}", "{}", "{:.3f}",
+                          "{}", "{}"]))
+    out.append("\n(n_l, n_r: points used in each fit; points within 1000x of float64 round-off "
+               "of the pair force are left out.)")
 
     out.append("\n## Convergence in p: one well-separated pair against direct summation\n")
     pa, ma, pb, mb = random_cluster_pair(jax.random.PRNGKey(7), n_a=64, n_b=64, separation=6.0)

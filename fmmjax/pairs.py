@@ -151,8 +151,8 @@ def dropped_source_order(kernel: Kernel) -> int:
 def fig2_leading_term(kernel: Kernel, config):
     """Independent leading-order prediction (3,) of :func:`fig2_residual` (module docstring).
 
-    beta's moments of order q are those of two point masses at the children's centres of mass;
-    the derivatives come from nested ``jax.jacfwd`` (``method="jacfwd"``).
+    beta's moments of order q are those of two point masses at the children's centres of mass,
+    contracted once with d^(q+1) G: no kernel, truncation set or L2P is involved.
     """
     q = dropped_source_order(kernel)
     (pa, ma), (p1, m1), (p2, m2) = config
@@ -161,7 +161,7 @@ def fig2_leading_term(kernel: Kernel, config):
     centres = jnp.stack([z1, z2])
     zb = centre_of_mass(centres, masses)
     moments = p2m(centres, masses, zb, q)
-    derivs = green_derivatives(centre_of_mass(pa, ma) - zb, q + 1, method="jacfwd")
+    derivs = green_derivatives(centre_of_mass(pa, ma) - zb, q + 1)
     t = tables(q + 1)
     sel = np.nonzero(t.degree[: len(moments)] == q)[0]
     return jnp.sum(ma) * (-1.0) ** q * (derivs[t.raise_index[:, sel]] @ moments[sel])
@@ -172,10 +172,10 @@ def convergence_in_p(kernels, pos_a, m_a, pos_b, m_b):
 
     Returns a list of dicts (kernel name, order, median, p99, max error, potential rel-L2).
     """
-    exact_acc, exact_phi = direct_field(pos_a, pos_b, m_b)
+    exact_acc, exact_phi = jax.jit(direct_field)(pos_a, pos_b, m_b)
     rows = []
     for k in kernels:
-        acc, phi = cell_field(k, (pos_a, m_a), pos_b, m_b)
+        acc, phi = jitted_cell_field(k)(pos_a, m_a, pos_b, m_b)
         e = jnp.linalg.norm(acc - exact_acc, axis=1) / jnp.linalg.norm(exact_acc, axis=1)
         rows.append(dict(kernel=k.name, order=k.local_order if k.name == "symmetric" else None,
                          median=float(jnp.median(e)), p99=float(jnp.percentile(e, 99)),
@@ -185,7 +185,27 @@ def convergence_in_p(kernels, pos_a, m_a, pos_b, m_b):
     return rows
 
 
+# --- compiled once per kernel and shared by the report, the tests and notebooks ------------
+
 @functools.lru_cache(maxsize=None)
 def jitted_fig2_residual(kernel: Kernel):
-    """``jax.jit`` of :func:`fig2_residual` for one kernel (cached, shared across callers)."""
+    """``jax.jit`` of :func:`fig2_residual` for one kernel (cached)."""
     return jax.jit(functools.partial(fig2_residual, kernel))
+
+
+@functools.lru_cache(maxsize=None)
+def jitted_fig2_leading_term(kernel: Kernel):
+    """``jax.jit`` of :func:`fig2_leading_term` for one kernel (cached)."""
+    return jax.jit(functools.partial(fig2_leading_term, kernel))
+
+
+@functools.lru_cache(maxsize=None)
+def jitted_pair_force_residual(kernel: Kernel):
+    """``jax.jit`` of :func:`pair_force_residual` for one kernel (cached)."""
+    return jax.jit(functools.partial(pair_force_residual, kernel))
+
+
+@functools.lru_cache(maxsize=None)
+def jitted_cell_field(kernel: Kernel):
+    """``jax.jit`` of (pos_a, m_a, pos_b, m_b) -> cell_field(kernel, (pos_a, m_a), pos_b, m_b)."""
+    return jax.jit(lambda pa, ma, pb, mb: cell_field(kernel, (pa, ma), pb, mb))

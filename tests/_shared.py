@@ -1,34 +1,19 @@
 """Compiled functions shared across test modules (compile once per kernel, reuse)."""
-import functools
-
 import jax
 import jax.numpy as jnp
 
-from fmmjax.kernels import cell_field, direct_field, stepwise_kernel, symmetric_kernel
-from fmmjax.pairs import fig2_leading_term, fig2_residual, pair_force_residual
+from fmmjax.kernels import direct_field, stepwise_kernel, symmetric_kernel
+from fmmjax.pairs import (jitted_cell_field, jitted_fig2_leading_term, jitted_fig2_residual,
+                          jitted_pair_force_residual)
 
 KERNELS = [stepwise_kernel()] + [symmetric_kernel(p) for p in range(1, 9)]
 KERNEL_IDS = ["stepwise"] + [f"p{p}" for p in range(1, 9)]
 
 
-@functools.lru_cache(maxsize=None)
-def residual_fn(kernel):
-    return jax.jit(functools.partial(pair_force_residual, kernel))
-
-
-@functools.lru_cache(maxsize=None)
-def field_fn(kernel):
-    return jax.jit(lambda pa, ma, pb, mb: cell_field(kernel, (pa, ma), pb, mb))
-
-
-@functools.lru_cache(maxsize=None)
-def fig2_fn(kernel):
-    return jax.jit(functools.partial(fig2_residual, kernel))
-
-
-@functools.lru_cache(maxsize=None)
-def leading_fn(kernel):
-    return jax.jit(functools.partial(fig2_leading_term, kernel))
+residual_fn = jitted_pair_force_residual
+field_fn = jitted_cell_field
+fig2_fn = jitted_fig2_residual
+leading_fn = jitted_fig2_leading_term
 
 
 direct_fn = jax.jit(direct_field)

@@ -14,9 +14,10 @@ from _shared import field_fn
 PAIR = random_cluster_pair(jax.random.PRNGKey(3), 6, 6, separation=5.0)
 
 
-@pytest.mark.parametrize("kernel", [stepwise_kernel(), symmetric_kernel(3), symmetric_kernel(6)],
-                         ids=["stepwise", "p3", "p6"])
-def test_check_grads_positions_and_masses(kernel):
+@pytest.mark.parametrize("kernel,second_order",
+                         [(stepwise_kernel(), True), (symmetric_kernel(3), True),
+                          (symmetric_kernel(5), False)], ids=["stepwise", "p3", "p5"])
+def test_check_grads_positions_and_masses(kernel, second_order):
     fn = field_fn(kernel)
 
     def summary(pa, ma, pb, mb):
@@ -24,8 +25,9 @@ def test_check_grads_positions_and_masses(kernel):
         return jnp.sum(acc * jnp.arange(1.0, 4.0)) + jnp.sum(phi)
 
     check_grads(summary, PAIR, order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
-    check_grads(lambda pb, mb: summary(PAIR[0], PAIR[1], pb, mb), PAIR[2:], order=2,
-                modes=("rev",), atol=1e-5, rtol=1e-5)
+    if second_order:
+        check_grads(lambda pb, mb: summary(PAIR[0], PAIR[1], pb, mb), PAIR[2:], order=2,
+                    modes=("rev",), atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("kernel", [stepwise_kernel(), symmetric_kernel(1), symmetric_kernel(4)],

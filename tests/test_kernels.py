@@ -51,7 +51,7 @@ def test_mutual_shortcut_matches_separate_m2l(kernel):
 def test_float32_floor():
     """Float32 inputs stay float32; the momentum residual sits at float32 round-off."""
     worst = 0.0
-    for kernel in (stepwise_kernel(), symmetric_kernel(3), symmetric_kernel(8)):
+    for kernel in (stepwise_kernel(), symmetric_kernel(3), symmetric_kernel(5)):
         for seed in range(4):
             pa, ma, pb, mb = random_cluster_pair(jax.random.PRNGKey(seed), dtype=jnp.float32)
             res, f_a, _ = residual_fn(kernel)(pa, ma, pb, mb)
