@@ -182,5 +182,12 @@ def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
     sym = [r for r in rows if r["order"] is not None]
     rate = np.exp(np.polyfit([r["order"] for r in sym], np.log([r["max"] for r in sym]), 1)[0])
     out.append(f"\ngeometric rate of the max error per order: {rate:.3f}")
+    out.append("\nThe same pair in float32 (inputs cast; the exact sum in float64):\n")
+    rows32 = convergence_in_p(kernels, *(x.astype(jnp.float32) for x in (pa, ma, pb, mb)),
+                              reference=(pa, pb, mb))
+    for row in rows32:
+        row["kernel"] = row["kernel"] if row["order"] is None else f"symmetric p={row['order']}"
+    out.append(_md_table(rows32, ["kernel", "median", "p99", "max", "phi_rel_l2"],
+                         ["{}", "{:.3e}", "{:.3e}", "{:.3e}", "{:.3e}"]))
     out.append(f"\n(report took {time.perf_counter() - t0:.1f} s)")
     return "\n".join(out)

@@ -66,6 +66,29 @@ def random_cluster_pair(key, n_a: int = 12, n_b: int = 12, separation: float = 5
     return pos_a, m_a, pos_b, m_b
 
 
+def _pad(cell, n):
+    """Pad a (positions, masses) cell to n particles with zero-mass copies of its first one."""
+    pos, m = cell
+    extra = n - pos.shape[0]
+    return (jnp.concatenate([pos, jnp.broadcast_to(pos[:1], (extra, 3))]),
+            jnp.concatenate([m, jnp.zeros(extra, m.dtype)]))
+
+
+def batched_cell_forces(kernel: Kernel, pairs):
+    """Total forces (len(pairs), 3) for a list of (receiver cell, source cell) pairs.
+
+    Cells are padded with zero-mass particles to a common size and the interactions run under
+    one ``vmap``, so the (large, unrolled) kernel is traced and compiled once, not per pair.
+    Zero-mass particles change no centre of mass, moment or total force.
+    """
+    n = max(max(rec[0].shape[0], src[0].shape[0]) for rec, src in pairs)
+    rec = [_pad(r, n) for r, _ in pairs]
+    src = [_pad(s_, n) for _, s_ in pairs]
+    stack = lambda cells, i: jnp.stack([c[i] for c in cells])  # noqa: E731
+    return jax.vmap(functools.partial(cell_force, kernel))(stack(rec, 0), stack(rec, 1),
+                                                           stack(src, 0), stack(src, 1))
+
+
 def pair_force_residual(kernel: Kernel, pos_a, m_a, pos_b, m_b):
     """(|F_A + F_B| / max(|F_A|, |F_B|), F_A, F_B) for a mutual pair (eq. 20).
 
@@ -73,8 +96,8 @@ def pair_force_residual(kernel: Kernel, pos_a, m_a, pos_b, m_b):
     receiver's particles), so the cancellation is a property of the expansion, not of a shared
     intermediate.
     """
-    f_a = cell_force(kernel, pos_a, m_a, pos_b, m_b)
-    f_b = cell_force(kernel, pos_b, m_b, pos_a, m_a)
+    f_a, f_b = batched_cell_forces(kernel, [((pos_a, m_a), (pos_b, m_b)),
+                                            ((pos_b, m_b), (pos_a, m_a))])
     scale = jnp.maximum(jnp.linalg.norm(f_a), jnp.linalg.norm(f_b))
     return jnp.linalg.norm(f_a + f_b) / scale, f_a, f_b
 
@@ -114,11 +137,10 @@ def fig2_configuration(l, r, angle=0.6, mass_ratio=0.5, m_alpha=1.0, m_beta=1.0,
 
 def fig2_residual(kernel: Kernel, config):
     """Net force (3,) of eq. (32): F_(beta->alpha) + F_(alpha->beta1) + F_(alpha->beta2)."""
-    (pa, ma), (p1, m1), (p2, m2) = config
-    pb = jnp.concatenate([p1, p2])
-    mb = jnp.concatenate([m1, m2])
-    return (cell_force(kernel, pa, ma, pb, mb) + cell_force(kernel, p1, m1, pa, ma)
-            + cell_force(kernel, p2, m2, pa, ma))
+    alpha, beta1, beta2 = config
+    beta = (jnp.concatenate([beta1[0], beta2[0]]), jnp.concatenate([beta1[1], beta2[1]]))
+    forces = batched_cell_forces(kernel, [(alpha, beta), (beta1, alpha), (beta2, alpha)])
+    return jnp.sum(forces, axis=0)
 
 
 def fig2_eq33(config):
@@ -167,15 +189,18 @@ def fig2_leading_term(kernel: Kernel, config):
     return jnp.sum(ma) * (-1.0) ** q * (derivs[t.raise_index[:, sel]] @ moments[sel])
 
 
-def convergence_in_p(kernels, pos_a, m_a, pos_b, m_b):
+def convergence_in_p(kernels, pos_a, m_a, pos_b, m_b, reference=None):
     """Per-particle relative force error at A's particles against direct summation.
 
-    Returns a list of dicts (kernel name, order, median, p99, max error, potential rel-L2).
+    ``reference`` = (pos_a, pos_b, m_b) in higher precision for the exact sum (default: the
+    inputs themselves). Returns a list of dicts (kernel name, order, median, p99, max error,
+    potential rel-L2), errors computed in float64.
     """
-    exact_acc, exact_phi = jax.jit(direct_field)(pos_a, pos_b, m_b)
+    exact_acc, exact_phi = jax.jit(direct_field)(*(reference or (pos_a, pos_b, m_b)))
     rows = []
     for k in kernels:
         acc, phi = jitted_cell_field(k)(pos_a, m_a, pos_b, m_b)
+        acc, phi = acc.astype(exact_acc.dtype), phi.astype(exact_phi.dtype)
         e = jnp.linalg.norm(acc - exact_acc, axis=1) / jnp.linalg.norm(exact_acc, axis=1)
         rows.append(dict(kernel=k.name, order=k.local_order if k.name == "symmetric" else None,
                          median=float(jnp.median(e)), p99=float(jnp.percentile(e, 99)),
