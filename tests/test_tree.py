@@ -1,0 +1,117 @@
+"""The balanced kd-tree against brute force: partition, balance, median splits along the
+longest axis, and every per-node quantity, for awkward N (1, 2, 3, primes, N < leaf size)."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fmmjax.expansion import p2m
+from fmmjax.tree import build_tree, tree_layout
+
+
+@functools.lru_cache(maxsize=None)
+def built(n, leaf_size, order, seed=0, with_h=True):
+    rng = np.random.default_rng(seed + n)
+    pos = rng.normal(size=(n, 3)) * np.array([3.0, 1.0, 0.5])
+    mass = rng.uniform(0.5, 1.5, n)
+    h = rng.uniform(0.1, 0.3, n) if with_h else None
+    fn = jax.jit(functools.partial(build_tree, leaf_size=leaf_size, multipole_order=order))
+    return pos, mass, h, fn(jnp.asarray(pos), jnp.asarray(mass), None if h is None else jnp.asarray(h))
+
+
+CASES = [(1, 10), (2, 10), (3, 10), (7, 10), (10, 10), (11, 10), (37, 10), (101, 10), (257, 10),
+         (3, 1), (13, 1), (64, 4), (97, 3)]
+
+
+def test_layout():
+    assert tree_layout(10, 10).depth == 0
+    assert tree_layout(11, 10).depth == 1 and tree_layout(11, 10).n_pad == 12
+    lay = tree_layout(1000, 10)
+    assert lay.depth == 7 and lay.leaf_slots == 8 and lay.n_pad == 1024
+    with pytest.raises(ValueError):
+        tree_layout(0, 10)
+    with pytest.raises(ValueError):
+        tree_layout(5, 0)
+
+
+@pytest.mark.parametrize("n,leaf_size", CASES)
+def test_partition_balance_and_splits(n, leaf_size):
+    pos, mass, h, tree = built(n, leaf_size, 3)
+    lay = tree_layout(n, leaf_size)
+    perm, valid = np.asarray(tree.perm), np.asarray(tree.valid)
+    assert sorted(perm[valid].tolist()) == list(range(n))
+    assert valid.sum() == n
+    for level in range(lay.depth + 1):
+        counts = np.asarray(tree.count[level])
+        assert counts.sum() == n
+        assert set(counts.tolist()) <= {n // 2**level, -(-n // 2**level)}
+        assert counts.max() <= (leaf_size if level == lay.depth else n)
+    for level in range(lay.depth):
+        s = lay.slots(level)
+        for k in range(lay.nodes(level)):
+            sl = slice(k * s, (k + 1) * s)
+            members = perm[sl][valid[sl]]
+            if len(members) < 2:
+                continue
+            box = pos[members].max(0) - pos[members].min(0)
+            axis = int(tree.split_axis[level][k])
+            assert box[axis] == pytest.approx(box.max())
+            left = perm[k * s: k * s + s // 2][valid[k * s: k * s + s // 2]]
+            right = perm[k * s + s // 2: (k + 1) * s][valid[k * s + s // 2: (k + 1) * s]]
+            assert len(left) == (len(members) + 1) // 2
+            assert pos[left, axis].max() <= pos[right, axis].min()
+
+
+@pytest.mark.parametrize("n,leaf_size", CASES)
+def test_node_quantities_brute_force(n, leaf_size):
+    order = 3
+    pos, mass, h, tree = built(n, leaf_size, order)
+    lay = tree_layout(n, leaf_size)
+    perm, valid = np.asarray(tree.perm), np.asarray(tree.valid)
+    for level in range(lay.depth + 1):
+        s = lay.slots(level)
+        for k in range(lay.nodes(level)):
+            sl = slice(k * s, (k + 1) * s)
+            idx = perm[sl][valid[sl]]
+            if len(idx) == 0:
+                assert float(tree.mass[level][k]) == 0 and float(tree.size[level][k]) == 0
+                np.testing.assert_allclose(tree.moments[level][k], 0.0, atol=0)
+                continue
+            m = mass[idx].sum()
+            com = mass[idx] @ pos[idx] / m
+            np.testing.assert_allclose(tree.mass[level][k], m, rtol=1e-14)
+            np.testing.assert_allclose(tree.com[level][k], com, rtol=1e-12, atol=1e-14)
+            size = np.sqrt(((pos[idx] - com) ** 2).sum(1).max())
+            np.testing.assert_allclose(tree.size[level][k], size, rtol=1e-10, atol=1e-14)
+            np.testing.assert_allclose(tree.hmax[level][k], h[idx].max(), rtol=0)
+            direct = p2m(jnp.asarray(pos[idx]), jnp.asarray(mass[idx]), jnp.asarray(com), order)
+            np.testing.assert_allclose(tree.moments[level][k], direct, rtol=1e-10, atol=1e-12)
+
+
+def test_vmap_matches_loop_and_no_recompile():
+    rng = np.random.default_rng(5)
+    batch = jnp.asarray(rng.normal(size=(3, 23, 3)))
+    masses = jnp.ones((3, 23))
+    fn = jax.jit(functools.partial(build_tree, leaf_size=4, multipole_order=2))
+    vm = jax.vmap(fn)(batch, masses)
+    for b in range(3):
+        one = fn(batch[b], masses[b])
+        np.testing.assert_array_equal(vm.perm[b], one.perm)
+        np.testing.assert_allclose(vm.moments[0][b], one.moments[0], rtol=1e-13)
+    size = fn._cache_size()
+    fn(batch[0] * 2.0, masses[0] * 3.0)
+    assert fn._cache_size() == size
+
+
+def test_degenerate_positions():
+    """All particles at one point, or on a line: still balanced, sizes zero / exact."""
+    fn = jax.jit(functools.partial(build_tree, leaf_size=3))
+    same = fn(jnp.ones((17, 3)), jnp.ones(17))
+    assert float(jnp.max(same.size[-1])) == 0.0
+    assert set(np.asarray(same.count[-1]).tolist()) <= {2, 3}
+    line = jnp.stack([jnp.arange(16.0), jnp.zeros(16), jnp.zeros(16)], axis=1)
+    t = fn(line, jnp.ones(16))
+    assert np.all(np.asarray(t.split_axis[0]) == 0)
+    np.testing.assert_allclose(t.size[0][0], 7.5)
