@@ -1,0 +1,66 @@
+"""The reference direct summation: Newtonian and M4-softened, against numpy brute force;
+block-size invariance; antisymmetric pair forces (momentum at round-off); gradient = -m a."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fmmjax.direct import direct_gravity
+from fmmjax.green import spline_force_kernel, spline_potential_kernel
+
+RNG = np.random.default_rng(2)
+N = 61
+POS = RNG.normal(size=(N, 3))
+MASS = RNG.uniform(0.5, 1.5, N)
+H = RNG.uniform(0.2, 0.6, N)
+
+
+def brute(pos, m, h):
+    acc = np.zeros_like(pos)
+    phi = np.zeros(len(m))
+    for i in range(len(m)):
+        for j in range(len(m)):
+            if i == j:
+                continue
+            d = pos[i] - pos[j]
+            r = np.linalg.norm(d)
+            if h is None:
+                g, p = 1 / r**3, -1 / r
+            else:
+                fi = float(spline_force_kernel(jnp.asarray(r / h[i]))) / h[i] ** 2
+                fj = float(spline_force_kernel(jnp.asarray(r / h[j]))) / h[j] ** 2
+                pi = float(spline_potential_kernel(jnp.asarray(r / h[i]))) / h[i]
+                pj = float(spline_potential_kernel(jnp.asarray(r / h[j]))) / h[j]
+                g, p = 0.5 * (fi + fj) / r, 0.5 * (pi + pj)
+            acc[i] -= m[j] * g * d
+            phi[i] += m[j] * p
+    return acc, phi
+
+
+@pytest.mark.parametrize("softened", [False, True])
+def test_matches_brute_force(softened):
+    h = H if softened else None
+    acc, phi = direct_gravity(POS, MASS, h, block=16)
+    ref_acc, ref_phi = brute(POS, MASS, h)
+    np.testing.assert_allclose(acc, ref_acc, rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(phi, ref_phi, rtol=1e-12)
+    resid = np.linalg.norm(MASS @ np.asarray(acc)) / np.sum(MASS * np.linalg.norm(acc, axis=1))
+    assert resid < 1e-15
+    acc2, phi2 = direct_gravity(POS, MASS, h, block=N)
+    np.testing.assert_allclose(acc2, acc, rtol=1e-13, atol=1e-15)
+
+
+def test_gradient_of_energy_is_force():
+    pos, m, h = jnp.asarray(POS), jnp.asarray(MASS), jnp.asarray(H)
+    energy = lambda x: 0.5 * m @ direct_gravity(x, m, h)[1]  # noqa: E731
+    acc, _ = direct_gravity(pos, m, h)
+    np.testing.assert_allclose(-jax.grad(energy)(pos) / m[:, None], acc, rtol=1e-10, atol=1e-12)
+
+
+def test_float32_and_far_softening_is_newtonian():
+    acc32, _ = direct_gravity(POS.astype(np.float32), MASS.astype(np.float32))
+    assert acc32.dtype == jnp.float32
+    acc64, _ = direct_gravity(POS, MASS)
+    assert float(jnp.max(jnp.abs(acc32 - acc64)) / jnp.max(jnp.abs(acc64))) < 1e-5
+    tiny = direct_gravity(POS, MASS, 1e-6)[0]
+    np.testing.assert_allclose(tiny, acc64, rtol=1e-12)
