@@ -35,9 +35,9 @@ class WalkCapacity:
     """Static list capacities: far pairs per node at each level, near leaf pairs per leaf,
     candidate pairs per node. Multiplied by the number of nodes of the level."""
 
-    far_per_node: int = 24
-    near_per_leaf: int = 24
-    candidates_per_node: int = 24
+    far_per_node: int = 48
+    near_per_leaf: int = 48
+    candidates_per_node: int = 48
 
     def grown(self, factor: int = 2) -> "WalkCapacity":
         return WalkCapacity(self.far_per_node * factor, self.near_per_leaf * factor,
