@@ -42,7 +42,6 @@ from math import factorial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.experimental import jet
 
 from .multiindex import group_terms, multi_indices, num_components, sum_of_products, tables

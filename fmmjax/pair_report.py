@@ -135,7 +135,7 @@ def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
     """The full markdown report printed by ``python -m fmmjax pairs``."""
     t0 = time.perf_counter()
     kernels = all_kernels(max_order)
-    out = [f"# fmmjax pair results (sections 3-4)\n",
+    out = ["# fmmjax pair results (sections 3-4)\n",
            f"JAX {jax.__version__}, device {jax.devices()[0].device_kind}, float64 unless stated.\n"]
 
     out.append("## Section 3: mutual pairs of random clusters, |F_A + F_B| / |F|  (eq. 20)\n")

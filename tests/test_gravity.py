@@ -1,6 +1,5 @@
 """fmmjax.gravity with the mutual walk: direct summation at theta = 0, momentum at round-off,
 errors falling with theta and p, overflow handling, bad input, gradients."""
-import functools
 
 import jax
 import jax.numpy as jnp

@@ -12,7 +12,7 @@ from fmmjax.expansion import centre_of_mass
 from fmmjax.kernels import get_kernel, stepwise_kernel, symmetric_kernel
 from fmmjax.pairs import convergence_in_p, random_cluster_pair
 
-from _shared import KERNEL_IDS, KERNELS, direct_fn, field_fn, max_rel, residual_fn
+from _shared import KERNEL_IDS, KERNELS, field_fn, max_rel, residual_fn
 
 N_CLUSTER = 12
 
