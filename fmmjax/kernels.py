@@ -22,7 +22,6 @@ import dataclasses
 import functools
 
 import jax
-import jax.numpy as jnp
 
 from . import expansion
 from .green import green_derivatives
@@ -150,11 +149,3 @@ def cell_force(kernel: Kernel, receiver_positions, receiver_masses, source_posit
                         source_masses)
     return receiver_masses @ acc
 
-
-def direct_field(receivers, source_positions, source_masses):
-    """Exact Newtonian accelerations (n, 3) and potentials (n,) at ``receivers`` (n, 3)."""
-    d = receivers[:, None, :] - source_positions[None, :, :]
-    r2 = jnp.sum(d * d, axis=-1)
-    inv_r = jax.lax.rsqrt(r2)
-    acc = -jnp.einsum("ij,ijk->ik", source_masses[None, :] * inv_r**3, d)
-    return acc, -(inv_r @ source_masses)

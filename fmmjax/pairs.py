@@ -27,7 +27,8 @@ import numpy as np
 
 from .expansion import centre_of_mass, p2m
 from .green import green_derivatives
-from .kernels import Kernel, cell_field, cell_force, direct_field
+from .direct import direct_field_at
+from .kernels import Kernel, cell_field, cell_force
 from .multiindex import tables
 
 __all__ = [
@@ -196,7 +197,9 @@ def convergence_in_p(kernels, pos_a, m_a, pos_b, m_b, reference=None):
     inputs themselves). Returns a list of dicts (kernel name, order, median, p99, max error,
     potential rel-L2), errors computed in float64.
     """
-    exact_acc, exact_phi = jax.jit(direct_field)(*(reference or (pos_a, pos_b, m_b)))
+    ref_a, ref_b, ref_mb = reference or (pos_a, pos_b, m_b)
+    exact_acc, exact_phi = jax.jit(direct_field_at, static_argnums=(1, 4))(ref_a, None, ref_b,
+                                                                          ref_mb, None)
     rows = []
     for k in kernels:
         acc, phi = jitted_cell_field(k)(pos_a, m_a, pos_b, m_b)

@@ -1,8 +1,7 @@
 """Compiled functions shared across test modules (compile once per kernel, reuse)."""
-import jax
 import jax.numpy as jnp
 
-from fmmjax.kernels import direct_field, stepwise_kernel, symmetric_kernel
+from fmmjax.kernels import stepwise_kernel, symmetric_kernel
 from fmmjax.pairs import (jitted_cell_field, jitted_fig2_leading_term, jitted_fig2_residual,
                           jitted_pair_force_residual)
 
@@ -16,7 +15,6 @@ fig2_fn = jitted_fig2_residual
 leading_fn = jitted_fig2_leading_term
 
 
-direct_fn = jax.jit(direct_field)
 
 
 def max_rel(a, b):
