@@ -1,17 +1,22 @@
-"""``fmmjax.gravity``: self-gravity by the mutual FMM walk on the balanced kd-tree.
+"""``fmmjax.gravity``: tree-code self-gravity on the balanced kd-tree, either walk, any kernel.
 
 Pipeline (each stage a separate module): build the tree with the kernel's moments
-(:mod:`fmmjax.tree`) -> mutual interaction lists (:mod:`fmmjax.walks`) -> one mutual M2L per far
-pair (:mod:`fmmjax.kernels`) -> evaluation of every ancestor's local expansion at each particle
--> near leaf pairs summed once with the softened pair interaction (:mod:`fmmjax.direct`).
+(:mod:`fmmjax.tree`) -> interaction lists (:mod:`fmmjax.walks`: ``mutual_walk`` or
+``phantom_walk``) -> far pairs by M2L (:mod:`fmmjax.kernels`) -> L2P -> near leaf pairs summed
+directly with the softened pair interaction (:mod:`fmmjax.direct`).
 
-Local expansions are evaluated from every ancestor level directly (L2P at each particle from
-the node of each level that contains it). This is exactly equivalent to passing them down by L2L
-(an exact re-expansion) and needs one traced L2P instead of one L2L per level; the summed force
-on any cell is still the cell-level mutual force, so Newton's third law holds to round-off.
+Mutual walk: one mutual M2L per far pair feeds both nodes; the local expansions are evaluated
+from every ancestor level directly (L2P at each particle from the node of each level containing
+it). That is exactly equivalent to passing them down by L2L (an exact re-expansion), needs one
+traced L2P instead of one unrolled L2L per level, and keeps the summed force on any cell the
+cell-level mutual force, so Newton's third law holds to round-off. Near pairs are applied +-F.
 
-Still to come (issue 3): PHANTOM's leaf <- node walk, blocked near field for N = 1e6, the
-benchmark.
+Phantom walk: one-sided M2L into each leaf's expansion about its own centre of mass (no L2L),
+one L2P per particle, one-sided near field: PHANTOM's scheme, whose momentum residual is the
+subject of the paper.
+
+Memory: far pairs, near pairs and the L2P of each level are processed in ``lax.scan`` chunks,
+so the working set is O(N) plus O(chunk) -- no (pairs, S, S, 3) array is ever formed.
 """
 from __future__ import annotations
 
@@ -19,13 +24,20 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .direct import direct_gravity, pair_interaction
 from .kernels import Kernel, get_kernel
 from .tree import DEFAULT_LEAF_SIZE, build_tree, tree_layout
-from .walks import WalkCapacity, mutual_walk
+from .walks import MACS, WalkCapacity, mutual_walk, phantom_walk
 
-__all__ = ["gravity", "direct_gravity", "mutual_gravity"]
+__all__ = ["gravity", "direct_gravity", "tree_gravity", "WALKS", "DEFAULT_CAPACITY"]
+
+# starting capacities; sized from N = 1e4 cube/Plummer/polytrope needs at theta = 0.5
+DEFAULT_CAPACITY = {"mutual": WalkCapacity(64, 96, 128), "phantom": WalkCapacity(96, 96, 160)}
+# capacities grown after an overflow, remembered per (walk, N, leaf size, kernel, mac) so that
+# repeated calls (a time loop, a theta scan) do not overflow and recompute every time
+_LEARNED_CAPACITY: dict = {}
 
 MAX_RETRIES = 6
 
@@ -53,78 +65,160 @@ def _check_inputs(positions, masses, h, theta):
         raise ValueError(f"theta must lie in [0, 1], got {theta}")
 
 
-def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots):
-    """Accelerations and potentials per slot from the near leaf pairs, each pair once (+-)."""
-    a, b = near[:, 0], near[:, 1]
+def _chunked(arrays, chunk: int):
+    """Pad the leading axis of every array (all of length C) to a multiple of ``chunk`` with
+    zeros (so padded validity masks are False) and reshape to (n_chunks, chunk, ...)."""
+    c = arrays[0].shape[0]
+    chunk = max(1, min(chunk, c))
+    n_chunks = -(-c // chunk)
+    pad = n_chunks * chunk - c
+    out = []
+    for a in arrays:
+        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])
+        out.append(a.reshape((n_chunks, chunk) + a.shape[1:]))
+    return tuple(out)
+
+
+def _far_locals(kernel: Kernel, com, moments, receiver, source, valid, mutual: bool, chunk: int):
+    """Local coefficients (n_nodes, num_locals) of every node from the far pairs.
+
+    receiver, source, valid: (C,) global node indices (level offsets added) and validity. With
+    ``mutual`` each pair is one mutual M2L (both nodes receive, eq. 20); otherwise the receiver
+    only gets the one-sided M2L about its own centre. The pairs are processed ``chunk`` at a time
+    in a ``lax.scan`` so memory is O(chunk * num_derivatives), not O(C * num_derivatives)."""
+    dtype = com.dtype
+    unit = jnp.array([1.0, 0.0, 0.0], dtype)
+
+    def pairs(local, xs):
+        a, b, v = xs
+        # unused list slots get a harmless unit separation (their results are masked out)
+        sep = jnp.where(v[:, None], com[a] - com[b], unit)
+        derivs = jax.vmap(kernel.derivatives)(sep)
+        w = v[:, None].astype(dtype)
+        if mutual:
+            la, lb = jax.vmap(kernel.m2l_mutual)(derivs, moments[a], moments[b])
+            return local.at[a].add(la * w).at[b].add(lb * w), None
+        la = jax.vmap(kernel.m2l)(derivs, moments[b])
+        return local.at[a].add(la * w), None
+
+    def body(local, xs):  # lists are compacted: chunks past the requested count are skipped
+        return jax.lax.cond(jnp.any(xs[2]), pairs, lambda c, _: (c, None), local, xs)
+
+    init = jnp.zeros((com.shape[0], kernel.num_locals()), dtype)
+    local, _ = jax.lax.scan(body, init, _chunked((receiver, source, valid), chunk))
+    return local
+
+
+def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, mutual: bool,
+                chunk: int):
+    """Accelerations (n_pad, 3) and potentials (n_pad,) per slot from the near leaf pairs.
+
+    Each pair (a, b) sums the S x S particle interactions of leaves a and b once with the
+    symmetrised softened kernel (eq. 18). ``mutual``: applied as +-F to both leaves (a self pair
+    a == b already holds both directions); otherwise to leaf a only. A ``lax.scan`` over chunks
+    of pairs keeps memory at O(chunk S^2), never O(pairs S^2)."""
     s = leaf_slots
-    idx_a = a[:, None] * s + jnp.arange(s)[None, :]
-    idx_b = b[:, None] * s + jnp.arange(s)[None, :]
-    xa, xb = x_slots[idx_a], x_slots[idx_b]
-    wa = jnp.where(valid[idx_a] & near_valid[:, None], m_slots[idx_a], 0.0)
-    wb = jnp.where(valid[idx_b] & near_valid[:, None], m_slots[idx_b], 0.0)
-    dx = xa[:, :, None, :] - xb[:, None, :, :]
-    if h_slots is None:
-        g, phi = pair_interaction(dx)
-    else:
-        g, phi = pair_interaction(dx, h_slots[idx_a][:, :, None], h_slots[idx_b][:, None, :])
-    same = (a == b)[:, None, None]
-    diag = jnp.eye(s, dtype=bool)[None]
-    keep = ~(same & diag)
-    g = jnp.where(keep, g, 0.0)
-    phi = jnp.where(keep, phi, 0.0)
-    acc_a = -jnp.einsum("pj,pij,pijk->pik", wb, g, dx)
-    phi_a = jnp.einsum("pj,pij->pi", wb, phi)
-    other = ~same[:, :, 0]  # a self pair already holds both directions
-    acc_b = jnp.einsum("pi,pij,pijk->pjk", jnp.where(other, wa, 0.0), g, dx)
-    phi_b = jnp.einsum("pi,pij->pj", jnp.where(other, wa, 0.0), phi)
     n = x_slots.shape[0]
-    acc = jnp.zeros((n, 3), x_slots.dtype).at[idx_a].add(acc_a).at[idx_b].add(acc_b)
-    pot = jnp.zeros((n,), x_slots.dtype).at[idx_a].add(phi_a).at[idx_b].add(phi_b)
+    dtype = x_slots.dtype
+    diag = jnp.eye(s, dtype=bool)[None]
+
+    def pairs(carry, xs):
+        acc, pot = carry
+        pair, pv = xs
+        a, b = pair[:, 0], pair[:, 1]
+        idx_a = a[:, None] * s + jnp.arange(s)[None, :]
+        idx_b = b[:, None] * s + jnp.arange(s)[None, :]
+        xa, xb = x_slots[idx_a], x_slots[idx_b]
+        wa = jnp.where(valid[idx_a] & pv[:, None], m_slots[idx_a], 0.0)
+        wb = jnp.where(valid[idx_b] & pv[:, None], m_slots[idx_b], 0.0)
+        dx = xa[:, :, None, :] - xb[:, None, :, :]
+        if h_slots is None:
+            g, phi = pair_interaction(dx)
+        else:
+            g, phi = pair_interaction(dx, h_slots[idx_a][:, :, None], h_slots[idx_b][:, None, :])
+        same = (a == b)[:, None, None]
+        keep = ~(same & diag)
+        g = jnp.where(keep, g, 0.0)
+        phi = jnp.where(keep, phi, 0.0)
+        acc = acc.at[idx_a].add(-jnp.einsum("pj,pij,pijk->pik", wb, g, dx))
+        pot = pot.at[idx_a].add(jnp.einsum("pj,pij->pi", wb, phi))
+        if mutual:
+            wa_other = jnp.where(same[:, :, 0], 0.0, wa)  # a self pair holds both directions
+            acc = acc.at[idx_b].add(jnp.einsum("pi,pij,pijk->pjk", wa_other, g, dx))
+            pot = pot.at[idx_b].add(jnp.einsum("pi,pij->pj", wa_other, phi))
+        return (acc, pot), None
+
+    def body(carry, xs):  # lists are compacted: chunks past the requested count are skipped
+        return jax.lax.cond(jnp.any(xs[1]), pairs, lambda c, _: (c, None), carry, xs)
+
+    init = (jnp.zeros((n, 3), dtype), jnp.zeros((n,), dtype))
+    (acc, pot), _ = jax.lax.scan(body, init, _chunked((near, near_valid), chunk))
     return acc, pot
 
 
-@functools.partial(jax.jit, static_argnames=("kernel", "leaf_size", "capacity"))
-def mutual_gravity(positions, masses, h, theta, *, kernel: Kernel, leaf_size: int,
-                   capacity: WalkCapacity):
-    """One evaluation with fixed list capacities: (acc (N, 3), phi (N,), needed, overflow)."""
+FAR_CHUNK = 8192   # far pairs per scan step
+NEAR_CHUNK = 1024  # near leaf pairs per scan step (x S^2 particle pairs)
+
+
+@functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac"))
+def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf_size: int,
+                 capacity: WalkCapacity, mac: str = "source"):
+    """One evaluation with fixed list capacities: (acc (N, 3), phi (N,), needed (3,), overflow).
+
+    walk "mutual": mutual M2L per far pair, every ancestor's local expansion evaluated at each
+    particle (equivalent to L2L), near pairs applied as +-F. walk "phantom": one-sided M2L into
+    each leaf's expansion about its own centre, one L2P, one-sided near field (``mac`` selects
+    the opening criterion, see :func:`fmmjax.walks.phantom_walk`).
+    """
     n = positions.shape[0]
+    dtype = positions.dtype
     layout = tree_layout(n, leaf_size)
+    depth = layout.depth
     tree = build_tree(positions, masses, h, leaf_size=leaf_size,
                       multipole_order=kernel.multipole_order)
-    lists = mutual_walk(tree, layout, theta, capacity)
-    dtype = positions.dtype
-    # far field: one mutual M2L per far pair, all levels in one vmap
-    offsets = [(1 << level) - 1 for level in range(layout.depth + 1)]
+    mutual = walk == "mutual"
+    if mutual:
+        lists = mutual_walk(tree, layout, theta, capacity)
+    else:
+        lists = phantom_walk(tree, layout, theta, capacity, mac=mac)
+    offsets = [(1 << level) - 1 for level in range(depth + 1)]
     com_all = jnp.concatenate(tree.com)
     mom_all = jnp.concatenate(tree.moments)
-    ga = jnp.concatenate([f[:, 0] + o for f, o in zip(lists.far, offsets)])
-    gb = jnp.concatenate([f[:, 1] + o for f, o in zip(lists.far, offsets)])
-    fv = jnp.concatenate(lists.far_valid)
-    # unused list slots get a harmless unit separation (their results are masked out)
-    sep = jnp.where(fv[:, None], com_all[ga] - com_all[gb], jnp.array([1.0, 0.0, 0.0], dtype))
-    derivs = jax.vmap(kernel.derivatives)(sep)
-    la, lb = jax.vmap(kernel.m2l_mutual)(derivs, mom_all[ga], mom_all[gb])
-    w = fv[:, None].astype(dtype)
-    n_nodes = com_all.shape[0]
-    local = jnp.zeros((n_nodes, kernel.num_locals()), dtype).at[ga].add(la * w).at[gb].add(lb * w)
-    # evaluate every ancestor's expansion at each slot
+    recv_offsets = offsets if mutual else [offsets[depth]] * (depth + 1)
+    receiver = jnp.concatenate([f[:, 0] + o for f, o in zip(lists.far, recv_offsets)])
+    source = jnp.concatenate([f[:, 1] + o for f, o in zip(lists.far, offsets)])
+    far_valid = jnp.concatenate(lists.far_valid)
+    local = _far_locals(kernel, com_all, mom_all, receiver, source, far_valid, mutual, FAR_CHUNK)
+
     pad = layout.n_pad - n
     pos_pad = jnp.concatenate([positions, jnp.zeros((pad, 3), dtype)])
     m_pad = jnp.concatenate([masses, jnp.zeros((pad,), masses.dtype)])
     x_slots, m_slots = pos_pad[tree.perm], m_pad[tree.perm]
     leaf_of_slot = jnp.arange(layout.n_pad) // layout.leaf_slots
-    node = jnp.stack([offsets[lv] + (leaf_of_slot >> (layout.depth - lv))
-                      for lv in range(layout.depth + 1)])  # (levels, n_pad)
-    offs = x_slots[None, :, :] - com_all[node]
-    acc_far, phi_far = jax.vmap(jax.vmap(kernel.l2p))(local[node], offs)
-    acc_slots = jnp.sum(acc_far, axis=0)
-    phi_slots = jnp.sum(phi_far, axis=0)
+
+    def l2p_from(node):
+        return jax.vmap(kernel.l2p)(local[node], x_slots - com_all[node])
+
+    if mutual:
+        # every ancestor's expansion at each slot, one level per scan step (O(n_pad) memory)
+        nodes = jnp.stack([offsets[lv] + (leaf_of_slot >> (depth - lv))
+                           for lv in range(depth + 1)])
+
+        def level_step(carry, node):
+            acc_l, phi_l = l2p_from(node)
+            return (carry[0] + acc_l, carry[1] + phi_l), None
+
+        init = (jnp.zeros((layout.n_pad, 3), dtype), jnp.zeros((layout.n_pad,), dtype))
+        (acc_slots, phi_slots), _ = jax.lax.scan(level_step, init, nodes)
+    else:
+        acc_slots, phi_slots = l2p_from(offsets[depth] + leaf_of_slot)
+
     h_slots = None
     if h is not None:
         h_pad = jnp.concatenate([jnp.broadcast_to(h, (n,)).astype(dtype), jnp.ones((pad,), dtype)])
         h_slots = h_pad[tree.perm]
     acc_near, phi_near = _near_field(x_slots, m_slots, h_slots, tree.valid, lists.near,
-                                     lists.near_valid, layout.leaf_slots)
+                                     lists.near_valid, layout.leaf_slots, mutual, NEAR_CHUNK)
     acc_slots = acc_slots + acc_near
     phi_slots = phi_slots + phi_near
     acc = jnp.zeros((layout.n_pad, 3), dtype).at[tree.perm].set(acc_slots)[:n]
@@ -132,40 +226,58 @@ def mutual_gravity(positions, masses, h, theta, *, kernel: Kernel, leaf_size: in
     return acc, phi, lists.needed, lists.overflow
 
 
+WALKS = ("mutual", "phantom")
+
+
 def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
             kernel: str = "symmetric", order: int = 3, leaf_size: int = DEFAULT_LEAF_SIZE,
-            capacity: WalkCapacity | None = None):
+            mac: str = "source", capacity: WalkCapacity | None = None):
     """Self-gravitational accelerations (N, 3) and potentials (N,) of N particles; G = 1.
 
     positions (N, 3), masses (N,) >= 0, h None (Newtonian) or (N,)/scalar M4 softening lengths
-    (support 2h); theta in [0, 1] (0: direct summation); ``kernel`` "symmetric" (total order
-    ``order``, eq. 26-28) or "stepwise" (eq. 6-8). Interaction lists that overflow are rebuilt
-    with twice the room (recompiling), up to MAX_RETRIES times; called under an outer ``jit``
-    the retry is impossible and an overflow raises at run time instead.
-    Only ``walk="mutual"`` exists so far.
+    (support 2h, symmetrised as in eq. 18); theta in [0, 1] (0: direct summation).
+    ``walk``: "mutual" (Dehnen's symmetric walk: Newton's third law to round-off) or "phantom"
+    (PHANTOM's leaf <- node walk, criteria (4)/(5); ``mac="pair"`` selects its later test
+    theta^2 r^2 < (s_a + s_b)^2). ``kernel``: "symmetric" (total order ``order``, eq. 26-28) or
+    "stepwise" (eq. 6-8; ``order`` ignored). Every walk works with every kernel.
+
+    jit-able and differentiable in positions, masses and h. Interaction lists that overflow are
+    rebuilt with more room (a recompile), up to MAX_RETRIES times; under an outer ``jit`` the
+    retry is impossible and an overflow raises at run time instead. Pass ``capacity`` (from a
+    previous overflow message) to avoid the retry.
     """
-    if walk != "mutual":
-        raise NotImplementedError(f"walk={walk!r}: only 'mutual' is implemented so far")
+    if walk not in WALKS:
+        raise ValueError(f"walk must be one of {WALKS}, got {walk!r}")
+    if mac not in MACS:
+        raise ValueError(f"mac must be one of {MACS}, got {mac!r}")
+    if walk == "mutual" and mac != "source":
+        raise ValueError("mac applies to walk='phantom' only (the mutual walk uses "
+                         "theta r > s_a + s_b)")
     positions = jnp.asarray(positions)
     masses = jnp.asarray(masses)
     _check_inputs(positions, masses, h, theta)
     k = get_kernel(kernel, order)
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
-    capacity = capacity or WalkCapacity()
+    key = (walk, positions.shape[0], leaf_size, k, mac)
+    if capacity is None:
+        capacity = _LEARNED_CAPACITY.get(key, DEFAULT_CAPACITY[walk])
     for _ in range(MAX_RETRIES + 1):
-        acc, phi, needed, overflow = mutual_gravity(positions, masses, h, theta, kernel=k,
-                                                    leaf_size=leaf_size, capacity=capacity)
+        acc, phi, needed, overflow = tree_gravity(positions, masses, h, theta, walk=walk,
+                                                  kernel=k, leaf_size=leaf_size,
+                                                  capacity=capacity, mac=mac)
         if isinstance(overflow, jax.core.Tracer):
-            def _raise(flag, need):
+            def _raise(flag, need, capacity=capacity):
                 if flag:
-                    raise RuntimeError(f"fmmjax.gravity: interaction list overflow (needed "
-                                       f"{float(need):.2f}x the capacity {capacity}); call "
-                                       "with a larger capacity=WalkCapacity(...)")
+                    raise RuntimeError(
+                        "fmmjax.gravity: interaction list overflow under an outer jit "
+                        f"(far, near, candidate lists needed {[round(float(x), 2) for x in need]}"
+                        f" x the capacity {capacity}); call with "
+                        f"capacity={capacity.grown_to(need)}")
             jax.debug.callback(_raise, overflow, needed)
             return acc, phi
         if not bool(overflow):
             return acc, phi
-        factor = max(2, int(jnp.ceil(needed)))
-        capacity = capacity.grown(factor)
+        capacity = capacity.grown_to(np.asarray(needed))
+        _LEARNED_CAPACITY[key] = capacity
     raise RuntimeError(f"fmmjax.gravity: interaction lists still overflow at {capacity}")

@@ -16,7 +16,7 @@ particles only (tested against brute force for N = 1, 2, 3, primes and N < leaf 
 
 Per node and level: particle count, mass, centre of mass, size s (largest distance of a particle
 from the centre of mass; PHANTOM's ``size`` without its epsilon), h_max, and optionally the
-multipole moments about the centre of mass (P2M at the leaves, exact M2M upwards). The tree is a
+multipole moments about the centre of mass (direct P2M at every level in one scan). The tree is a
 pytree of arrays; it can be built under ``vmap`` for a batch of particle sets of equal N.
 """
 from __future__ import annotations
@@ -29,7 +29,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import expansion
+from .green import monomials
+from .multiindex import num_components
 
 __all__ = ["TreeLayout", "Tree", "tree_layout", "build_tree", "DEFAULT_LEAF_SIZE"]
 
@@ -135,13 +136,38 @@ def _node_properties(x, m, h, v):
     return count, mass, com, size, hmax
 
 
+def _level_moments(x_slots, m_slots, com, layout: TreeLayout, order: int) -> tuple:
+    """Moments of every node about its centre of mass, by direct P2M at every level.
+
+    One ``lax.scan`` over the levels with the same traced body (monomials of the offsets of
+    all slots from their node's centre, summed per node with a sorted segment sum), so compile
+    time does not grow with the depth; the D + 1 unrolled M2M passes it replaces took 5.5 s of
+    compile at N = 1e4, p = 3. Work O(D N M), exact (no re-expansion round-off)."""
+    offsets = [(1 << level) - 1 for level in range(layout.depth + 1)]
+    com_all = jnp.concatenate(com)
+    n_nodes = com_all.shape[0]
+    slot = jnp.arange(layout.n_pad)
+    levels = jnp.arange(layout.depth + 1)
+
+    def one_level(carry, level):
+        node = (jnp.left_shift(1, level) - 1) + slot // jnp.right_shift(layout.n_pad, level)
+        y = x_slots - com_all[node]
+        mono = jax.vmap(lambda v: monomials(v, order, scaled=True))(y) * m_slots[:, None]
+        part = jax.ops.segment_sum(mono, node, num_segments=n_nodes, indices_are_sorted=True)
+        return carry + part, None
+
+    init = jnp.zeros((n_nodes, num_components(order)), x_slots.dtype)
+    moments_all, _ = jax.lax.scan(one_level, init, levels)
+    return tuple(moments_all[o:o + layout.nodes(lv)] for lv, o in enumerate(offsets))
+
+
 def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
                multipole_order: int | None = None) -> Tree:
     """Build the balanced kd-tree of (N, 3) ``positions`` with (N,) ``masses`` (and (N,) h).
 
     jit-able (``leaf_size`` and ``multipole_order`` static) and vmap-able over a leading batch
     axis. ``multipole_order`` adds the moments M_m = sum m y^m / m! about each node's centre of
-    mass for |m| <= order (P2M at the leaves, M2M up the tree), as used by the kernels.
+    mass for |m| <= order (direct P2M at every level), as used by the kernels.
     """
     n = positions.shape[0]
     layout = tree_layout(n, leaf_size)
@@ -166,16 +192,5 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     count, mass, com, size, hmax = (tuple(p[i] for p in props) for i in range(5))
     moments = ()
     if multipole_order is not None:
-        leaf_shape = (layout.nodes(layout.depth), layout.leaf_slots)
-        leaf_x = x_s.reshape(leaf_shape + (3,))
-        leaf_m = jnp.where(valid, m_s, 0.0).reshape(leaf_shape)
-        level_moments = [jax.vmap(expansion.p2m, in_axes=(0, 0, 0, None))(
-            leaf_x, leaf_m, com[layout.depth], multipole_order)]
-        shift = jax.vmap(expansion.m2m, in_axes=(0, 0, None))
-        for level in range(layout.depth - 1, -1, -1):
-            child = level_moments[0]
-            parent_com = jnp.repeat(com[level], 2, axis=0)
-            shifted = shift(child, com[level + 1] - parent_com, multipole_order)
-            level_moments.insert(0, shifted[0::2] + shifted[1::2])
-        moments = tuple(level_moments)
+        moments = _level_moments(x_s, jnp.where(valid, m_s, 0.0), com, layout, multipole_order)
     return Tree(perm, valid, count, mass, com, size, hmax, tuple(axes), moments)

@@ -1,6 +1,21 @@
 """Tree walks that build fixed-capacity interaction lists inside ``jit`` (falcON's
 ``MutualInteractor`` role; the kernel that evaluates an accepted pair is separate).
 
+``phantom_walk`` (PHANTOM's ``getneigh``; the paper's section 2): every leaf alpha walks the tree
+from the root. A node beta is *opened* when
+
+    theta^2 r^2 <= s_b^2              (mac="source", criterion (4), PHANTOM v2025), or
+    theta^2 r^2 <= (s_a + s_b)^2      (mac="pair", PHANTOM's later test), or
+    r^2 < (s_a + s_b + R_kern max(h_max^a, h_max^b))^2                             (eq. 5),
+
+with r the distance between the centres of mass of alpha and beta; an opened leaf is summed
+directly into alpha (one-sided, ``near``), an opened node is replaced by its two children, and
+a node that is not opened is accepted into alpha's far list (one-sided M2L into alpha's local
+expansion about its own centre, no L2L). The walk is level-synchronous: the candidates at level
+l are (leaf, node-of-level-l) pairs. The test is not symmetric, so Newton's third law is not
+kept (section 2). The non-strict <= makes theta = 0 open everything (direct summation), also
+for nodes of zero size.
+
 ``mutual_walk`` (Dehnen 2000/2002): every unordered pair of cells at one level is considered
 once, starting from the root's self pair. A pair of distinct non-empty cells is *far* when
 
@@ -25,29 +40,50 @@ import jax.numpy as jnp
 
 from .tree import Tree, TreeLayout
 
-__all__ = ["WalkCapacity", "InteractionLists", "mutual_walk", "R_KERN", "compact"]
+__all__ = ["WalkCapacity", "InteractionLists", "mutual_walk", "phantom_walk", "MACS", "R_KERN",
+           "compact"]
 
 R_KERN = 2.0  # support radius of the M4 cubic spline in units of h
+MACS = ("source", "pair")  # phantom_walk opening criteria: theta r vs s_b (eq. 4) or s_a + s_b
 
 
 @dataclasses.dataclass(frozen=True)
 class WalkCapacity:
-    """Static list capacities: far pairs per node at each level, near leaf pairs per leaf,
-    candidate pairs per node. Multiplied by the number of nodes of the level."""
+    """Static list capacities. Mutual walk: far pairs per node at each level, near leaf pairs
+    per leaf, candidate pairs per node, multiplied by the number of nodes of the level.
+    Phantom walk: far nodes per leaf at each level, near leaves per leaf, candidates per leaf,
+    multiplied by the number of leaves (a leaf has at most 2^l candidates at level l, which
+    bounds the shallow levels)."""
 
     far_per_node: int = 48
     near_per_leaf: int = 48
     candidates_per_node: int = 48
 
     def grown(self, factor: int = 2) -> "WalkCapacity":
+        """Every capacity multiplied by ``factor``."""
         return WalkCapacity(self.far_per_node * factor, self.near_per_leaf * factor,
                             self.candidates_per_node * factor)
 
+    def grown_to(self, needed, margin: float = 1.25) -> "WalkCapacity":
+        """The capacities that overflowed (needed[i] > 1, in the order far, near, candidates)
+        grown to ``margin`` times what was requested; the others unchanged. A truncated
+        candidate list hides what the deeper lists would need, so a retry may overflow again."""
+        def grow(cap, ratio):
+            ratio = float(ratio)
+            return cap if ratio <= 1 else max(cap + 1, int(cap * ratio * margin + 1))
+        return WalkCapacity(grow(self.far_per_node, needed[0]),
+                            grow(self.near_per_leaf, needed[1]),
+                            grow(self.candidates_per_node, needed[2]))
+
 
 class InteractionLists(NamedTuple):
-    """far[l]: (C_l, 2) node pairs at level l, far_valid[l]: (C_l,) bool; near: (P, 2) leaf
-    pairs (a == b for a leaf's self interaction), near_valid: (P,); needed: the largest
-    requested size / capacity ratio over all lists (> 1 means overflow); overflow: bool."""
+    """far[l]: (C_l, 2) pairs at level l, far_valid[l]: (C_l,) bool; near: (P, 2) leaf pairs
+    (a == b for a leaf's self interaction), near_valid: (P,); needed: the largest requested
+    size / capacity ratio of each kind of list, (3,) for (far, near, candidates), over all
+    levels (> 1 means overflow); overflow: bool.
+    Mutual walk: both entries of a far pair are nodes of level l, each pair stands for both
+    directions. Phantom walk: entry 0 is the receiving *leaf*, entry 1 the source node of level
+    l; near pairs are (receiving leaf, source leaf), one direction only."""
 
     far: tuple
     far_valid: tuple
@@ -68,6 +104,13 @@ def compact(items, mask, capacity: int):
     buf = jnp.zeros((capacity,) + items.shape[1:], items.dtype).at[target].set(items, mode="drop")
     valid = jnp.arange(capacity) < jnp.minimum(requested, capacity)
     return buf, valid, requested
+
+
+def _lists(far, far_valid, near, near_valid, ratios) -> InteractionLists:
+    needed = jnp.stack([jnp.max(jnp.stack([r for k, r in ratios if k == kind] or [jnp.zeros(())]))
+                        for kind in range(3)])
+    return InteractionLists(tuple(far), tuple(far_valid), near, near_valid, needed,
+                            jnp.any(needed > 1))
 
 
 def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = WalkCapacity(),
@@ -93,11 +136,11 @@ def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = 
         buf, val, req = compact(cand, accept, cap_far)
         far.append(buf)
         far_valid.append(val)
-        ratios.append(req / cap_far)
+        ratios.append((0, req / cap_far))
         if level == layout.depth:
             cap_near = capacity.near_per_leaf * layout.nodes(level)
             near, near_valid, req = compact(cand, split, cap_near)
-            ratios.append(req / cap_near)
+            ratios.append((1, req / cap_near))
             break
         # children pairs: self pair -> (2a, 2a), (2a+1, 2a+1), (2a, 2a+1); otherwise 4 pairs
         ca, cb = 2 * a, 2 * b
@@ -110,6 +153,49 @@ def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = 
         kid_ok = jnp.stack([split, split, split, split & ~same], axis=1)
         cap_next = capacity.candidates_per_node * layout.nodes(level + 1)
         cand, cand_valid, req = compact(kids.reshape(-1, 2), kid_ok.reshape(-1), cap_next)
-        ratios.append(req / cap_next)
-    needed = jnp.max(jnp.stack(ratios))
-    return InteractionLists(tuple(far), tuple(far_valid), near, near_valid, needed, needed > 1)
+        ratios.append((2, req / cap_next))
+    return _lists(far, far_valid, near, near_valid, ratios)
+
+
+def phantom_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = WalkCapacity(),
+                 r_kern: float = R_KERN, mac: str = "source") -> InteractionLists:
+    """Build PHANTOM's leaf <- node interaction lists of ``tree`` (theta traced, rest static)."""
+    if mac not in MACS:
+        raise ValueError(f"mac must be one of {MACS}, got {mac!r}")
+    depth = layout.depth
+    n_leaves = layout.nodes(depth)
+    leaf_com, leaf_size = tree.com[depth], tree.size[depth]
+    leaf_h, leaf_count = tree.hmax[depth], tree.count[depth]
+    cand = jnp.stack([jnp.arange(n_leaves, dtype=jnp.int32), jnp.zeros(n_leaves, jnp.int32)], 1)
+    cand_valid = jnp.ones((n_leaves,), bool)
+    far, far_valid, ratios = [], [], []
+    near = near_valid = None
+    for level in range(depth + 1):
+        leaf, node = cand[:, 0], cand[:, 1]
+        com, size, hmax, count = (tree.com[level], tree.size[level], tree.hmax[level],
+                                  tree.count[level])
+        empty = (leaf_count[leaf] == 0) | (count[node] == 0)
+        r2 = jnp.sum((leaf_com[leaf] - com[node]) ** 2, axis=1)
+        reach = size[node] if mac == "source" else leaf_size[leaf] + size[node]
+        overlap = leaf_size[leaf] + size[node] + r_kern * jnp.maximum(leaf_h[leaf], hmax[node])
+        opened = (theta * theta * r2 <= reach * reach) | (r2 < overlap * overlap)
+        live = cand_valid & ~empty
+        accept = live & ~opened
+        split = live & opened
+        cap_far = n_leaves * min(capacity.far_per_node, layout.nodes(level))
+        buf, val, req = compact(cand, accept, cap_far)
+        far.append(buf)
+        far_valid.append(val)
+        ratios.append((0, req / cap_far))
+        if level == depth:
+            cap_near = n_leaves * min(capacity.near_per_leaf, layout.nodes(level))
+            near, near_valid, req = compact(cand, split, cap_near)
+            ratios.append((1, req / cap_near))
+            break
+        kids = jnp.stack([jnp.stack([leaf, 2 * node], 1), jnp.stack([leaf, 2 * node + 1], 1)],
+                         axis=1)  # (K, 2, 2)
+        kid_ok = jnp.stack([split, split], axis=1)
+        cap_next = n_leaves * min(capacity.candidates_per_node, layout.nodes(level + 1))
+        cand, cand_valid, req = compact(kids.reshape(-1, 2), kid_ok.reshape(-1), cap_next)
+        ratios.append((2, req / cap_next))
+    return _lists(far, far_valid, near, near_valid, ratios)

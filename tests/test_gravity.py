@@ -1,5 +1,6 @@
-"""fmmjax.gravity with the mutual walk: direct summation at theta = 0, momentum at round-off,
-errors falling with theta and p, overflow handling, bad input, gradients."""
+"""fmmjax.gravity with both walks: direct summation at theta = 0, momentum at round-off for the
+mutual walk (and not for PHANTOM's), errors falling with theta and p, every walk x kernel
+combination, overflow handling, bad input, gradients."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from fmmjax.direct import direct_gravity
-from fmmjax.gravity import gravity, mutual_gravity
+from fmmjax.gravity import gravity, tree_gravity
 from fmmjax.kernels import get_kernel
 from fmmjax.walks import WalkCapacity
 
@@ -85,10 +86,10 @@ def test_errors_fall_with_theta_and_order():
 def test_overflow_is_detected_and_redone():
     pos, m = uniform_cube(600, seed=9)
     tiny = WalkCapacity(6, 6, 6)
-    *_, needed, overflow = mutual_gravity(jnp.asarray(pos), jnp.asarray(m), None, 0.5,
-                                          kernel=get_kernel("symmetric", 3), leaf_size=10,
-                                          capacity=tiny)
-    assert bool(overflow) and float(needed) > 1
+    *_, needed, overflow = tree_gravity(jnp.asarray(pos), jnp.asarray(m), None, 0.5,
+                                        walk="mutual", kernel=get_kernel("symmetric", 3),
+                                        leaf_size=10, capacity=tiny)
+    assert bool(overflow) and float(jnp.max(needed)) > 1
     acc_retry, _ = gravity(pos, m, theta=0.5, capacity=tiny)
     acc_default, _ = gravity(pos, m, theta=0.5, capacity=ROOMY)
     np.testing.assert_allclose(acc_retry, acc_default, rtol=1e-12, atol=1e-14)
@@ -127,5 +128,79 @@ def test_bad_theta_and_h():
         gravity(pos, m, theta=1.5)
     with pytest.raises(ValueError, match="h"):
         gravity(pos, m, h=-np.ones(5))
-    with pytest.raises(NotImplementedError):
-        gravity(pos, m, walk="phantom")
+    with pytest.raises(ValueError, match="walk"):
+        gravity(pos, m, walk="phantom-ish")
+    with pytest.raises(ValueError, match="mac"):
+        gravity(pos, m, walk="phantom", mac="sizes")
+    with pytest.raises(ValueError, match="mac"):
+        gravity(pos, m, walk="mutual", mac="pair")
+
+
+PHANTOM_ROOMY = WalkCapacity(256, 256, 512)
+
+
+@pytest.mark.parametrize("n", [3, 37, 131])
+def test_phantom_theta_zero_is_direct_summation(n):
+    pos, m = uniform_cube(n, seed=n)
+    h = np.full(n, 0.3)
+    acc, phi = gravity(pos, m, h, theta=0.0, walk="phantom", capacity=PHANTOM_ROOMY)
+    ref_acc, ref_phi = direct_gravity(pos, m, h)
+    scale = float(np.max(np.linalg.norm(ref_acc, axis=1)))
+    assert float(np.max(np.abs(np.asarray(acc) - ref_acc))) <= 1e-13 * scale
+    np.testing.assert_allclose(phi, ref_phi, rtol=1e-13)
+
+
+@pytest.fixture(scope="module")
+def plummer_2000():
+    pos, m = plummer(2000, seed=5)
+    ref, ref_phi = direct_gravity(pos, m)
+    return pos, m, np.asarray(ref), np.asarray(ref_phi)
+
+
+@pytest.mark.parametrize("walk", ["mutual", "phantom"])
+@pytest.mark.parametrize("kernel", ["stepwise", "symmetric"])
+def test_every_walk_kernel_combination(plummer_2000, walk, kernel):
+    """All four combinations run, converge as theta falls, and only the mutual walk conserves
+    momentum. Measured here (p99 at theta 0.3 / 0.7): 1.5e-4 / 7e-2 for every combination;
+    phantom momentum residual 7e-8 / 1e-4, mutual 2e-17. The phantom walk uses PHANTOM's later
+    MAC here (criterion (4) alone does not converge in theta without softening, next test)."""
+    pos, m, ref, ref_phi = plummer_2000
+    cap = ROOMY if walk == "mutual" else PHANTOM_ROOMY
+    mac = {"mac": "pair"} if walk == "phantom" else {}
+    p99, mom = {}, {}
+    for theta in (0.3, 0.7):
+        acc, phi = gravity(pos, m, theta=theta, walk=walk, kernel=kernel, order=3, capacity=cap,
+                           **mac)
+        p99[theta] = np.percentile(rel_errors(acc, ref), 99)
+        mom[theta] = momentum_residual(m, acc)
+        assert np.linalg.norm(np.asarray(phi) - ref_phi) / np.linalg.norm(ref_phi) < 2e-3
+    assert p99[0.3] < p99[0.7] < 0.5
+    assert p99[0.3] < 1e-3
+    if walk == "mutual":
+        assert max(mom.values()) < 1e-14
+    else:  # PHANTOM's leaf <- node walk: Newton's third law fails at the truncation error
+        assert min(mom.values()) > 1e-9
+        assert mom[0.3] < mom[0.7]
+
+
+def test_phantom_pair_mac_is_stricter(plummer_2000):
+    """PHANTOM's later test theta^2 r^2 < (s_a + s_b)^2 opens more nodes than criterion (4)
+    (only s_b). Without softening, (4) and (5) accept a small node just outside a large leaf,
+    where alpha's local expansion barely converges: measured p99 0.32-0.34 for theta 0.3-0.7
+    (max 1.1), against 1.3e-2 with the pair test at theta 0.5."""
+    pos, m, ref, _ = plummer_2000
+    e = {mac: np.percentile(rel_errors(gravity(pos, m, theta=0.5, walk="phantom", mac=mac,
+                                               capacity=PHANTOM_ROOMY)[0], ref), 99)
+         for mac in ("source", "pair")}
+    assert e["pair"] < 0.5 * e["source"]
+
+
+def test_phantom_gradient_and_outer_jit():
+    pos, m = uniform_cube(200, seed=6)
+    pos, m = jnp.asarray(pos), jnp.asarray(m)
+    run = lambda x: gravity(x, m, theta=0.4, walk="phantom", capacity=PHANTOM_ROOMY)  # noqa: E731
+    acc, _ = jax.jit(run)(pos)
+    np.testing.assert_allclose(acc, run(pos)[0], rtol=1e-13, atol=1e-15)
+    g = jax.grad(lambda x: 0.5 * m @ run(x)[1])(pos)
+    ref, _ = direct_gravity(pos, m)
+    assert np.median(rel_errors(-g / m[:, None], np.asarray(ref))) < 1e-2
