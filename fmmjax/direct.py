@@ -24,21 +24,23 @@ import jax.numpy as jnp
 
 from .green import spline_force_kernel, spline_potential_kernel
 
-__all__ = ["pair_interaction", "direct_gravity", "direct_field_at"]
+__all__ = ["direct_field_at", "direct_gravity", "pair_interaction", "pair_interaction_r2"]
 
 
 def pair_interaction(dx, h_i=None, h_j=None):
     """(G, phi) for separations dx (..., 3) = x_i - x_j: the acceleration of i is -m_j G dx
     (G = |a| / (m_j r)) and the potential m_j phi. Zero separation gives (0, 0) when unsoftened
     and (0, the softened value) otherwise; callers mask self pairs."""
-    r2 = jnp.sum(dx * dx, axis=-1)
+    return pair_interaction_r2(jnp.sum(dx * dx, axis=-1), h_i, h_j)
+
+
+def pair_interaction_r2(r2, h_i=None, h_j=None):
+    """:func:`pair_interaction` from the squared separations r2 (...)."""
     nonzero = r2 > 0
-    r = jnp.sqrt(jnp.where(nonzero, r2, 1.0))
+    inv_r = jnp.where(nonzero, jax.lax.rsqrt(jnp.where(nonzero, r2, 1.0)), 0.0)
     if h_i is None:
-        g = jnp.where(nonzero, 1.0 / (r2 * r), 0.0)
-        phi = jnp.where(nonzero, -1.0 / r, 0.0)
-        return g, phi
-    r_true = jnp.where(nonzero, r, 0.0)
+        return inv_r * inv_r * inv_r, -inv_r
+    r_true = r2 * inv_r
 
     def side(h):
         q = r_true / h
@@ -46,8 +48,7 @@ def pair_interaction(dx, h_i=None, h_j=None):
 
     f_i, p_i = side(h_i)
     f_j, p_j = side(h_j)
-    g = jnp.where(nonzero, 0.5 * (f_i + f_j) / r, 0.0)
-    return g, 0.5 * (p_i + p_j)
+    return 0.5 * (f_i + f_j) * inv_r, 0.5 * (p_i + p_j)
 
 
 def direct_field_at(targets, target_h, positions, masses, h, self_index=None):

@@ -21,15 +21,16 @@ so the working set is O(N) plus O(chunk) -- no (pairs, S, S, 3) array is ever fo
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .direct import direct_gravity, pair_interaction
+from .direct import direct_gravity, pair_interaction_r2
 from .kernels import Kernel, get_kernel
-from .tree import DEFAULT_LEAF_SIZE, build_tree, tree_layout
-from .walks import MACS, WalkCapacity, mutual_walk, phantom_walk
+from .tree import DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, tree_layout
+from .walks import MACS, InteractionLists, WalkCapacity, mutual_walk, phantom_walk
 
 __all__ = ["gravity", "direct_gravity", "tree_gravity", "WALKS", "DEFAULT_CAPACITY"]
 
@@ -131,21 +132,27 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
         xa, xb = x_slots[idx_a], x_slots[idx_b]
         wa = jnp.where(valid[idx_a] & pv[:, None], m_slots[idx_a], 0.0)
         wb = jnp.where(valid[idx_b] & pv[:, None], m_slots[idx_b], 0.0)
-        dx = xa[:, :, None, :] - xb[:, None, :, :]
+        # component-wise (P, S, S) arrays: 1.7x faster on CPU than one (P, S, S, 3) array
+        # with einsum contractions (ARCHITECTURE.md)
+        dxs = [xa[:, :, None, k] - xb[:, None, :, k] for k in range(3)]
+        r2 = dxs[0] * dxs[0] + dxs[1] * dxs[1] + dxs[2] * dxs[2]
         if h_slots is None:
-            g, phi = pair_interaction(dx)
+            g, phi = pair_interaction_r2(r2)
         else:
-            g, phi = pair_interaction(dx, h_slots[idx_a][:, :, None], h_slots[idx_b][:, None, :])
+            g, phi = pair_interaction_r2(r2, h_slots[idx_a][:, :, None],
+                                         h_slots[idx_b][:, None, :])
         same = (a == b)[:, None, None]
         keep = ~(same & diag)
         g = jnp.where(keep, g, 0.0)
         phi = jnp.where(keep, phi, 0.0)
-        acc = acc.at[idx_a].add(-jnp.einsum("pj,pij,pijk->pik", wb, g, dx))
-        pot = pot.at[idx_a].add(jnp.einsum("pj,pij->pi", wb, phi))
+        gb = wb[:, None, :] * g
+        acc = acc.at[idx_a].add(jnp.stack([-jnp.sum(gb * d, axis=2) for d in dxs], axis=-1))
+        pot = pot.at[idx_a].add(jnp.sum(wb[:, None, :] * phi, axis=2))
         if mutual:
             wa_other = jnp.where(same[:, :, 0], 0.0, wa)  # a self pair holds both directions
-            acc = acc.at[idx_b].add(jnp.einsum("pi,pij,pijk->pjk", wa_other, g, dx))
-            pot = pot.at[idx_b].add(jnp.einsum("pi,pij->pj", wa_other, phi))
+            ga = wa_other[:, :, None] * g
+            acc = acc.at[idx_b].add(jnp.stack([jnp.sum(ga * d, axis=1) for d in dxs], axis=-1))
+            pot = pot.at[idx_b].add(jnp.sum(wa_other[:, :, None] * phi, axis=1))
         return (acc, pot), None
 
     def body(carry, xs):  # lists are compacted: chunks past the requested count are skipped
@@ -160,69 +167,118 @@ FAR_CHUNK = 8192   # far pairs per scan step
 NEAR_CHUNK = 1024  # near leaf pairs per scan step (x S^2 particle pairs)
 
 
+class Slots(NamedTuple):
+    """Particles in tree-slot order (n_pad,): positions (n_pad, 3), masses, softening lengths
+    (None when Newtonian; padding slots get h = 1 and mass 0) and the leaf of each slot."""
+
+    x: jax.Array
+    m: jax.Array
+    h: jax.Array | None
+    valid: jax.Array
+    leaf: jax.Array
+
+
+def slot_arrays(positions, masses, h, tree: Tree, layout: TreeLayout) -> Slots:
+    """Gather the particles into the tree's slot order (padding slots inert)."""
+    n = positions.shape[0]
+    dtype = positions.dtype
+    pad = layout.n_pad - n
+    x = jnp.concatenate([positions, jnp.zeros((pad, 3), dtype)])[tree.perm]
+    m = jnp.concatenate([masses, jnp.zeros((pad,), masses.dtype)])[tree.perm]
+    h_slots = None
+    if h is not None:
+        h_pad = jnp.concatenate([jnp.broadcast_to(h, (n,)).astype(dtype), jnp.ones((pad,), dtype)])
+        h_slots = h_pad[tree.perm]
+    return Slots(x, m, h_slots, tree.valid, jnp.arange(layout.n_pad) // layout.leaf_slots)
+
+
+def _level_offsets(layout: TreeLayout):
+    return [(1 << level) - 1 for level in range(layout.depth + 1)]
+
+
+def interaction_lists(tree: Tree, layout: TreeLayout, theta, walk: str, capacity: WalkCapacity,
+                      mac: str = "source") -> InteractionLists:
+    """The walk stage: :func:`fmmjax.walks.mutual_walk` or :func:`fmmjax.walks.phantom_walk`."""
+    if walk == "mutual":
+        return mutual_walk(tree, layout, theta, capacity)
+    return phantom_walk(tree, layout, theta, capacity, mac=mac)
+
+
+def far_field_locals(tree: Tree, layout: TreeLayout, lists: InteractionLists, kernel: Kernel,
+                     walk: str):
+    """The M2L stage: local coefficients (n_nodes, num_locals) of every node (all levels
+    concatenated, level l at offset 2^l - 1); for the phantom walk only the leaves receive."""
+    offsets = _level_offsets(layout)
+    mutual = walk == "mutual"
+    recv_offsets = offsets if mutual else [offsets[layout.depth]] * (layout.depth + 1)
+    receiver = jnp.concatenate([f[:, 0] + o for f, o in zip(lists.far, recv_offsets)])
+    source = jnp.concatenate([f[:, 1] + o for f, o in zip(lists.far, offsets)])
+    valid = jnp.concatenate(lists.far_valid)
+    return _far_locals(kernel, jnp.concatenate(tree.com), jnp.concatenate(tree.moments),
+                       receiver, source, valid, mutual, FAR_CHUNK)
+
+
+def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel: Kernel,
+                    walk: str):
+    """The L2P stage: far-field accelerations (n_pad, 3) and potentials (n_pad,) per slot.
+
+    Mutual walk: the expansion of every ancestor of the slot's leaf (equivalent to an L2L pass),
+    one level per scan step so memory stays O(n_pad num_locals). Phantom walk: the leaf's own."""
+    offsets = _level_offsets(layout)
+    depth = layout.depth
+    com_all = jnp.concatenate(tree.com)
+
+    def l2p_from(node):
+        return jax.vmap(kernel.l2p)(local[node], slots.x - com_all[node])
+
+    if walk != "mutual":
+        return l2p_from(offsets[depth] + slots.leaf)
+    nodes = jnp.stack([offsets[lv] + (slots.leaf >> (depth - lv)) for lv in range(depth + 1)])
+
+    def level_step(carry, node):
+        acc_l, phi_l = l2p_from(node)
+        return (carry[0] + acc_l, carry[1] + phi_l), None
+
+    dtype = slots.x.dtype
+    init = (jnp.zeros((layout.n_pad, 3), dtype), jnp.zeros((layout.n_pad,), dtype))
+    (acc, phi), _ = jax.lax.scan(level_step, init, nodes)
+    return acc, phi
+
+
+def near_field(slots: Slots, layout: TreeLayout, lists: InteractionLists, walk: str):
+    """The P2P stage: near-field accelerations (n_pad, 3) and potentials (n_pad,) per slot."""
+    return _near_field(slots.x, slots.m, slots.h, slots.valid, lists.near, lists.near_valid,
+                       layout.leaf_slots, walk == "mutual", NEAR_CHUNK)
+
+
+def unpermute(values, tree: Tree, n: int):
+    """Per-slot values (n_pad, ...) back to particle order (N, ...)."""
+    return jnp.zeros_like(values).at[tree.perm].set(values)[:n]
+
+
 @functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac"))
 def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf_size: int,
                  capacity: WalkCapacity, mac: str = "source"):
     """One evaluation with fixed list capacities: (acc (N, 3), phi (N,), needed (3,), overflow).
 
+    The stages, each a function of this module: build_tree -> interaction_lists ->
+    far_field_locals (M2L) -> evaluate_locals (L2P) + near_field (P2P) -> unpermute.
     walk "mutual": mutual M2L per far pair, every ancestor's local expansion evaluated at each
     particle (equivalent to L2L), near pairs applied as +-F. walk "phantom": one-sided M2L into
     each leaf's expansion about its own centre, one L2P, one-sided near field (``mac`` selects
     the opening criterion, see :func:`fmmjax.walks.phantom_walk`).
     """
     n = positions.shape[0]
-    dtype = positions.dtype
     layout = tree_layout(n, leaf_size)
-    depth = layout.depth
     tree = build_tree(positions, masses, h, leaf_size=leaf_size,
                       multipole_order=kernel.multipole_order)
-    mutual = walk == "mutual"
-    if mutual:
-        lists = mutual_walk(tree, layout, theta, capacity)
-    else:
-        lists = phantom_walk(tree, layout, theta, capacity, mac=mac)
-    offsets = [(1 << level) - 1 for level in range(depth + 1)]
-    com_all = jnp.concatenate(tree.com)
-    mom_all = jnp.concatenate(tree.moments)
-    recv_offsets = offsets if mutual else [offsets[depth]] * (depth + 1)
-    receiver = jnp.concatenate([f[:, 0] + o for f, o in zip(lists.far, recv_offsets)])
-    source = jnp.concatenate([f[:, 1] + o for f, o in zip(lists.far, offsets)])
-    far_valid = jnp.concatenate(lists.far_valid)
-    local = _far_locals(kernel, com_all, mom_all, receiver, source, far_valid, mutual, FAR_CHUNK)
-
-    pad = layout.n_pad - n
-    pos_pad = jnp.concatenate([positions, jnp.zeros((pad, 3), dtype)])
-    m_pad = jnp.concatenate([masses, jnp.zeros((pad,), masses.dtype)])
-    x_slots, m_slots = pos_pad[tree.perm], m_pad[tree.perm]
-    leaf_of_slot = jnp.arange(layout.n_pad) // layout.leaf_slots
-
-    def l2p_from(node):
-        return jax.vmap(kernel.l2p)(local[node], x_slots - com_all[node])
-
-    if mutual:
-        # every ancestor's expansion at each slot, one level per scan step (O(n_pad) memory)
-        nodes = jnp.stack([offsets[lv] + (leaf_of_slot >> (depth - lv))
-                           for lv in range(depth + 1)])
-
-        def level_step(carry, node):
-            acc_l, phi_l = l2p_from(node)
-            return (carry[0] + acc_l, carry[1] + phi_l), None
-
-        init = (jnp.zeros((layout.n_pad, 3), dtype), jnp.zeros((layout.n_pad,), dtype))
-        (acc_slots, phi_slots), _ = jax.lax.scan(level_step, init, nodes)
-    else:
-        acc_slots, phi_slots = l2p_from(offsets[depth] + leaf_of_slot)
-
-    h_slots = None
-    if h is not None:
-        h_pad = jnp.concatenate([jnp.broadcast_to(h, (n,)).astype(dtype), jnp.ones((pad,), dtype)])
-        h_slots = h_pad[tree.perm]
-    acc_near, phi_near = _near_field(x_slots, m_slots, h_slots, tree.valid, lists.near,
-                                     lists.near_valid, layout.leaf_slots, mutual, NEAR_CHUNK)
-    acc_slots = acc_slots + acc_near
-    phi_slots = phi_slots + phi_near
-    acc = jnp.zeros((layout.n_pad, 3), dtype).at[tree.perm].set(acc_slots)[:n]
-    phi = jnp.zeros((layout.n_pad,), dtype).at[tree.perm].set(phi_slots)[:n]
+    lists = interaction_lists(tree, layout, theta, walk, capacity, mac)
+    slots = slot_arrays(positions, masses, h, tree, layout)
+    local = far_field_locals(tree, layout, lists, kernel, walk)
+    acc_far, phi_far = evaluate_locals(local, tree, layout, slots, kernel, walk)
+    acc_near, phi_near = near_field(slots, layout, lists, walk)
+    acc = unpermute(acc_far + acc_near, tree, n)
+    phi = unpermute(phi_far + phi_near, tree, n)
     return acc, phi, lists.needed, lists.overflow
 
 

@@ -98,8 +98,8 @@ def compact(items, mask, capacity: int):
 
     Entries past the capacity are dropped here, but ``requested`` reports how many there were,
     so the caller can detect the overflow and retry."""
-    pos = jnp.cumsum(mask) - 1
-    requested = jnp.sum(mask)
+    pos = jnp.cumsum(mask.astype(jnp.int32)) - 1  # int32 even under x64: halves the memory
+    requested = pos[-1] + 1 if mask.shape[0] else jnp.zeros((), jnp.int32)
     target = jnp.where(mask, pos, capacity)
     buf = jnp.zeros((capacity,) + items.shape[1:], items.dtype).at[target].set(items, mode="drop")
     valid = jnp.arange(capacity) < jnp.minimum(requested, capacity)
