@@ -1,7 +1,8 @@
 """fmmjax: differentiable JAX fast multipole gravity, built to study Potashov (2024).
 
 ``fmmjax.gravity(positions, masses, h=None, theta=0.5, walk="mutual", ...)`` and
-``fmmjax.direct_gravity`` compute self-gravity (G = 1). The foundation underneath: Green's-function derivatives by autodiff
+``fmmjax.direct_gravity`` compute self-gravity (G = 1); ``fmmjax.simulate(fmmjax.scenes.neutron_star(N), t_end)`` runs the
+jitted SPH leapfrog loop (:mod:`fmmjax.sph`, :mod:`fmmjax.integrator`). The foundation underneath: Green's-function derivatives by autodiff
 (:mod:`fmmjax.green`), the Cartesian multipole algebra (:mod:`fmmjax.expansion`), the two
 far-field kernels (:mod:`fmmjax.kernels`), PHANTOM's literal formulas
 (:mod:`fmmjax.phantom_m2l`) and the paper's pair experiments (:mod:`fmmjax.pairs`).
@@ -9,10 +10,11 @@ far-field kernels (:mod:`fmmjax.kernels`), PHANTOM's literal formulas
 Library code never changes JAX's global configuration; call
 ``jax.config.update("jax_enable_x64", True)`` yourself for float64.
 """
-from . import expansion, green, kernels, multiindex, pairs, phantom_m2l
+from . import expansion, green, kernels, multiindex, pairs, phantom_m2l, scenes, sph
 from .direct import direct_gravity
 from .gravity import gravity
 from .green import green_derivatives, radial_derivatives
+from .integrator import simulate
 from .kernels import Kernel, get_kernel, stepwise_kernel, symmetric_kernel
 
 __version__ = "0.1.0"
@@ -20,6 +22,9 @@ __version__ = "0.1.0"
 __all__ = [
     "gravity",
     "direct_gravity",
+    "simulate",
+    "scenes",
+    "sph",
     "expansion",
     "green",
     "kernels",

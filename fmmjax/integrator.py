@@ -1,0 +1,258 @@
+"""The jitted leapfrog loop: kick-drift-kick with a global step, every step (tree rebuild, walk,
+density, forces) inside ``jax.lax.scan`` under ``jit``; a long run goes in chunks.
+
+Step (PHANTOM's ``step_leapfrog``, reference notes section 11), dt from the previous forces:
+
+    v_1/2 = v + dt/2 a,   x' = x + dt v_1/2,   v_pred = v_1/2 + dt/2 a,
+    (a', h', rho') = derivatives(x', v_pred),    v' = v_1/2 + dt/2 a',
+
+(and, for a relaxation, v' <- v' exp(-damping dt): the same factor for every particle, so a
+zero total momentum stays zero). The next step is the global
+
+    dt = min( C_cour min_i h_i / v_sig,i  (39),  C_force min_i sqrt(h_i / |a_i|) ),
+
+C_cour = 0.3, C_force = 0.25, clipped so the run ends exactly at t_end.
+
+Fixed-capacity lists inside the scan cannot be regrown, so every step reports overflow, a
+neighbour search radius that the solved h outgrew, or an unconverged h iteration; the chunk
+driver (:func:`simulate`) redoes the whole chunk from its saved start with more room. Nothing is
+truncated or clamped silently.
+
+Diagnostics per step (:data:`DIAGNOSTIC_NAMES`): t, dt, centre of mass and its velocity, total
+momentum, the net force sum_i m_i a_i (the paper's f), kinetic, thermal (barotropic:
+sum m K rho^(gamma-1) / (gamma - 1)) and potential (1/2 sum m Phi) energy.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import sph
+from .gravity import DEFAULT_CAPACITY, tree_gravity
+from .kernels import Kernel, get_kernel
+from .scenes import Scene
+from .walks import WalkCapacity
+
+__all__ = ["RunConfig", "State", "DIAGNOSTIC_NAMES", "derivatives", "initial_state",
+           "run_chunk", "simulate"]
+
+DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "net_force", "e_kin",
+                    "e_therm", "e_pot")
+C_COUR = 0.3
+C_FORCE = 0.25
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Static choices of a run (hashable: a jit static argument)."""
+
+    hydro: bool = True
+    gravity: bool = True
+    walk: str = "mutual"
+    kernel: Kernel = get_kernel("symmetric", 3)
+    leaf_size: int = 10
+    mac: str = "source"
+    gravity_capacity: WalkCapacity = DEFAULT_CAPACITY["mutual"]
+    neighbour_capacity: WalkCapacity = WalkCapacity(64, 64, 128)
+    search_factor: float = 1.3
+    c_cour: float = C_COUR
+    c_force: float = C_FORCE
+
+
+class State(NamedTuple):
+    """Particle state after a completed step: time, positions, velocities, smoothing lengths
+    (or softening lengths for gravity-only scenes), accelerations and the next step."""
+
+    t: jax.Array
+    x: jax.Array
+    v: jax.Array
+    h: jax.Array
+    acc: jax.Array
+    dt: jax.Array
+
+
+class Derivs(NamedTuple):
+    acc: jax.Array
+    acc_gravity: jax.Array
+    phi: jax.Array
+    h: jax.Array
+    rho: jax.Array
+    vsig: jax.Array
+    problems: jax.Array  # (3,) bool: gravity overflow, neighbour overflow, h search/convergence
+
+
+def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig) -> Derivs:
+    """All accelerations at positions x (N, 3) with velocities v (for the viscosity)."""
+    dtype = x.dtype
+    n = x.shape[0]
+    acc = jnp.zeros((n, 3), dtype)
+    rho = jnp.ones((n,), dtype)
+    vsig = jnp.zeros((n,), dtype)
+    nb_bad = jnp.zeros((), bool)
+    h_bad = jnp.zeros((), bool)
+    if cfg.hydro:
+        rho, h, omega, converged, list_ok, _, _, nb_over = sph._density_jit(
+            x, m, h, cfg.search_factor, params.h_fact, leaf_size=cfg.leaf_size,
+            capacity=cfg.neighbour_capacity)
+        acc_h, vsig, _, nb_over2 = sph._hydro_jit(x, v, m, rho, h, omega, params,
+                                                  leaf_size=cfg.leaf_size,
+                                                  capacity=cfg.neighbour_capacity)
+        acc = acc + acc_h
+        nb_bad = nb_over | nb_over2
+        h_bad = ~(converged & list_ok)
+    acc_g = jnp.zeros((n, 3), dtype)
+    phi = jnp.zeros((n,), dtype)
+    g_bad = jnp.zeros((), bool)
+    if cfg.gravity:
+        acc_g, phi, _, g_bad = tree_gravity(x, m, h, theta, walk=cfg.walk, kernel=cfg.kernel,
+                                            leaf_size=cfg.leaf_size,
+                                            capacity=cfg.gravity_capacity, mac=cfg.mac)
+        acc = acc + acc_g
+    return Derivs(acc, acc_g, phi, h, rho, vsig, jnp.stack([g_bad, nb_bad, h_bad]))
+
+
+def _next_dt(d: Derivs, cfg: RunConfig):
+    amag = jnp.linalg.norm(d.acc, axis=1)
+    dt_force = cfg.c_force * jnp.min(jnp.sqrt(d.h / jnp.maximum(amag, 1e-300)))
+    if cfg.hydro:
+        return jnp.minimum(cfg.c_cour * jnp.min(d.h / d.vsig), dt_force)
+    return dt_force
+
+
+def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool):
+    mtot = jnp.sum(m)
+    e_therm = (jnp.sum(m * params.K * d.rho ** (params.gamma - 1.0)) / (params.gamma - 1.0)
+               if hydro else jnp.zeros((), x.dtype))
+    return dict(t=t, dt=dt, com=m @ x / mtot, com_velocity=m @ v / mtot, momentum=m @ v,
+                net_force=m @ d.acc, e_kin=0.5 * jnp.sum(m * jnp.sum(v * v, axis=1)),
+                e_therm=e_therm, e_pot=0.5 * jnp.sum(m * d.phi))
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def initial_state(x, v, m, h, theta, params, cfg: RunConfig):
+    """Forces at t = 0 and the first step: (State, diagnostics of t = 0, problems)."""
+    d = derivatives(x, v, m, h, theta, params, cfg)
+    dt = _next_dt(d, cfg)
+    t0 = jnp.zeros((), x.dtype)
+    return State(t0, x, v, d.h, d.acc, dt), _diagnostics(t0, dt, x, v, m, d, params,
+                                                         cfg.hydro), d.problems
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "steps"))
+def run_chunk(state: State, m, theta, params, damping, t_end, *, cfg: RunConfig, steps: int):
+    """``steps`` leapfrog steps in one ``lax.scan`` (steps past t_end have dt = 0 and change
+    nothing). Returns (final State, per-step diagnostics (steps, ...), problems (3,) any)."""
+
+    def step(carry, _):
+        st, bad = carry
+        dt = jnp.clip(jnp.minimum(st.dt, t_end - st.t), 0.0, None)
+        v_half = st.v + 0.5 * dt * st.acc
+        x_new = st.x + dt * v_half
+        v_pred = v_half + 0.5 * dt * st.acc
+        d = derivatives(x_new, v_pred, m, st.h, theta, params, cfg)
+        v_new = (v_half + 0.5 * dt * d.acc) * jnp.exp(-damping * dt)
+        active = dt > 0
+        new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg))
+        new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, st)
+        diag = _diagnostics(new.t, dt, new.x, new.v, m, d, params, cfg.hydro)
+        return (new, bad | (d.problems & active)), diag
+
+    (final, bad), diags = jax.lax.scan(step, (state, jnp.zeros((3,), bool)), None, length=steps)
+    return final, diags, bad
+
+
+def _to_numpy(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def _grow(cfg: RunConfig, bad) -> RunConfig:
+    g, nb, hb = (bool(b) for b in bad)
+    changes = {}
+    if g:
+        changes["gravity_capacity"] = cfg.gravity_capacity.grown(2)
+    if nb:
+        changes["neighbour_capacity"] = cfg.neighbour_capacity.grown(2)
+    if hb:
+        changes["search_factor"] = cfg.search_factor * 1.25
+    return dataclasses.replace(cfg, **changes)
+
+
+def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = "symmetric",
+             order: int = 3, theta: float = 0.5, leaf_size: int = 10, mac: str = "source",
+             steps_per_chunk: int = 64, max_chunks: int | None = None, progress: bool = True,
+             checkpoint: str | os.PathLike | None = None, dtype=jnp.float64):
+    """Integrate ``scene`` to ``t_end``: returns (final State, diagnostics dict of per-step
+    numpy arrays named as :data:`DIAGNOSTIC_NAMES`, row 0 = t = 0).
+
+    The run goes in chunks of ``steps_per_chunk`` steps (one compiled scan); a chunk whose lists
+    overflowed or whose h outgrew its neighbour search is redone from its start with more room.
+    With ``checkpoint`` (a .npz path) the state and diagnostics are saved after every chunk and
+    an existing checkpoint is resumed: the result is the same as an uninterrupted run."""
+    if t_end <= 0:
+        raise ValueError(f"t_end must be > 0, got {t_end}")
+    if scene.h is None:
+        raise ValueError("the scene needs h (smoothing or softening lengths) for the time step")
+    cfg = RunConfig(hydro=scene.hydro, gravity=scene.gravity, walk=walk,
+                    kernel=get_kernel(kernel, order), leaf_size=leaf_size, mac=mac,
+                    gravity_capacity=DEFAULT_CAPACITY[walk])
+    m = jnp.asarray(scene.masses, dtype)
+    params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
+    theta = jnp.asarray(theta, dtype)
+    damping = jnp.asarray(scene.damping, dtype)
+    t_end_arr = jnp.asarray(t_end, dtype)
+    x0 = jnp.asarray(scene.positions, dtype)
+    v0 = jnp.asarray(scene.velocities, dtype)
+    h0 = jnp.asarray(scene.h, dtype)
+
+    diags = None
+    if checkpoint is not None and os.path.exists(checkpoint):
+        saved = np.load(checkpoint, allow_pickle=False)
+        state = State(*(jnp.asarray(saved[f"state_{f}"]) for f in State._fields))
+        diags = {k: saved[f"diag_{k}"] for k in DIAGNOSTIC_NAMES}
+    else:
+        for _ in range(8):
+            state, diag0, bad = initial_state(x0, v0, m, h0, theta, params, cfg)
+            if not bool(jnp.any(bad)):
+                break
+            cfg = _grow(cfg, bad)
+        else:
+            raise RuntimeError("fmmjax.simulate: could not size the lists for the first step")
+        diags = {k: np.asarray(v)[None] for k, v in diag0.items()}
+
+    bar = None
+    if progress:
+        try:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=float(t_end), initial=float(state.t), unit="t", desc=scene.name)
+        except ImportError:
+            bar = None
+    chunks = 0
+    while float(state.t) < t_end * (1 - 1e-12) and (max_chunks is None or chunks < max_chunks):
+        for _ in range(8):
+            new_state, chunk_diag, bad = run_chunk(state, m, theta, params, damping, t_end_arr,
+                                                   cfg=cfg, steps=steps_per_chunk)
+            if not bool(jnp.any(bad)):
+                break
+            cfg = _grow(cfg, bad)
+        else:
+            raise RuntimeError("fmmjax.simulate: lists kept overflowing; see RunConfig")
+        chunk_diag = _to_numpy(chunk_diag)
+        keep = chunk_diag["dt"] > 0
+        diags = {k: np.concatenate([diags[k], chunk_diag[k][keep]]) for k in DIAGNOSTIC_NAMES}
+        if bar is not None:
+            bar.update(float(new_state.t) - float(state.t))
+        state = new_state
+        chunks += 1
+        if checkpoint is not None:
+            np.savez(checkpoint, **{f"state_{f}": np.asarray(getattr(state, f))
+                                    for f in State._fields},
+                     **{f"diag_{k}": v for k, v in diags.items()})
+    if bar is not None:
+        bar.close()
+    return state, diags

@@ -1,0 +1,174 @@
+"""Scenes as data: initial conditions plus the physics a run needs (and nothing more).
+
+A :class:`Scene` holds particle arrays and switches: ``hydro`` (SPH density, pressure,
+viscosity), ``gravity`` (self-gravity by ``fmmjax.gravity``), ``damping`` (a velocity damping
+rate for relaxation). A gravity-only N-body scene sets ``hydro=False``; a static force scene is a
+Scene handed to :func:`fmmjax.integrator.derivatives` without integrating.
+
+Units: G = 1. The star scenes use u_dist = 1 km and u_mass = 1 M_sun, so u_time =
+sqrt(u_dist^3 / (G u_mass)) = 2.745e-6 s (eq. 1; ``U_TIME_S``).
+
+Polytropes: the Lane-Emden equation theta'' + 2 theta' / xi + theta^n = 0, theta(0) = 1,
+theta'(0) = 0 is integrated by diffrax (Dopri8, tight tolerances) to its first zero xi_1. For n = 1
+the solution is sin(xi)/xi with xi_1 = pi (a test). Particles are placed uniformly and
+isotropically in the unit ball (random points in +-x pairs, so the centre of mass is exactly at
+the origin, as PHANTOM's ``set_sphere_mc``) and stretch-mapped radially so that the enclosed mass
+fraction of the new radius equals that of the uniform ball (Herant 1994), at rest.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+
+from .sph import H_FACT, SPHParams
+
+__all__ = ["Scene", "U_TIME_S", "lane_emden", "polytrope", "neutron_star", "white_dwarf",
+           "plummer", "uniform_ball_pairs"]
+
+U_TIME_S = 2.745e-6  # seconds per code time unit for u_dist = 1 km, u_mass = 1 M_sun (eq. 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """Initial state and physics switches of a run (arrays are numpy, float64)."""
+
+    name: str
+    positions: np.ndarray
+    velocities: np.ndarray
+    masses: np.ndarray
+    h: np.ndarray | None
+    hydro: bool = True
+    gravity: bool = True
+    params: SPHParams = SPHParams()
+    damping: float = 0.0
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return self.masses.shape[0]
+
+    def replace(self, **changes) -> "Scene":
+        return dataclasses.replace(self, **changes)
+
+
+@functools.lru_cache(maxsize=None)
+def lane_emden(n: float, num: int = 4001):
+    """Tabulated Lane-Emden solution of index n: (xi, theta, mass) on [0, xi_1] with
+    mass(xi) = -xi^2 theta'(xi) (enclosed mass in units of 4 pi rho_c a^3) and xi_1 the first
+    zero. Integrated with diffrax from a series start at xi = 1e-6."""
+    import diffrax
+    import jax
+    import jax.numpy as jnp
+
+    with jax.enable_x64(True):
+        def rhs(xi, y, args):
+            theta, dtheta = y
+            return jnp.stack([dtheta, -jnp.clip(theta, 0.0, None) ** n - 2.0 * dtheta / xi])
+
+        xi0 = 1e-6
+        y0 = jnp.array([1.0 - xi0**2 / 6.0, -xi0 / 3.0])
+        import optimistix
+
+        event = diffrax.Event(lambda t, y, args, **kw: y[0],
+                              root_finder=optimistix.Newton(rtol=1e-13, atol=1e-13))
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(rhs), diffrax.Dopri8(), t0=xi0, t1=40.0, dt0=1e-4, y0=y0,
+            stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-14),
+            event=event, saveat=diffrax.SaveAt(t1=True), max_steps=200000)
+        xi1 = float(sol.ts[-1])
+        grid = jnp.linspace(xi0, xi1, num)
+        dense = diffrax.diffeqsolve(
+            diffrax.ODETerm(rhs), diffrax.Dopri8(), t0=xi0, t1=xi1, dt0=1e-4, y0=y0,
+            stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-14),
+            saveat=diffrax.SaveAt(ts=grid), max_steps=200000)
+        theta = np.clip(np.asarray(dense.ys[:, 0]), 0.0, None)
+        mass = -np.asarray(grid) ** 2 * np.asarray(dense.ys[:, 1])
+    xi = np.concatenate([[0.0], np.asarray(grid)])
+    return xi, np.concatenate([[1.0], theta]), np.concatenate([[0.0], mass])
+
+
+def uniform_ball_pairs(n: int, seed: int = 0) -> np.ndarray:
+    """n points uniform in the unit ball, in +-x pairs (one at the origin if n is odd), so the
+    centroid is exactly zero."""
+    rng = np.random.default_rng(seed)
+    half = n // 2
+    r = rng.uniform(0, 1, half) ** (1 / 3)
+    d = rng.normal(size=(half, 3))
+    x = r[:, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
+    pts = np.concatenate([x, -x] + ([np.zeros((1, 3))] if n % 2 else []))
+    return pts
+
+
+def polytrope(n_particles: int, index: float, *, mass: float = 1.0, radius: float = 10.0,
+              gamma: float | None = None, seed: int = 0, name: str | None = None,
+              alpha_av: float = 1.0, beta_av: float = 2.0) -> Scene:
+    """An SPH polytrope of index n (P = K rho^(1+1/n) unless ``gamma`` is given), mass M and
+    radius R, equal-mass particles stretch-mapped to the Lane-Emden profile, at rest.
+
+    K follows from R and M: R = a xi_1, a^2 = (n+1) K rho_c^(1/n - 1) / (4 pi), and
+    M = 4 pi rho_c a^3 mass(xi_1)."""
+    xi, theta, m_le = lane_emden(float(index))
+    xi1 = xi[-1]
+    a = radius / xi1
+    rho_c = mass / (4 * np.pi * a**3 * m_le[-1])
+    K = 4 * np.pi * a**2 / ((index + 1) * rho_c ** (1 / index - 1))
+    gamma = 1 + 1 / index if gamma is None else gamma
+    unit = uniform_ball_pairs(n_particles, seed)
+    r_old = np.linalg.norm(unit, axis=1)
+    frac = np.interp(r_old**3, m_le / m_le[-1], xi) / xi1  # new radius / R, same mass fraction
+    scale = np.where(r_old > 0, frac / np.where(r_old > 0, r_old, 1.0), 0.0)
+    pos = unit * scale[:, None] * radius
+    m = np.full(n_particles, mass / n_particles)
+    rho = rho_c * np.interp(np.linalg.norm(pos, axis=1) / a, xi, theta) ** index
+    rho_floor = rho_c * 1e-3
+    h = H_FACT * (m / np.maximum(rho, rho_floor)) ** (1 / 3)
+    return Scene(name or f"polytrope n={index}", pos, np.zeros_like(pos), m, h,
+                 params=SPHParams(K=float(K), gamma=float(gamma), alpha_av=alpha_av,
+                                  beta_av=beta_av),
+                 meta=dict(index=index, mass=mass, radius=radius, rho_c=rho_c, K=K, a=a))
+
+
+def neutron_star(n_particles: int, *, radius: float = 10.0, mass: float = 1.0,
+                 seed: int = 0) -> Scene:
+    """The paper's neutron star (section 6, eq. 45): n = 1 polytrope (gamma = 2), R = 10 km,
+    M = 1 M_sun in u_dist = 1 km, u_mass = 1 M_sun; K = 2 R^2 / pi."""
+    return polytrope(n_particles, 1.0, mass=mass, radius=radius, gamma=2.0, seed=seed,
+                     name="neutron star")
+
+
+def white_dwarf(n_particles: int, *, stretch: float = 600.0, mass: float = 1.0,
+                seed: int = 0) -> Scene:
+    """Section 6's white dwarf: the neutron star stretched 600x in radius (R = 6000 km), with
+    gamma = 5/3 (the n = 1 density profile and K of the stretched star; the paper's construction)."""
+    ns = polytrope(n_particles, 1.0, mass=mass, radius=10.0 * stretch, gamma=5.0 / 3.0,
+                   seed=seed, name="white dwarf")
+    return ns
+
+
+def plummer(n_particles: int, *, seed: int = 0, cut: float = 30.0, virial: bool = True) -> Scene:
+    """A gravity-only Plummer sphere (scale radius 1, M = 1), velocities from the isotropic
+    distribution function (Aarseth, Henon & Wielen 1974) when ``virial``; no SPH."""
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(0, 1, n_particles) * (cut**3 / (1 + cut**2) ** 1.5)
+    r = 1.0 / np.sqrt(u ** (-2.0 / 3.0) - 1.0)
+    d = rng.normal(size=(n_particles, 3))
+    pos = r[:, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
+    vel = np.zeros_like(pos)
+    if virial:
+        # rejection sampling of q = v / v_esc from g(q) = q^2 (1 - q^2)^3.5
+        q = np.empty(n_particles)
+        todo = np.arange(n_particles)
+        while todo.size:
+            x, y = rng.uniform(0, 1, todo.size), rng.uniform(0, 0.1, todo.size)
+            ok = y < x**2 * (1 - x**2) ** 3.5
+            q[todo[ok]] = x[ok]
+            todo = todo[~ok]
+        v = q * np.sqrt(2.0) * (1 + r**2) ** -0.25
+        dv = rng.normal(size=(n_particles, 3))
+        vel = v[:, None] * dv / np.linalg.norm(dv, axis=1, keepdims=True)
+    pos -= pos.mean(0)
+    vel -= vel.mean(0)
+    m = np.full(n_particles, 1.0 / n_particles)
+    return Scene("plummer", pos, vel, m, None, hydro=False)
