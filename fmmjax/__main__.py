@@ -1,4 +1,4 @@
-"""Command line: ``python -m fmmjax pairs`` | ``python -m fmmjax bench derivatives``."""
+"""Command line: ``python -m fmmjax pairs`` | ``python -m fmmjax bench derivatives|gravity``."""
 from __future__ import annotations
 
 import argparse
@@ -6,6 +6,10 @@ import sys
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:2] == ["bench", "gravity"]:  # several N and distributions: its own options
+        from .bench_gravity import main as bench_gravity
+        return bench_gravity(argv[2:])
     parser = argparse.ArgumentParser(prog="python -m fmmjax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p_pairs = sub.add_parser("pairs", help="the paper's section 3-4 pair results as tables")
@@ -15,7 +19,7 @@ def main(argv=None) -> int:
                          help="leave JAX in its default float32 mode (float32 tables are "
                               "always included)")
     p_bench = sub.add_parser("bench", help="benchmarks that print tables")
-    p_bench.add_argument("what", choices=["derivatives"])
+    p_bench.add_argument("what", choices=["derivatives", "gravity"])
     p_bench.add_argument("--max-order", type=int, default=8)
     p_bench.add_argument("--n", type=int, default=20000, help="separations per call")
     p_bench.add_argument("--repeats", type=int, default=7)
