@@ -10,7 +10,7 @@ far-field kernels (:mod:`fmmjax.kernels`), PHANTOM's literal formulas
 Library code never changes JAX's global configuration; call
 ``jax.config.update("jax_enable_x64", True)`` yourself for float64.
 """
-from . import expansion, green, kernels, multiindex, pairs, phantom_m2l, scenes, sph
+from . import expansion, green, integrator, kernels, multiindex, pairs, phantom_m2l, scenes, sph
 from .direct import direct_gravity
 from .gravity import gravity
 from .green import green_derivatives, radial_derivatives

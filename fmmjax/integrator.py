@@ -39,7 +39,7 @@ from .kernels import Kernel, get_kernel
 from .scenes import Scene
 from .walks import WalkCapacity
 
-__all__ = ["RunConfig", "State", "DIAGNOSTIC_NAMES", "derivatives", "initial_state",
+__all__ = ["RunConfig", "State", "DIAGNOSTIC_NAMES", "derivatives", "initial_state", "relax",
            "run_chunk", "simulate"]
 
 DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "net_force", "e_kin",
@@ -256,3 +256,27 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     if bar is not None:
         bar.close()
     return state, diags
+
+
+def relax(scene: Scene, t_relax: float, *, damping: float | None = None, theta: float = 0.5,
+          **simulate_kwargs):
+    """Damped relaxation toward equilibrium that does not move the centre of mass: integrate
+    with every velocity damped by exp(-damping dt) (default rate 1 / t_dyn with
+    t_dyn = sqrt(R^3 / (G M)) from the scene's meta or extent), always with the mutual walk
+    (momentum conserved to round-off), then subtract the remaining centre-of-mass offset and set
+    the velocities to zero. Returns (relaxed Scene, diagnostics of the relaxation run)."""
+    if not scene.hydro:
+        raise ValueError("relax is for SPH scenes (hydro=True)")
+    radius = scene.meta.get("radius", float(np.max(np.linalg.norm(scene.positions, axis=1))))
+    mass = float(np.sum(scene.masses))
+    if damping is None:
+        damping = 1.0 / np.sqrt(radius**3 / mass)
+    simulate_kwargs = dict(simulate_kwargs, walk="mutual")
+    state, diag = simulate(scene.replace(damping=float(damping)), t_relax, theta=theta,
+                           **simulate_kwargs)
+    x = np.asarray(state.x)
+    m = scene.masses
+    x = x - (m @ x) / m.sum()
+    relaxed = scene.replace(positions=x, velocities=np.zeros_like(x), h=np.asarray(state.h),
+                            damping=0.0, name=scene.name + " (relaxed)")
+    return relaxed, diag

@@ -100,3 +100,13 @@ def test_bad_arguments():
         fmmjax.simulate(star, -1.0)
     with pytest.raises(ValueError, match="h"):
         fmmjax.simulate(scenes.plummer(50), 1.0)
+
+
+def test_relaxation_damps_and_keeps_the_centre_of_mass(mutual_run):
+    star, (_, diag_free) = mutual_run
+    relaxed, diag = fmmjax.integrator.relax(star, T_SHORT, damping=0.2, steps_per_chunk=8,
+                                            progress=False)
+    assert diag["e_kin"][-1] < 0.5 * diag_free["e_kin"][-1]
+    np.testing.assert_allclose(relaxed.masses @ relaxed.positions, 0.0, atol=1e-15)
+    assert np.linalg.norm(diag["com"][-1] - diag["com"][0]) < 1e-14
+    assert np.all(relaxed.velocities == 0) and relaxed.damping == 0.0
