@@ -23,6 +23,7 @@ __all__ = [
     "gravity",
     "direct_gravity",
     "simulate",
+    "integrator",
     "scenes",
     "sph",
     "expansion",
