@@ -1,4 +1,6 @@
-"""Command line: ``python -m fmmjax pairs`` | ``python -m fmmjax bench derivatives|gravity``."""
+"""Command line: ``python -m fmmjax pairs`` |
+``python -m fmmjax bench derivatives|gravity|stages|momentum|step`` (each bench but
+``derivatives`` has its own options: ``python -m fmmjax bench gravity --help``)."""
 from __future__ import annotations
 
 import argparse
@@ -7,9 +9,13 @@ import sys
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:2] == ["bench", "gravity"]:  # several N and distributions: its own options
-        from .bench_gravity import main as bench_gravity
-        return bench_gravity(argv[2:])
+    own_options = {"gravity": "bench_gravity", "stages": "bench_stages",
+                   "momentum": "bench_momentum", "step": "bench_step"}
+    if len(argv) >= 2 and argv[0] == "bench" and argv[1] in own_options:
+        import importlib
+
+        module = importlib.import_module(f".{own_options[argv[1]]}", __package__)
+        return module.main(argv[2:]) or 0
     parser = argparse.ArgumentParser(prog="python -m fmmjax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p_pairs = sub.add_parser("pairs", help="the paper's section 3-4 pair results as tables")
@@ -19,7 +25,7 @@ def main(argv=None) -> int:
                          help="leave JAX in its default float32 mode (float32 tables are "
                               "always included)")
     p_bench = sub.add_parser("bench", help="benchmarks that print tables")
-    p_bench.add_argument("what", choices=["derivatives", "gravity"])
+    p_bench.add_argument("what", choices=["derivatives", "gravity", "stages", "momentum", "step"])
     p_bench.add_argument("--max-order", type=int, default=8)
     p_bench.add_argument("--n", type=int, default=20000, help="separations per call")
     p_bench.add_argument("--repeats", type=int, default=7)

@@ -1,0 +1,102 @@
+"""``python -m fmmjax bench step``: time per SPH step of the neutron star, split into stages.
+
+For each N: the density + h solve (tree build with the search radii, neighbour walk, Newton
+iterations), the hydro forces (tree build with h, walk, pressure + viscosity), self-gravity
+(``tree_gravity``: tree with moments, walk, M2L, L2P, P2P), and one full leapfrog step inside
+``run_chunk`` (all of them plus the kick-drift-kick and the diagnostics), each jitted alone,
+median of ``repeats`` calls after a warm-up with ``block_until_ready``; compile time separate;
+peak resident memory of the process at the end (``ru_maxrss``).
+"""
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import numpy as np
+
+
+def _timed(fn, args, repeats):
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    out = compiled(*args)
+    jax.block_until_ready(out)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        ts.append(time.perf_counter() - t0)
+    return out, float(np.median(ts)), compile_s
+
+
+def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repeats=3):
+    """Rows (stage, run s, compile s) for the neutron star of N particles."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from . import integrator, scenes, sph
+    from .gravity import tree_gravity
+    from .kernels import get_kernel
+
+    star = scenes.neutron_star(n)
+    cfg = integrator.RunConfig(walk=walk, kernel=get_kernel(kernel, order))
+    x = jnp.asarray(star.positions)
+    v = jnp.asarray(star.velocities)
+    m = jnp.asarray(star.masses)
+    h = jnp.asarray(star.h)
+    params = jax.tree.map(jnp.asarray, star.params)
+    th = jnp.asarray(theta)
+    for _ in range(8):  # size the lists as simulate would
+        state, _, bad = integrator.initial_state(x, v, m, h, th, params, cfg)
+        if not bool(jnp.any(bad)):
+            break
+        cfg = integrator._grow(cfg, bad)
+    h = state.h
+    rows = []
+    dens, t, c = _timed(lambda x, m, h: sph._density_jit(
+        x, m, h, cfg.search_factor, params.h_fact, leaf_size=cfg.leaf_size,
+        capacity=cfg.neighbour_capacity), (x, m, h), repeats)
+    rows.append(("density + h (tree, walk, Newton)", t, c))
+    rho, h_new, omega = dens[0], dens[1], dens[2]
+    _, t, c = _timed(lambda x, v, m, r, hh, o: sph._hydro_jit(
+        x, v, m, r, hh, o, params, leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity),
+        (x, v, m, rho, h_new, omega), repeats)
+    rows.append(("hydro forces (tree, walk, pairs)", t, c))
+    _, t, c = _timed(lambda x, m, hh, th: tree_gravity(
+        x, m, hh, th, walk=cfg.walk, kernel=cfg.kernel, leaf_size=cfg.leaf_size,
+        capacity=cfg.gravity_capacity, mac=cfg.mac), (x, m, h_new, th), repeats)
+    rows.append((f"gravity ({walk}, {kernel} p={order}, theta={theta})", t, c))
+    one = dataclasses.replace(cfg)
+    _, t, c = _timed(lambda st: integrator.run_chunk(st, m, th, params, jnp.asarray(0.0),
+                                                     jnp.asarray(1e30), cfg=one, steps=1),
+                     (state,), repeats)
+    rows.append(("one full leapfrog step (run_chunk)", t, c))
+    return rows
+
+
+def main(argv=None):
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    p = argparse.ArgumentParser(prog="python -m fmmjax bench step", description=__doc__)
+    p.add_argument("--n", type=int, nargs="+", default=[1000, 10000, 50000])
+    p.add_argument("--walk", default="mutual")
+    p.add_argument("--repeats", type=int, default=3)
+    a = p.parse_args(argv)
+    for n in a.n:
+        rows = step_table(n, walk=a.walk, repeats=a.repeats)
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(f"\nneutron star N = {n}, float64, JAX {jax.__version__} "
+              f"{jax.devices()[0].platform}; peak RSS so far {rss:.0f} MiB")
+        print("| stage | run (s) | compile (s) |\n|---|---|---|")
+        for name, t, c in rows:
+            print(f"| {name} | {t:.4f} | {c:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
