@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from .green import spline_force_kernel, spline_potential_kernel
+from .validation import check_particles
 
 __all__ = ["direct_field_at", "direct_gravity", "pair_interaction", "pair_interaction_r2"]
 
@@ -100,6 +101,7 @@ def direct_gravity(positions, masses, h=None, *, block: int = 256):
     """
     positions = jnp.asarray(positions)
     masses = jnp.asarray(masses)
+    check_particles(positions, masses, h)
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
     return _direct(positions, masses, h, block=min(block, positions.shape[0]))

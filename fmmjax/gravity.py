@@ -30,6 +30,7 @@ import numpy as np
 from .direct import direct_gravity, pair_interaction_r2
 from .kernels import Kernel, get_kernel
 from .tree import DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, tree_layout
+from .validation import check_particles
 from .walks import MACS, InteractionLists, WalkCapacity, mutual_walk, phantom_walk
 
 __all__ = ["gravity", "direct_gravity", "tree_gravity", "WALKS", "DEFAULT_CAPACITY"]
@@ -41,29 +42,6 @@ DEFAULT_CAPACITY = {"mutual": WalkCapacity(64, 96, 128), "phantom": WalkCapacity
 _LEARNED_CAPACITY: dict = {}
 
 MAX_RETRIES = 6
-
-
-def _check_inputs(positions, masses, h, theta):
-    if positions.ndim != 2 or positions.shape[-1] != 3:
-        raise ValueError(f"positions must have shape (N, 3), got {positions.shape}")
-    if masses.shape != positions.shape[:1]:
-        raise ValueError(f"masses must have shape ({positions.shape[0]},) to match positions, "
-                         f"got {masses.shape}")
-    if not jnp.issubdtype(positions.dtype, jnp.floating):
-        raise TypeError(f"positions must be a floating-point array, got {positions.dtype}")
-    if not jnp.issubdtype(masses.dtype, jnp.floating):
-        raise TypeError(f"masses must be a floating-point array, got {masses.dtype}")
-    if h is not None and jnp.shape(h) not in ((), masses.shape):
-        raise ValueError(f"h must be a scalar or have shape {masses.shape}, got {jnp.shape(h)}")
-    if not isinstance(positions, jax.core.Tracer):
-        if not bool(jnp.all(jnp.isfinite(positions))):
-            raise ValueError("positions contain NaN or inf")
-        if not bool(jnp.all(jnp.isfinite(masses))) or bool(jnp.any(masses < 0)):
-            raise ValueError("masses must be finite and >= 0")
-        if h is not None and (not bool(jnp.all(jnp.isfinite(h))) or bool(jnp.any(jnp.asarray(h) <= 0))):
-            raise ValueError("h must be finite and > 0")
-    if not isinstance(theta, jax.core.Tracer) and not (0.0 <= float(theta) <= 1.0):
-        raise ValueError(f"theta must lie in [0, 1], got {theta}")
 
 
 def _chunked(arrays, chunk: int):
@@ -311,7 +289,7 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
                          "theta r > s_a + s_b)")
     positions = jnp.asarray(positions)
     masses = jnp.asarray(masses)
-    _check_inputs(positions, masses, h, theta)
+    check_particles(positions, masses, h, theta)
     k = get_kernel(kernel, order)
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)

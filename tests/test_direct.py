@@ -64,3 +64,26 @@ def test_float32_and_far_softening_is_newtonian():
     assert float(jnp.max(jnp.abs(acc32 - acc64)) / jnp.max(jnp.abs(acc64))) < 1e-5
     tiny = direct_gravity(POS, MASS, 1e-6)[0]
     np.testing.assert_allclose(tiny, acc64, rtol=1e-12)
+
+
+@pytest.mark.parametrize("args,match", [
+    ((np.array([[0.0, 0, 0], [np.inf, 0, 0]]), np.ones(2)), "NaN or inf"),
+    ((np.zeros((2, 3)), np.array([1.0, -1.0])), "masses"),
+    ((np.zeros((3, 3)), np.ones(2)), "match"),
+    ((np.zeros((2, 3)), np.ones(2), -np.ones(2)), "h must"),
+])
+def test_direct_gravity_rejects_bad_input(args, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        direct_gravity(*args)
+
+
+def test_gravity_gradient_in_masses_only():
+    """Value checks skip traced arrays: grad with respect to the masses alone works."""
+    from fmmjax import gravity
+
+    rng = np.random.default_rng(4)
+    pos = jnp.asarray(rng.uniform(-1, 1, (40, 3)))
+    m = jnp.asarray(rng.uniform(0.5, 1.5, 40))
+    g = jax.grad(lambda mm: jnp.sum(direct_gravity(pos, mm)[1] * mm))(m)
+    g2 = jax.grad(lambda mm: jnp.sum(gravity(pos, mm, theta=0.0)[1] * mm))(m)
+    np.testing.assert_allclose(g2, g, rtol=1e-12)

@@ -1,0 +1,44 @@
+"""Input checks shared by the public entry points: clear errors before any work is done.
+
+Shapes, dtypes, finiteness, mass sign, h > 0 and theta in [0, 1] are checked on concrete
+arrays; under ``jit`` (tracers) only the static properties (shapes, dtypes) can be checked.
+Nothing is clamped.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["check_particles"]
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def check_particles(positions, masses, h=None, theta=None):
+    """Raise ValueError/TypeError naming the bad argument (see the module docstring)."""
+    if positions.ndim != 2 or positions.shape[-1] != 3:
+        raise ValueError(f"positions must have shape (N, 3), got {positions.shape}")
+    if masses.shape != positions.shape[:1]:
+        raise ValueError(f"masses must have shape ({positions.shape[0]},) to match positions, "
+                         f"got {masses.shape}")
+    if not jnp.issubdtype(positions.dtype, jnp.floating):
+        raise TypeError(f"positions must be a floating-point array, got {positions.dtype}")
+    if not jnp.issubdtype(masses.dtype, jnp.floating):
+        raise TypeError(f"masses must be a floating-point array, got {masses.dtype}")
+    if h is not None and jnp.shape(h) not in ((), masses.shape):
+        raise ValueError(f"h must be a scalar or have shape {masses.shape}, got {jnp.shape(h)}")
+    # value checks on whatever is concrete (each array may be traced on its own, e.g. under
+    # jax.grad with respect to the masses only)
+    if _concrete(positions) and not bool(jnp.all(jnp.isfinite(positions))):
+        raise ValueError("positions contain NaN or inf")
+    if _concrete(masses) and (not bool(jnp.all(jnp.isfinite(masses)))
+                              or bool(jnp.any(masses < 0))):
+        raise ValueError("masses must be finite and >= 0")
+    if h is not None and _concrete(h) and (not bool(jnp.all(jnp.isfinite(h)))
+                                           or bool(jnp.any(jnp.asarray(h) <= 0))):
+        raise ValueError("h must be finite and > 0")
+    if theta is not None and _concrete(theta) and not (
+            0.0 <= float(theta) <= 1.0):
+        raise ValueError(f"theta must lie in [0, 1], got {theta}")
