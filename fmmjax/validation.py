@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["check_particles"]
 
@@ -29,16 +30,19 @@ def check_particles(positions, masses, h=None, theta=None):
         raise TypeError(f"masses must be a floating-point array, got {masses.dtype}")
     if h is not None and jnp.shape(h) not in ((), masses.shape):
         raise ValueError(f"h must be a scalar or have shape {masses.shape}, got {jnp.shape(h)}")
-    # value checks on whatever is concrete (each array may be traced on its own, e.g. under
-    # jax.grad with respect to the masses only)
-    if _concrete(positions) and not bool(jnp.all(jnp.isfinite(positions))):
+    # value checks, in numpy, on whatever is concrete (each array may be traced on its own, e.g.
+    # under jax.grad with respect to the masses only; numpy keeps a check on a closed-over
+    # constant from being staged into an outer jit)
+    if _concrete(positions) and not np.all(np.isfinite(np.asarray(positions))):
         raise ValueError("positions contain NaN or inf")
-    if _concrete(masses) and (not bool(jnp.all(jnp.isfinite(masses)))
-                              or bool(jnp.any(masses < 0))):
-        raise ValueError("masses must be finite and >= 0")
-    if h is not None and _concrete(h) and (not bool(jnp.all(jnp.isfinite(h)))
-                                           or bool(jnp.any(jnp.asarray(h) <= 0))):
-        raise ValueError("h must be finite and > 0")
+    if _concrete(masses):
+        m = np.asarray(masses)
+        if not np.all(np.isfinite(m)) or np.any(m < 0):
+            raise ValueError("masses must be finite and >= 0")
+    if h is not None and _concrete(h):
+        hv = np.asarray(h)
+        if not np.all(np.isfinite(hv)) or np.any(hv <= 0):
+            raise ValueError("h must be finite and > 0")
     if theta is not None and _concrete(theta) and not (
             0.0 <= float(theta) <= 1.0):
         raise ValueError(f"theta must lie in [0, 1], got {theta}")
