@@ -29,7 +29,8 @@ import numpy as np
 
 from .direct import direct_gravity, pair_interaction_r2
 from .kernels import Kernel, get_kernel
-from .tree import DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, tree_layout
+from .tree import (DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, from_slots, to_slots,
+                   tree_layout)
 from .validation import check_particles
 from .walks import MACS, InteractionLists, WalkCapacity, mutual_walk, phantom_walk
 
@@ -158,16 +159,11 @@ class Slots(NamedTuple):
 
 def slot_arrays(positions, masses, h, tree: Tree, layout: TreeLayout) -> Slots:
     """Gather the particles into the tree's slot order (padding slots inert)."""
-    n = positions.shape[0]
-    dtype = positions.dtype
-    pad = layout.n_pad - n
-    x = jnp.concatenate([positions, jnp.zeros((pad, 3), dtype)])[tree.perm]
-    m = jnp.concatenate([masses, jnp.zeros((pad,), masses.dtype)])[tree.perm]
     h_slots = None
     if h is not None:
-        h_pad = jnp.concatenate([jnp.broadcast_to(h, (n,)).astype(dtype), jnp.ones((pad,), dtype)])
-        h_slots = h_pad[tree.perm]
-    return Slots(x, m, h_slots, tree.valid, jnp.arange(layout.n_pad) // layout.leaf_slots)
+        h_slots = to_slots(jnp.broadcast_to(h, masses.shape).astype(positions.dtype), tree, 1.0)
+    return Slots(to_slots(positions, tree), to_slots(masses, tree), h_slots, tree.valid,
+                 jnp.arange(layout.n_pad) // layout.leaf_slots)
 
 
 def _level_offsets(layout: TreeLayout):
@@ -229,18 +225,13 @@ def near_field(slots: Slots, layout: TreeLayout, lists: InteractionLists, walk: 
                        layout.leaf_slots, walk == "mutual", NEAR_CHUNK)
 
 
-def unpermute(values, tree: Tree, n: int):
-    """Per-slot values (n_pad, ...) back to particle order (N, ...)."""
-    return jnp.zeros_like(values).at[tree.perm].set(values)[:n]
-
-
 @functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac"))
 def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf_size: int,
                  capacity: WalkCapacity, mac: str = "source"):
     """One evaluation with fixed list capacities: (acc (N, 3), phi (N,), needed (3,), overflow).
 
     The stages, each a function of this module: build_tree -> interaction_lists ->
-    far_field_locals (M2L) -> evaluate_locals (L2P) + near_field (P2P) -> unpermute.
+    far_field_locals (M2L) -> evaluate_locals (L2P) + near_field (P2P) -> from_slots.
     walk "mutual": mutual M2L per far pair, every ancestor's local expansion evaluated at each
     particle (equivalent to L2L), near pairs applied as +-F. walk "phantom": one-sided M2L into
     each leaf's expansion about its own centre, one L2P, one-sided near field (``mac`` selects
@@ -255,8 +246,8 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     local = far_field_locals(tree, layout, lists, kernel, walk)
     acc_far, phi_far = evaluate_locals(local, tree, layout, slots, kernel, walk)
     acc_near, phi_near = near_field(slots, layout, lists, walk)
-    acc = unpermute(acc_far + acc_near, tree, n)
-    phi = unpermute(phi_far + phi_near, tree, n)
+    acc = from_slots(acc_far + acc_near, tree, n)
+    phi = from_slots(phi_far + phi_near, tree, n)
     return acc, phi, lists.needed, lists.overflow
 
 

@@ -35,7 +35,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .tree import DEFAULT_LEAF_SIZE, build_tree, tree_layout
+from .tree import DEFAULT_LEAF_SIZE, build_tree, from_slots, to_slots, tree_layout
 from .walks import WalkCapacity, mutual_walk
 
 __all__ = ["H_FACT", "SPHParams", "DensityResult", "kernel_w", "kernel_dw", "neighbour_pairs",
@@ -223,19 +223,12 @@ def _density_jit(positions, masses, h_guess, search_factor, h_fact, *, leaf_size
     h_search = h_guess * search_factor
     tree = build_tree(positions, masses, h_search, leaf_size=leaf_size)
     pairs, pair_valid, needed, overflow = neighbour_pairs(tree, layout, capacity)
-    pad = layout.n_pad - n
-    dtype = positions.dtype
-    x = jnp.concatenate([positions, jnp.zeros((pad, 3), dtype)])[tree.perm]
-    m = jnp.concatenate([masses, jnp.zeros((pad,), dtype)])[tree.perm]
-    hs = jnp.concatenate([h_guess, jnp.ones((pad,), dtype)])[tree.perm]
-    hsearch = jnp.concatenate([h_search, jnp.ones((pad,), dtype)])[tree.perm]
-    res = solve_density(x, m, tree.valid, hs, hsearch, pairs, pair_valid, layout.leaf_slots,
+    x, m = to_slots(positions, tree), to_slots(masses, tree)
+    res = solve_density(x, m, tree.valid, to_slots(h_guess, tree, 1.0),
+                        to_slots(h_search, tree, 1.0), pairs, pair_valid, layout.leaf_slots,
                         h_fact=h_fact)
-
-    def back(vals):
-        return jnp.zeros_like(vals).at[tree.perm].set(vals)[:n]
-
-    return (back(res.rho), back(res.h), back(res.omega), res.converged, res.list_ok,
+    return (from_slots(res.rho, tree, n), from_slots(res.h, tree, n),
+            from_slots(res.omega, tree, n), res.converged, res.list_ok,
             res.iterations, needed, overflow)
 
 
@@ -288,16 +281,13 @@ def _hydro_jit(positions, velocities, masses, rho, h, omega, params, *, leaf_siz
     layout = tree_layout(n, leaf_size)
     tree = build_tree(positions, masses, h, leaf_size=leaf_size)
     pairs, pair_valid, needed, overflow = neighbour_pairs(tree, layout, capacity)
-    pad = layout.n_pad - n
     dtype = positions.dtype
 
     def slots(vals, fill):
-        tail = jnp.full((pad,) + vals.shape[1:], fill, dtype)
-        return jnp.concatenate([vals.astype(dtype), tail])[tree.perm]
+        return to_slots(vals.astype(dtype), tree, fill)
 
     acc, vsig = hydro_pair_accelerations(
         slots(positions, 0.0), slots(velocities, 0.0), slots(masses, 0.0), tree.valid,
         slots(rho, 1.0), slots(h, 1.0), slots(omega, 1.0), pairs, pair_valid,
         layout.leaf_slots, params)
-    back = lambda vals: jnp.zeros_like(vals).at[tree.perm].set(vals)[:n]  # noqa: E731
-    return back(acc), back(vsig), needed, overflow
+    return from_slots(acc, tree, n), from_slots(vsig, tree, n), needed, overflow

@@ -32,7 +32,8 @@ import jax.numpy as jnp
 from .green import monomials
 from .multiindex import num_components
 
-__all__ = ["TreeLayout", "Tree", "tree_layout", "build_tree", "DEFAULT_LEAF_SIZE"]
+__all__ = ["TreeLayout", "Tree", "tree_layout", "build_tree", "DEFAULT_LEAF_SIZE", "to_slots",
+           "from_slots"]
 
 DEFAULT_LEAF_SIZE = 10  # PHANTOM's minpart
 
@@ -134,6 +135,19 @@ def _node_properties(x, m, h, v):
     size = jnp.sqrt(jnp.max(jnp.where(v, d2, 0.0), axis=1))
     hmax = jnp.max(jnp.where(v, h, 0.0), axis=1)
     return count, mass, com, size, hmax
+
+
+def to_slots(values, tree: Tree, fill=0.0):
+    """Per-particle values (N, ...) in the tree's slot order (n_pad, ...); the padding slots get
+    ``fill`` (0 for positions and masses, 1 for lengths and densities, so nothing divides by 0)."""
+    pad = tree.perm.shape[0] - values.shape[0]
+    tail = jnp.full((pad,) + values.shape[1:], fill, values.dtype)
+    return jnp.concatenate([values, tail])[tree.perm]
+
+
+def from_slots(values, tree: Tree, n: int):
+    """Per-slot values (n_pad, ...) back in particle order (N, ...)."""
+    return jnp.zeros_like(values).at[tree.perm].set(values)[:n]
 
 
 def _level_moments(x_slots, m_slots, com, layout: TreeLayout, order: int) -> tuple:
