@@ -13,7 +13,9 @@ import time
 import numpy as np
 
 
-def _median_time(fn, args, repeats):
+def time_jitted(fn, args, repeats):
+    """(output, median run seconds of ``repeats`` calls after a warm-up, compile seconds) of
+    ``jax.jit(fn)(*args)``, each call waited for with ``block_until_ready``."""
     import jax
 
     t0 = time.perf_counter()
@@ -27,6 +29,14 @@ def _median_time(fn, args, repeats):
         jax.block_until_ready(out)
         times.append(time.perf_counter() - t0)
     return out, float(np.median(times)), compile_s
+
+
+def print_stage_table(title: str, rows) -> None:
+    """Print ``title`` and rows (stage, run s, compile s) as a markdown table."""
+    print(f"\n{title}")
+    print("| stage | run (s) | compile (s) |\n|---|---|---|")
+    for name, t, c in rows:
+        print(f"| {name} | {t:.4f} | {c:.1f} |")
 
 
 def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="symmetric",
@@ -49,24 +59,24 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
                                      grav.DEFAULT_CAPACITY[walk])
     layout = tree_layout(positions.shape[0], leaf_size)
     rows = []
-    tree, t, c = _median_time(lambda x, m: build_tree(x, m, h, leaf_size=leaf_size,
+    tree, t, c = time_jitted(lambda x, m: build_tree(x, m, h, leaf_size=leaf_size,
                                                       multipole_order=k.multipole_order),
                               (positions, masses), repeats)
     rows.append(("tree build (+ moments)", t, c))
-    lists, t, c = _median_time(lambda tr, th: grav.interaction_lists(tr, layout, th, walk, cap,
+    lists, t, c = time_jitted(lambda tr, th: grav.interaction_lists(tr, layout, th, walk, cap,
                                                                      mac), (tree, theta), repeats)
     rows.append((f"{walk} walk", t, c))
     slots = grav.slot_arrays(positions, masses, h, tree, layout)
-    local, t, c = _median_time(lambda tr, li: grav.far_field_locals(tr, layout, li, k, walk),
+    local, t, c = time_jitted(lambda tr, li: grav.far_field_locals(tr, layout, li, k, walk),
                                (tree, lists), repeats)
     rows.append(("M2L (far pairs)", t, c))
-    _, t, c = _median_time(lambda lo, tr, sl: grav.evaluate_locals(lo, tr, layout, sl, k, walk),
+    _, t, c = time_jitted(lambda lo, tr, sl: grav.evaluate_locals(lo, tr, layout, sl, k, walk),
                            (local, tree, slots), repeats)
     rows.append(("L2P", t, c))
-    _, t, c = _median_time(lambda sl, li: grav.near_field(sl, layout, li, walk), (slots, lists),
+    _, t, c = time_jitted(lambda sl, li: grav.near_field(sl, layout, li, walk), (slots, lists),
                            repeats)
     rows.append(("P2P (near pairs)", t, c))
-    _, t, c = _median_time(lambda x, m, th: grav.tree_gravity(
+    _, t, c = time_jitted(lambda x, m, th: grav.tree_gravity(
         x, m, h, th, walk=walk, kernel=k, leaf_size=leaf_size, capacity=cap, mac=mac)[:2],
         (positions, masses, theta), repeats)
     rows.append(("full call", t, c))
@@ -100,11 +110,9 @@ def main(argv=None):
             pos, m = rng.uniform(-1, 1, (n, 3)), np.full(n, 1.0 / n)
         rows, info = stage_times(pos, m, theta=a.theta, walk=a.walk, kernel=a.kernel,
                                  order=a.order, repeats=a.repeats)
-        print(f"\n{a.dist} N = {n}, {a.walk} walk, {a.kernel} p = {a.order}, theta = {a.theta}; "
-              f"{info}; JAX {jax.__version__} on {jax.devices()[0].platform}")
-        print("| stage | run (s) | compile (s) |\n|---|---|---|")
-        for name, t, c in rows:
-            print(f"| {name} | {t:.4f} | {c:.1f} |")
+        print_stage_table(f"{a.dist} N = {n}, {a.walk} walk, {a.kernel} p = {a.order}, "
+                          f"theta = {a.theta}; {info}; JAX {jax.__version__} on "
+                          f"{jax.devices()[0].platform}", rows)
 
 
 if __name__ == "__main__":

@@ -11,31 +11,12 @@ from __future__ import annotations
 
 import argparse
 import resource
-import time
 
-import numpy as np
-
-
-def _timed(fn, args, repeats):
-    import jax
-
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    out = compiled(*args)
-    jax.block_until_ready(out)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        ts.append(time.perf_counter() - t0)
-    return out, float(np.median(ts)), compile_s
+from .bench_stages import print_stage_table, time_jitted
 
 
 def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repeats=3):
     """Rows (stage, run s, compile s) for the neutron star of N particles."""
-    import dataclasses
-
     import jax
     import jax.numpy as jnp
 
@@ -58,22 +39,21 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
         cfg = integrator._grow(cfg, bad)
     h = state.h
     rows = []
-    dens, t, c = _timed(lambda x, m, h: sph._density_jit(
+    dens, t, c = time_jitted(lambda x, m, h: sph._density_jit(
         x, m, h, cfg.search_factor, params.h_fact, leaf_size=cfg.leaf_size,
         capacity=cfg.neighbour_capacity), (x, m, h), repeats)
     rows.append(("density + h (tree, walk, Newton)", t, c))
     rho, h_new, omega = dens[0], dens[1], dens[2]
-    _, t, c = _timed(lambda x, v, m, r, hh, o: sph._hydro_jit(
+    _, t, c = time_jitted(lambda x, v, m, r, hh, o: sph._hydro_jit(
         x, v, m, r, hh, o, params, leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity),
         (x, v, m, rho, h_new, omega), repeats)
     rows.append(("hydro forces (tree, walk, pairs)", t, c))
-    _, t, c = _timed(lambda x, m, hh, th: tree_gravity(
+    _, t, c = time_jitted(lambda x, m, hh, th: tree_gravity(
         x, m, hh, th, walk=cfg.walk, kernel=cfg.kernel, leaf_size=cfg.leaf_size,
         capacity=cfg.gravity_capacity, mac=cfg.mac), (x, m, h_new, th), repeats)
     rows.append((f"gravity ({walk}, {kernel} p={order}, theta={theta})", t, c))
-    one = dataclasses.replace(cfg)
-    _, t, c = _timed(lambda st: integrator.run_chunk(st, m, th, params, jnp.asarray(0.0),
-                                                     jnp.asarray(1e30), cfg=one, steps=1),
+    _, t, c = time_jitted(lambda st: integrator.run_chunk(st, m, th, params, jnp.asarray(0.0),
+                                                     jnp.asarray(1e30), cfg=cfg, steps=1),
                      (state,), repeats)
     rows.append(("one full leapfrog step (run_chunk)", t, c))
     return rows
@@ -91,11 +71,8 @@ def main(argv=None):
     for n in a.n:
         rows = step_table(n, walk=a.walk, repeats=a.repeats)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        print(f"\nneutron star N = {n}, float64, JAX {jax.__version__} "
-              f"{jax.devices()[0].platform}; peak RSS so far {rss:.0f} MiB")
-        print("| stage | run (s) | compile (s) |\n|---|---|---|")
-        for name, t, c in rows:
-            print(f"| {name} | {t:.4f} | {c:.1f} |")
+        print_stage_table(f"neutron star N = {n}, float64, JAX {jax.__version__} "
+                          f"{jax.devices()[0].platform}; peak RSS so far {rss:.0f} MiB", rows)
 
 
 if __name__ == "__main__":
