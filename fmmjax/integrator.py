@@ -37,6 +37,7 @@ from . import sph
 from .gravity import DEFAULT_CAPACITY, tree_gravity
 from .kernels import Kernel, get_kernel
 from .scenes import Scene
+from .validation import check_scene
 from .walks import WalkCapacity
 
 __all__ = ["RunConfig", "State", "DIAGNOSTIC_NAMES", "derivatives", "initial_state", "relax",
@@ -198,6 +199,9 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
         raise ValueError(f"t_end must be > 0, got {t_end}")
     if scene.h is None:
         raise ValueError("the scene needs h (smoothing or softening lengths) for the time step")
+    check_scene(scene)
+    if not 0.0 <= theta <= 1.0:
+        raise ValueError(f"theta must lie in [0, 1], got {theta}")
     cfg = RunConfig(hydro=scene.hydro, gravity=scene.gravity, walk=walk,
                     kernel=get_kernel(kernel, order), leaf_size=leaf_size, mac=mac,
                     gravity_capacity=DEFAULT_CAPACITY[walk])

@@ -46,3 +46,19 @@ def check_particles(positions, masses, h=None, theta=None):
     if theta is not None and _concrete(theta) and not (
             0.0 <= float(theta) <= 1.0):
         raise ValueError(f"theta must lie in [0, 1], got {theta}")
+
+
+def check_scene(scene) -> None:
+    """Check a :class:`fmmjax.scenes.Scene` before a run: particle arrays as
+    :func:`check_particles`, velocities of the same shape and finite, h present and > 0, and
+    finite, non-negative damping. Raises ValueError/TypeError naming the field."""
+    x = np.asarray(scene.positions)
+    m = np.asarray(scene.masses)
+    check_particles(x, m, None if scene.h is None else np.asarray(scene.h))
+    v = np.asarray(scene.velocities)
+    if v.shape != x.shape:
+        raise ValueError(f"velocities must have shape {x.shape} to match positions, got {v.shape}")
+    if not np.issubdtype(v.dtype, np.floating) or not np.all(np.isfinite(v)):
+        raise ValueError("velocities must be a finite floating-point array")
+    if not np.isfinite(scene.damping) or scene.damping < 0:
+        raise ValueError(f"damping must be finite and >= 0, got {scene.damping}")
