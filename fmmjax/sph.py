@@ -142,28 +142,39 @@ def solve_density(x, m, slot_valid, h_guess, h_search, pairs, pair_valid, leaf_s
                   h_fact=H_FACT, tol=1e-6, max_iter=50):
     """Newton-Raphson for h_i and rho_i on fixed neighbour pairs (per slot arrays).
 
-    f(h) = rho_sum(h) - m (h_fact/h)^3, f' = drho_sum/dh + 3 m h_fact^3 / h^4; a step is limited
-    to a factor in [0.8, 1.2] (PHANTOM's safeguard) and stops when |dh| / h < tol for every real
+    f(h) = rho_sum(h) - m (h_fact/h)^3, f' = drho_sum/dh + 3 m h_fact^3 / h^4 (the fixed-point step
+    h_fact (m/rho_sum)^(1/3) where f' <= 0); a step is limited to a factor in [0.8, 1.2] (PHANTOM's
+    safeguard); the iteration stops early once an h leaves its search radius and stops when |dh| / h < tol for every real
     particle. Padding slots keep h = 1 and rho = 1."""
     mm = jnp.where(slot_valid, m, 1.0)
 
     def step(state):
-        h, _, it = state
+        h, _, it, _ = state
         rho, drho = _density_sums(h, x, m, slot_valid, pairs, pair_valid, leaf_slots)
         f = rho - mm * (h_fact / h) ** 3
         df = drho + 3.0 * mm * h_fact**3 / h**4
-        h_new = jnp.clip(h - f / df, 0.8 * h, 1.2 * h)
+        # Newton where f' > 0 (always so near the root); where f' <= 0 (a guess far too large
+        # for an edge particle) Newton would step the wrong way, so take the fixed-point step
+        # h = h_fact (m / rho_sum)^(1/3), which always moves toward the root
+        newton = h - f / jnp.where(df > 0, df, 1.0)
+        fixed = h_fact * (mm / jnp.maximum(rho, jnp.finfo(x.dtype).tiny)) ** (1.0 / 3.0)
+        h_new = jnp.clip(jnp.where(df > 0, newton, fixed), 0.8 * h, 1.2 * h)
         h_new = jnp.where(slot_valid, h_new, h)
         change = jnp.max(jnp.where(slot_valid, jnp.abs(h_new - h) / h, 0.0))
-        return h_new, change, it + 1
+        outgrown = jnp.any(slot_valid & (h_new > h_search))
+        return h_new, change, it + 1, outgrown
 
     def cond(state):
-        _, change, it = state
-        return (change > tol) & (it < max_iter)
+        # stop as soon as an h leaves its search radius: its neighbours are incomplete, the
+        # caller redoes the search from this h (iterating on would run h away, e.g. for a lone
+        # outer particle that sees only itself)
+        _, change, it, outgrown = state
+        return (change > tol) & (it < max_iter) & ~outgrown
 
     h0 = jnp.where(slot_valid, h_guess, 1.0)
-    init = (h0, jnp.asarray(jnp.inf, x.dtype), jnp.asarray(0, jnp.int32))
-    h, change, iterations = jax.lax.while_loop(cond, step, init)
+    init = (h0, jnp.asarray(jnp.inf, x.dtype), jnp.asarray(0, jnp.int32),
+            jnp.zeros((), bool))
+    h, change, iterations, _ = jax.lax.while_loop(cond, step, init)
     rho, drho = _density_sums(h, x, m, slot_valid, pairs, pair_valid, leaf_slots)
     rho = jnp.where(slot_valid, rho, 1.0)
     # dh/drho = -h / (3 rho) for h = h_fact (m/rho)^(1/3)

@@ -111,3 +111,15 @@ def test_kernel_normalisation_and_derivative():
     dw = jax.vmap(jax.grad(sph.kernel_w))(jnp.asarray(q[:-1] + 1e-7))
     np.testing.assert_allclose(np.asarray(sph.kernel_dw(jnp.asarray(q[:-1] + 1e-7))), dw,
                                atol=1e-12)
+
+
+def test_edge_particle_with_far_too_large_guess_converges():
+    """neutron_star(500)'s outermost particles start with h = 5.1 where the root is 3.9: there
+    f'(h) < 0 and plain Newton ran h away (to 4.7e4, 'could not size the lists'); the fixed-point
+    fallback converges. h then satisfies h = h_fact (m/rho)^(1/3)."""
+    from fmmjax import scenes
+
+    star = scenes.neutron_star(500)
+    rho, h, _ = sph.density(star.positions, star.masses, star.h)
+    np.testing.assert_allclose(h, sph.H_FACT * (star.masses / rho) ** (1 / 3), rtol=1e-5)
+    assert float(jnp.max(h)) < 5.0
