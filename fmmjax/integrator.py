@@ -41,7 +41,7 @@ from .validation import check_scene
 from .walks import WalkCapacity
 
 __all__ = ["RunConfig", "State", "DIAGNOSTIC_NAMES", "derivatives", "initial_state", "relax",
-           "run_chunk", "simulate"]
+           "run_chunk", "simulate", "simulate_batch", "batch_mesh"]
 
 DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "net_force", "e_kin",
                     "e_therm", "e_pot")
@@ -284,3 +284,134 @@ def relax(scene: Scene, t_relax: float, *, damping: float | None = None, theta: 
     relaxed = scene.replace(positions=x, velocities=np.zeros_like(x), h=np.asarray(state.h),
                             damping=0.0, name=scene.name + " (relaxed)")
     return relaxed, diag
+
+
+# --------------------------------------------------------------------------------------------
+# batches: one compiled, vmapped program over runs of equal N (theta values, realisations)
+
+def batch_mesh(devices=None):
+    """A one-axis ``jax.sharding.Mesh`` named "batch" over ``devices`` (default: all)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return jax.sharding.Mesh(np.asarray(devices), ("batch",))
+
+
+@functools.lru_cache(maxsize=None)
+def _batched_programs(cfg: RunConfig, steps: int, mesh):
+    """(initial, chunk) jitted programs vmapped over a leading batch axis of every argument but
+    t_end; with a mesh, each device runs the vmapped program on its slice (``jax.shard_map``):
+    the members never communicate, so the split changes nothing but where they run."""
+
+    def initial(x, v, m, h, theta, params):
+        return jax.vmap(functools.partial(initial_state, cfg=cfg))(x, v, m, h, theta, params)
+
+    def chunk(state, m, theta, params, damping, t_end):
+        member = functools.partial(run_chunk, cfg=cfg, steps=steps)
+        return jax.vmap(member, in_axes=(0, 0, 0, 0, 0, None))(state, m, theta, params,
+                                                               damping, t_end)
+
+    if mesh is not None and mesh.size > 1:
+        spec = jax.sharding.PartitionSpec("batch")
+        initial = jax.shard_map(initial, mesh=mesh, in_specs=spec, out_specs=spec,
+                                check_vma=False)
+        chunk = jax.shard_map(chunk, mesh=mesh, in_specs=(spec,) * 5
+                              + (jax.sharding.PartitionSpec(),), out_specs=spec,
+                              check_vma=False)
+    return jax.jit(initial), jax.jit(chunk)
+
+
+def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
+                   kernel: str = "symmetric", order: int = 3, leaf_size: int = 10,
+                   mac: str = "source", steps_per_chunk: int = 64, mesh=None,
+                   progress: bool = True, dtype=jnp.float64):
+    """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
+    jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
+    pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
+    devices; B is padded to a multiple of the device count by repeating the last member (the
+    copies are dropped).
+
+    Every member has its own global dt; the chunk loop runs until every member reached t_end
+    (a member that has arrived takes dt = 0 steps, which change nothing and are dropped). If
+    any member overflows a list or outgrows its search radius, the chunk is redone for all with
+    more room. Returns (final States stacked (B, ...), list of B diagnostics dicts as from
+    :func:`simulate`)."""
+    scenes = list(scenes)
+    if not scenes:
+        raise ValueError("simulate_batch needs at least one scene")
+    if t_end <= 0:
+        raise ValueError(f"t_end must be > 0, got {t_end}")
+    first = scenes[0]
+    for s in scenes:
+        check_scene(s)
+        if s.h is None:
+            raise ValueError(f"scene {s.name!r} needs h for the time step")
+        if s.n != first.n or s.hydro != first.hydro or s.gravity != first.gravity:
+            raise ValueError("simulate_batch: every scene needs the same N and physics switches "
+                             f"({first.name!r}: N={first.n}; {s.name!r}: N={s.n})")
+    b = len(scenes)
+    thetas = np.broadcast_to(np.asarray(theta, float), (b,))
+    if np.any((thetas < 0) | (thetas > 1)):
+        raise ValueError(f"theta must lie in [0, 1], got {thetas}")
+    n_dev = 1 if mesh is None else mesh.size
+    b_pad = -(-b // n_dev) * n_dev
+    members = scenes + [scenes[-1]] * (b_pad - b)
+    thetas = np.concatenate([thetas, np.full(b_pad - b, thetas[-1])])
+
+    def stack(get):
+        return jnp.asarray(np.stack([np.asarray(get(s), float) for s in members]), dtype)
+
+    x0, v0 = stack(lambda s: s.positions), stack(lambda s: s.velocities)
+    m, h0 = stack(lambda s: s.masses), stack(lambda s: np.broadcast_to(s.h, (s.n,)))
+    params = jax.tree.map(lambda *p: jnp.asarray(np.asarray(p, float), dtype),
+                          *[s.params for s in members])
+    damping = stack(lambda s: s.damping)
+    theta_arr = jnp.asarray(thetas, dtype)
+    t_end_arr = jnp.asarray(t_end, dtype)
+    if mesh is not None and mesh.size > 1:
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+        x0, v0, m, h0, params, damping, theta_arr = jax.device_put(
+            (x0, v0, m, h0, params, damping, theta_arr), sharding)
+    cfg = RunConfig(hydro=first.hydro, gravity=first.gravity, walk=walk,
+                    kernel=get_kernel(kernel, order), leaf_size=leaf_size, mac=mac,
+                    gravity_capacity=DEFAULT_CAPACITY[walk])
+
+    for _ in range(8):
+        initial, _chunk = _batched_programs(cfg, steps_per_chunk, mesh)
+        state, diag0, bad = initial(x0, v0, m, h0, theta_arr, params)
+        bad = np.asarray(bad).any(axis=0)
+        if not bad.any():
+            break
+        cfg = _grow(cfg, bad)
+    else:
+        raise RuntimeError("fmmjax.simulate_batch: could not size the lists for the first step")
+    diag0 = _to_numpy(diag0)
+    diags = [{k: diag0[k][i][None] for k in DIAGNOSTIC_NAMES} for i in range(b)]
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=float(t_end), unit="t", desc=f"batch of {b} x {first.name}")
+    t_min = 0.0
+    while t_min < t_end * (1 - 1e-12):
+        for _ in range(8):
+            _, chunk = _batched_programs(cfg, steps_per_chunk, mesh)
+            new_state, chunk_diag, bad = chunk(state, m, theta_arr, params, damping, t_end_arr)
+            bad = np.asarray(bad).any(axis=0)
+            if not bad.any():
+                break
+            cfg = _grow(cfg, bad)
+        else:
+            raise RuntimeError("fmmjax.simulate_batch: lists kept overflowing; see RunConfig")
+        chunk_diag = _to_numpy(chunk_diag)
+        for i in range(b):
+            keep = chunk_diag["dt"][i] > 0
+            diags[i] = {k: np.concatenate([diags[i][k], chunk_diag[k][i][keep]])
+                        for k in DIAGNOSTIC_NAMES}
+        state = new_state
+        t_new = float(np.min(np.asarray(state.t)[:b]))
+        if bar is not None:
+            bar.update(t_new - t_min)
+        t_min = t_new
+    if bar is not None:
+        bar.close()
+    state = jax.tree.map(lambda a: a[:b], state)
+    return state, diags
