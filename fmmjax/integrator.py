@@ -172,6 +172,20 @@ def _to_numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
 
+# run configurations grown after a problem, remembered per (N, starting configuration) so the
+# next run of the same shape starts with enough room instead of redoing its chunks again
+_LEARNED_CONFIG: dict = {}
+
+
+def _learned(cfg: RunConfig, n: int) -> RunConfig:
+    return _LEARNED_CONFIG.get((n, cfg), cfg)
+
+
+def _remember(start: RunConfig, n: int, cfg: RunConfig) -> None:
+    if cfg != start:
+        _LEARNED_CONFIG[(n, start)] = cfg
+
+
 def _grow(cfg: RunConfig, bad) -> RunConfig:
     g, nb, hb = (bool(b) for b in bad)
     changes = {}
@@ -205,6 +219,8 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     cfg = RunConfig(hydro=scene.hydro, gravity=scene.gravity, walk=walk,
                     kernel=get_kernel(kernel, order), leaf_size=leaf_size, mac=mac,
                     gravity_capacity=DEFAULT_CAPACITY[walk])
+    start_cfg = cfg
+    cfg = _learned(start_cfg, scene.n)
     m = jnp.asarray(scene.masses, dtype)
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
     theta = jnp.asarray(theta, dtype)
@@ -246,6 +262,7 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
             cfg = _grow(cfg, bad)
         else:
             raise RuntimeError("fmmjax.simulate: lists kept overflowing; see RunConfig")
+        _remember(start_cfg, scene.n, cfg)
         chunk_diag = _to_numpy(chunk_diag)
         keep = chunk_diag["dt"] > 0
         diags = {k: np.concatenate([diags[k], chunk_diag[k][keep]]) for k in DIAGNOSTIC_NAMES}
@@ -373,6 +390,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     cfg = RunConfig(hydro=first.hydro, gravity=first.gravity, walk=walk,
                     kernel=get_kernel(kernel, order), leaf_size=leaf_size, mac=mac,
                     gravity_capacity=DEFAULT_CAPACITY[walk])
+    start_cfg = cfg
+    cfg = _learned(start_cfg, first.n)
 
     for _ in range(8):
         initial, _chunk = _batched_programs(cfg, steps_per_chunk, mesh)
@@ -401,6 +420,7 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
             cfg = _grow(cfg, bad)
         else:
             raise RuntimeError("fmmjax.simulate_batch: lists kept overflowing; see RunConfig")
+        _remember(start_cfg, first.n, cfg)
         chunk_diag = _to_numpy(chunk_diag)
         for i in range(b):
             keep = chunk_diag["dt"][i] > 0
