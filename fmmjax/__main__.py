@@ -1,4 +1,4 @@
-"""Command line: ``python -m fmmjax pairs`` | ``python -m fmmjax stability`` |
+"""Command line: ``python -m fmmjax drift`` (``--help``) | ``python -m fmmjax pairs`` | ``python -m fmmjax stability`` |
 ``python -m fmmjax bench derivatives|gravity|stages|momentum|step`` (each bench but
 ``derivatives`` has its own options: ``python -m fmmjax bench gravity --help``)."""
 from __future__ import annotations
@@ -11,6 +11,10 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     own_options = {"gravity": "bench_gravity", "stages": "bench_stages",
                    "momentum": "bench_momentum", "step": "bench_step"}
+    if argv and argv[0] == "drift":
+        from .drift_report import main as drift_main
+
+        return drift_main(argv[1:]) or 0
     if argv and argv[0] == "stability":
         from .stability import main as stability_main
 

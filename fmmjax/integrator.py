@@ -339,7 +339,8 @@ def _batched_programs(cfg: RunConfig, steps: int, mesh):
 def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                    kernel: str = "symmetric", order: int = 3, leaf_size: int = 10,
                    mac: str = "source", steps_per_chunk: int = 64, mesh=None,
-                   progress: bool = True, dtype=jnp.float64):
+                   progress: bool = True, checkpoint: str | os.PathLike | None = None,
+                   dtype=jnp.float64):
     """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
     jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
     pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
@@ -349,8 +350,9 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     Every member has its own global dt; the chunk loop runs until every member reached t_end
     (a member that has arrived takes dt = 0 steps, which change nothing and are dropped). If
     any member overflows a list or outgrows its search radius, the chunk is redone for all with
-    more room. Returns (final States stacked (B, ...), list of B diagnostics dicts as from
-    :func:`simulate`)."""
+    more room. With ``checkpoint`` (a .npz path) the batch is saved after every chunk and an
+    existing checkpoint is resumed, as in :func:`simulate`. Returns (final States stacked
+    (B, ...), list of B diagnostics dicts as from :func:`simulate`)."""
     scenes = list(scenes)
     if not scenes:
         raise ValueError("simulate_batch needs at least one scene")
@@ -393,23 +395,35 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     start_cfg = cfg
     cfg = _learned(start_cfg, first.n)
 
-    for _ in range(8):
-        initial, _chunk = _batched_programs(cfg, steps_per_chunk, mesh)
-        state, diag0, bad = initial(x0, v0, m, h0, theta_arr, params)
-        bad = np.asarray(bad).any(axis=0)
-        if not bad.any():
-            break
-        cfg = _grow(cfg, bad)
+    if checkpoint is not None and os.path.exists(checkpoint):
+        saved = np.load(checkpoint, allow_pickle=False)
+        if saved["state_x"].shape != (b_pad,) + x0.shape[1:]:
+            raise ValueError(f"checkpoint {checkpoint} holds another batch shape")
+        state = State(*(jnp.asarray(saved[f"state_{f}"]) for f in State._fields))
+        if mesh is not None and mesh.size > 1:
+            state = jax.device_put(state, sharding)
+        diags = [{k: saved[f"diag_{k}_{i}"] for k in DIAGNOSTIC_NAMES} for i in range(b)]
     else:
-        raise RuntimeError("fmmjax.simulate_batch: could not size the lists for the first step")
-    diag0 = _to_numpy(diag0)
-    diags = [{k: diag0[k][i][None] for k in DIAGNOSTIC_NAMES} for i in range(b)]
+        for _ in range(8):
+            initial, _chunk = _batched_programs(cfg, steps_per_chunk, mesh)
+            state, diag0, bad = initial(x0, v0, m, h0, theta_arr, params)
+            bad = np.asarray(bad).any(axis=0)
+            if not bad.any():
+                break
+            cfg = _grow(cfg, bad)
+        else:
+            raise RuntimeError("fmmjax.simulate_batch: could not size the lists for the first "
+                               "step")
+        diag0 = _to_numpy(diag0)
+        diags = [{k: diag0[k][i][None] for k in DIAGNOSTIC_NAMES} for i in range(b)]
 
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=float(t_end), unit="t", desc=f"batch of {b} x {first.name}")
-    t_min = 0.0
+    t_min = float(np.min(np.asarray(state.t)[:b]))
+    if bar is not None:
+        bar.update(t_min)
     while t_min < t_end * (1 - 1e-12):
         for _ in range(8):
             _, chunk = _batched_programs(cfg, steps_per_chunk, mesh)
@@ -427,6 +441,10 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
             diags[i] = {k: np.concatenate([diags[i][k], chunk_diag[k][i][keep]])
                         for k in DIAGNOSTIC_NAMES}
         state = new_state
+        if checkpoint is not None:
+            np.savez(checkpoint, **{f"state_{f}": np.asarray(getattr(state, f))
+                                    for f in State._fields},
+                     **{f"diag_{k}_{i}": d[k] for i, d in enumerate(diags) for k in d})
         t_new = float(np.min(np.asarray(state.t)[:b]))
         if bar is not None:
             bar.update(t_new - t_min)

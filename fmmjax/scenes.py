@@ -140,11 +140,17 @@ def neutron_star(n_particles: int, *, radius: float = 10.0, mass: float = 1.0,
 
 def white_dwarf(n_particles: int, *, stretch: float = 600.0, mass: float = 1.0,
                 seed: int = 0) -> Scene:
-    """Section 6's white dwarf: the neutron star stretched 600x in radius (R = 6000 km), with
-    gamma = 5/3 (the n = 1 density profile and K of the stretched star; the paper's construction)."""
-    ns = polytrope(n_particles, 1.0, mass=mass, radius=10.0 * stretch, gamma=5.0 / 3.0,
-                   seed=seed, name="white dwarf")
-    return ns
+    """Section 6's white dwarf: the neutron star stretched 600x in radius (R = 6000 km, the same
+    particles and n = 1 density profile), with gamma = 5/3. K is chosen so that the central
+    pressure is the stretched n = 1 star's, K_5/3 = K_1 rho_c^(1/3) (P = K_1 rho^2 of the
+    stretched star at the centre): the profile is then near, not exactly at, equilibrium for
+    gamma = 5/3. (Keeping the n = 1 K with gamma = 5/3, as before, is dimensionally a different
+    star: its pressure was ~1e4 times too high and it exploded.)"""
+    star = polytrope(n_particles, 1.0, mass=mass, radius=10.0 * stretch, gamma=5.0 / 3.0,
+                     seed=seed, name="white dwarf")
+    k53 = star.meta["K"] * star.meta["rho_c"] ** (1.0 / 3.0)
+    return star.replace(params=star.params._replace(K=float(k53)),
+                        meta=dict(star.meta, K=k53, stretch=stretch))
 
 
 def plummer(n_particles: int, *, seed: int = 0, cut: float = 30.0, virial: bool = True) -> Scene:
