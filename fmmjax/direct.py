@@ -99,9 +99,9 @@ def direct_gravity(positions, masses, h=None, *, block: int = 256):
     Returns accelerations (N, 3) and potentials (N,) (negative; self pair excluded).
     Memory O(N * block). jit-able and differentiable in positions and masses.
     """
+    check_particles(positions, masses, h)  # before jnp.asarray, which compiles a conversion
     positions = jnp.asarray(positions)
     masses = jnp.asarray(masses)
-    check_particles(positions, masses, h)
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
     return _direct(positions, masses, h, block=min(block, positions.shape[0]))

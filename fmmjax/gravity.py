@@ -31,7 +31,7 @@ from .direct import direct_gravity, pair_interaction_r2
 from .kernels import Kernel, get_kernel
 from .tree import (DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, from_slots, to_slots,
                    tree_layout)
-from .validation import check_particles
+from .validation import check_options, check_particles
 from .walks import MACS, InteractionLists, WalkCapacity, mutual_walk, phantom_walk
 
 __all__ = ["gravity", "direct_gravity", "tree_gravity", "WALKS", "DEFAULT_CAPACITY"]
@@ -271,17 +271,17 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     retry is impossible and an overflow raises at run time instead. Pass ``capacity`` (from a
     previous overflow message) to avoid the retry.
     """
-    if walk not in WALKS:
-        raise ValueError(f"walk must be one of {WALKS}, got {walk!r}")
+    # every check before the first jnp call (jnp.asarray itself compiles a conversion)
+    check_options(leaf_size=leaf_size, walk=walk, walks=WALKS)
     if mac not in MACS:
         raise ValueError(f"mac must be one of {MACS}, got {mac!r}")
     if walk == "mutual" and mac != "source":
         raise ValueError("mac applies to walk='phantom' only (the mutual walk uses "
                          "theta r > s_a + s_b)")
-    positions = jnp.asarray(positions)
-    masses = jnp.asarray(masses)
     check_particles(positions, masses, h, theta)
     k = get_kernel(kernel, order)
+    positions = jnp.asarray(positions)
+    masses = jnp.asarray(masses)
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
     key = (walk, positions.shape[0], leaf_size, k, mac)

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from .tree import DEFAULT_LEAF_SIZE, build_tree, from_slots, to_slots, tree_layout
+from .validation import check_density_inputs, check_hydro_inputs, check_options
 from .walks import WalkCapacity, mutual_walk
 
 __all__ = ["H_FACT", "SPHParams", "DensityResult", "kernel_w", "kernel_dw", "neighbour_pairs",
@@ -248,7 +249,12 @@ def density(positions, masses, h_guess, *, h_fact: float = H_FACT, search_factor
     """Densities rho (N,), smoothing lengths h (N,) with h = h_fact (m/rho)^(1/3) and the grad-h
     terms Omega (N,), from a first guess of h. Neighbour candidates are searched within
     2 * search_factor * h_guess; if a solved h exceeds that, or a list overflows, the search is
-    redone with more room (a recompile for a list overflow); no result is clamped."""
+    redone with more room (a recompile for a list overflow); no result is clamped.
+
+    Inputs are validated first (:func:`fmmjax.validation.check_density_inputs`: ValueError or
+    TypeError naming the argument, before anything is compiled)."""
+    check_density_inputs(positions, masses, h_guess, h_fact, search_factor)
+    check_options(leaf_size=leaf_size)
     positions = jnp.asarray(positions)
     masses = jnp.asarray(masses, positions.dtype)
     h_guess = jnp.broadcast_to(jnp.asarray(h_guess, positions.dtype), masses.shape)
@@ -273,7 +279,10 @@ def density(positions, masses, h_guess, *, h_fact: float = H_FACT, search_factor
 def hydro_accelerations(positions, velocities, masses, rho, h, omega, params: SPHParams, *,
                         leaf_size: int = DEFAULT_LEAF_SIZE, capacity: WalkCapacity | None = None):
     """Pressure and viscosity accelerations (N, 3) and signal speeds (N,) for given rho, h,
-    Omega (from :func:`density`)."""
+    Omega (from :func:`density`). Inputs are validated first
+    (:func:`fmmjax.validation.check_hydro_inputs`, errors naming the argument)."""
+    check_hydro_inputs(positions, velocities, masses, rho, h, omega, params)
+    check_options(leaf_size=leaf_size)
     positions = jnp.asarray(positions)
     capacity = capacity or WalkCapacity(64, 64, 128)
     for _ in range(8):

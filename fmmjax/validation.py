@@ -1,57 +1,163 @@
 """Input checks shared by the public entry points: clear errors before any work is done.
 
-Shapes, dtypes, finiteness, mass sign, h > 0 and theta in [0, 1] are checked on concrete
-arrays; under ``jit`` (tracers) only the static properties (shapes, dtypes) can be checked.
-Nothing is clamped.
+Every check runs in numpy/Python on the arguments as given, before anything is traced or
+compiled, and the message names the argument. Shapes, dtypes, finiteness, mass sign, h > 0 and
+theta in [0, 1] are checked on concrete arrays; under ``jit`` (tracers) only the static
+properties (shapes, dtypes) can be checked, and :func:`checked_gravity` adds
+``jax.experimental.checkify`` checks for values that only appear during a run. Nothing is
+clamped.
 """
 from __future__ import annotations
+
+import numbers
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["check_particles"]
+__all__ = ["check_particles", "check_options", "check_scene", "check_sph_params",
+           "check_density_inputs", "check_hydro_inputs", "checked_gravity"]
 
 
 def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def check_particles(positions, masses, h=None, theta=None):
-    """Raise ValueError/TypeError naming the bad argument (see the module docstring)."""
-    if positions.ndim != 2 or positions.shape[-1] != 3:
-        raise ValueError(f"positions must have shape (N, 3), got {positions.shape}")
-    if masses.shape != positions.shape[:1]:
-        raise ValueError(f"masses must have shape ({positions.shape[0]},) to match positions, "
-                         f"got {masses.shape}")
-    if not jnp.issubdtype(positions.dtype, jnp.floating):
-        raise TypeError(f"positions must be a floating-point array, got {positions.dtype}")
-    if not jnp.issubdtype(masses.dtype, jnp.floating):
-        raise TypeError(f"masses must be a floating-point array, got {masses.dtype}")
-    if h is not None and jnp.shape(h) not in ((), masses.shape):
-        raise ValueError(f"h must be a scalar or have shape {masses.shape}, got {jnp.shape(h)}")
+def _values(x):
+    """numpy view of a concrete array (no device computation, so nothing is compiled)."""
+    return np.asarray(x)
+
+
+def _host(x):
+    """Python sequences become numpy arrays (so shape and dtype can be read without jnp, which
+    would compile a conversion); jax and numpy arrays and tracers pass through."""
+    if x is None or isinstance(x, (jax.Array, np.ndarray, np.generic, jax.core.Tracer)):
+        return x
+    return np.asarray(x)
+
+
+def check_particles(positions, masses, h=None, theta=None, *, h_name: str = "h"):
+    """Check positions (N, 3) floating, N >= 1, finite; masses (N,) floating, finite, >= 0;
+    h (``h_name`` in messages) None, a scalar or (N,), finite and > 0; theta in [0, 1].
+    Raises ValueError (values, shapes) or TypeError (dtypes) naming the bad argument. Call it
+    on the arguments as given (before ``jnp.asarray``, which compiles a conversion)."""
+    positions, masses, h = _host(positions), _host(masses), _host(h)
+    shape = jnp.shape(positions)
+    if len(shape) != 2 or shape[-1] != 3:
+        raise ValueError(f"positions must have shape (N, 3), got {shape}")
+    if shape[0] < 1:
+        raise ValueError("positions must hold at least one particle, got N = 0")
+    if jnp.shape(masses) != shape[:1]:
+        raise ValueError(f"masses must have shape ({shape[0]},) to match positions, "
+                         f"got {jnp.shape(masses)}")
+    if not jnp.issubdtype(jnp.result_type(positions), jnp.floating):
+        raise TypeError(f"positions must be a floating-point array, got "
+                        f"{jnp.result_type(positions)}")
+    if not jnp.issubdtype(jnp.result_type(masses), jnp.floating):
+        raise TypeError(f"masses must be a floating-point array, got {jnp.result_type(masses)}")
+    if h is not None and jnp.shape(h) not in ((), shape[:1]):
+        raise ValueError(f"{h_name} must be a scalar or have shape ({shape[0]},), got "
+                         f"{jnp.shape(h)}")
     # value checks, in numpy, on whatever is concrete (each array may be traced on its own, e.g.
     # under jax.grad with respect to the masses only; numpy keeps a check on a closed-over
     # constant from being staged into an outer jit)
-    if _concrete(positions) and not np.all(np.isfinite(np.asarray(positions))):
+    if _concrete(positions) and not np.all(np.isfinite(_values(positions))):
         raise ValueError("positions contain NaN or inf")
     if _concrete(masses):
-        m = np.asarray(masses)
+        m = _values(masses)
         if not np.all(np.isfinite(m)) or np.any(m < 0):
             raise ValueError("masses must be finite and >= 0")
     if h is not None and _concrete(h):
-        hv = np.asarray(h)
+        hv = _values(h)
+        if not np.issubdtype(hv.dtype, np.number) or np.issubdtype(hv.dtype, np.complexfloating):
+            raise TypeError(f"{h_name} must be a real array, got {hv.dtype}")
         if not np.all(np.isfinite(hv)) or np.any(hv <= 0):
-            raise ValueError("h must be finite and > 0")
-    if theta is not None and _concrete(theta) and not (
-            0.0 <= float(theta) <= 1.0):
-        raise ValueError(f"theta must lie in [0, 1], got {theta}")
+            raise ValueError(f"{h_name} must be finite and > 0")
+    if theta is not None and _concrete(theta):
+        t = float(np.asarray(theta))
+        if not 0.0 <= t <= 1.0:  # also false for NaN
+            raise ValueError(f"theta must lie in [0, 1], got {theta}")
+
+
+def _positive_int(value, name):
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+
+
+def check_options(*, leaf_size=None, walk=None, walks=None, kernel=None, order=None):
+    """Static options of the tree solvers: leaf_size int >= 1, walk in ``walks``, kernel name
+    and order (through :func:`fmmjax.kernels.get_kernel`). Raises ValueError naming them."""
+    if leaf_size is not None:
+        _positive_int(leaf_size, "leaf_size")
+    if walk is not None and walks is not None and walk not in walks:
+        raise ValueError(f"walk must be one of {walks}, got {walk!r}")
+    if kernel is not None:
+        from .kernels import get_kernel
+
+        get_kernel(kernel, order)
+
+
+def check_sph_params(params) -> None:
+    """SPH parameters: K >= 0, gamma >= 1, alpha_av >= 0, beta_av >= 0, h_fact > 0, all
+    finite (checked where concrete). Raises ValueError naming the field."""
+    rules = {"K": lambda v: v >= 0, "gamma": lambda v: v >= 1, "alpha_av": lambda v: v >= 0,
+             "beta_av": lambda v: v >= 0, "h_fact": lambda v: v > 0}
+    text = {"K": ">= 0", "gamma": ">= 1", "alpha_av": ">= 0", "beta_av": ">= 0",
+            "h_fact": "> 0"}
+    for name, rule in rules.items():
+        value = getattr(params, name)
+        if not _concrete(value):
+            continue
+        v = np.asarray(value)
+        if v.shape != () or not np.isfinite(v) or not rule(float(v)):
+            raise ValueError(f"params.{name} must be a finite scalar {text[name]}, got {value!r}")
+
+
+def _check_per_particle(x, n, name, positive=False, vector=False):
+    shape = (n, 3) if vector else (n,)
+    if jnp.shape(x) != shape:
+        raise ValueError(f"{name} must have shape {shape} to match positions, got {jnp.shape(x)}")
+    if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
+        raise TypeError(f"{name} must be a floating-point array, got {jnp.result_type(x)}")
+    if _concrete(x):
+        v = _values(x)
+        if not np.all(np.isfinite(v)) or (positive and np.any(v <= 0)):
+            raise ValueError(f"{name} must be finite" + (" and > 0" if positive else ""))
+
+
+def check_density_inputs(positions, masses, h_guess, h_fact, search_factor) -> None:
+    """Inputs of :func:`fmmjax.sph.density`: positions/masses as :func:`check_particles`,
+    h_guess a scalar or (N,), finite and > 0, h_fact > 0 and search_factor >= 1 (finite)."""
+    check_particles(positions, masses, h_guess, h_name="h_guess")
+    for name, value, low, text in (("h_fact", h_fact, 0.0, "> 0"),
+                                   ("search_factor", search_factor, 1.0, ">= 1")):
+        if _concrete(value):
+            v = float(np.asarray(value))
+            if not np.isfinite(v) or v < low or (low == 0.0 and v == 0.0):
+                raise ValueError(f"{name} must be finite and {text}, got {value!r}")
+
+
+def check_hydro_inputs(positions, velocities, masses, rho, h, omega, params) -> None:
+    """Inputs of :func:`fmmjax.sph.hydro_accelerations`: positions/masses as
+    :func:`check_particles`, velocities (N, 3) finite, rho (N,) > 0, h (N,) > 0, omega (N,)
+    finite and > 0 (the grad-h term divides), params as :func:`check_sph_params`."""
+    check_particles(positions, masses)
+    positions = _host(positions)
+    velocities, rho, h, omega = (_host(a) for a in (velocities, rho, h, omega))
+    n = jnp.shape(positions)[0]
+    _check_per_particle(velocities, n, "velocities", vector=True)
+    _check_per_particle(rho, n, "rho", positive=True)
+    _check_per_particle(h, n, "h", positive=True)
+    _check_per_particle(omega, n, "omega", positive=True)
+    check_sph_params(params)
 
 
 def check_scene(scene) -> None:
     """Check a :class:`fmmjax.scenes.Scene` before a run: particle arrays as
-    :func:`check_particles`, velocities of the same shape and finite, h present and > 0, and
-    finite, non-negative damping. Raises ValueError/TypeError naming the field."""
+    :func:`check_particles`, velocities of the same shape and finite, h present and > 0,
+    finite, non-negative damping, and for SPH scenes the parameters (:func:`check_sph_params`)
+    with gamma > 1 (the thermal energy m K rho^(gamma-1) / (gamma-1) of the diagnostics).
+    Raises ValueError/TypeError naming the field."""
     x = np.asarray(scene.positions)
     m = np.asarray(scene.masses)
     check_particles(x, m, None if scene.h is None else np.asarray(scene.h))
@@ -62,3 +168,35 @@ def check_scene(scene) -> None:
         raise ValueError("velocities must be a finite floating-point array")
     if not np.isfinite(scene.damping) or scene.damping < 0:
         raise ValueError(f"damping must be finite and >= 0, got {scene.damping}")
+    if scene.hydro:
+        check_sph_params(scene.params)
+        if not float(scene.params.gamma) > 1.0:
+            raise ValueError(f"params.gamma must be > 1 for a run (the thermal energy divides "
+                             f"by gamma - 1), got {scene.params.gamma}")
+
+
+def _gravity_with_checks(positions, masses, h=None, **kwargs):
+    from jax.experimental import checkify
+
+    from .gravity import gravity
+
+    checkify.check(jnp.all(jnp.isfinite(positions)), "fmmjax: positions contain NaN or inf")
+    checkify.check(jnp.all(jnp.isfinite(masses) & (masses >= 0)),
+                   "fmmjax: masses must be finite and >= 0")
+    if h is not None:
+        checkify.check(jnp.all(jnp.isfinite(h) & (h > 0)), "fmmjax: h must be finite and > 0")
+    acc, phi = gravity(positions, masses, h, **kwargs)
+    checkify.check(jnp.all(jnp.isfinite(acc)) & jnp.all(jnp.isfinite(phi)),
+                   "fmmjax: gravity produced NaN or inf from finite input")
+    return acc, phi
+
+
+def checked_gravity(positions, masses, h=None, **kwargs):
+    """:func:`fmmjax.gravity` with ``jax.experimental.checkify`` value checks that also work on
+    traced values (inside ``jit``, ``scan``): positions finite, masses finite and >= 0, h finite
+    and > 0, and the result finite. Returns (checkify.Error, (acc (N, 3), phi (N,))); call
+    ``err.throw()`` (outside jit) or ``err.get()`` to see a failed check."""
+    from jax.experimental import checkify
+
+    return checkify.checkify(lambda x, m, hh: _gravity_with_checks(x, m, hh, **kwargs))(
+        positions, masses, h)
