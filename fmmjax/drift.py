@@ -149,11 +149,16 @@ def fit_power_law(x, y):
 
 
 def random_walk_prediction(F, M, dt, T):
-    """Eq. (37)-(38): rms centre-of-mass displacement and velocity after time T of kicks of
-    random direction, magnitude uniform in [0, F], one per step dt, on a mass M."""
+    """rms centre-of-mass displacement and velocity after time T of kicks of random direction,
+    magnitude uniform in [0, F], one per step dt, on a mass M.
+
+    Returns (r_eq37, v_eq38, r_integrated): the paper's (37) r = (F/M) sqrt(dt/3) T^(3/2), its
+    (38) v = (F/M) sqrt(dt/3) T^(1/2), and the displacement that integrating that velocity gives,
+    <r^2> = D int_0^T int_0^T min(t, t') dt dt' = D T^3 / 3 with D = <v^2>/T = F^2 dt / (3 M^2),
+    i.e. r = (F/M) sqrt(dt/9) T^(3/2): (37) is sqrt(3) larger (it takes <r^2> = <v^2> T^2)."""
     amp = F / M * np.sqrt(dt / 3.0)
     T = np.asarray(T, float)
-    return amp * T**1.5, amp * T**0.5
+    return amp * T**1.5, amp * T**0.5, amp / np.sqrt(3.0) * T**1.5
 
 
 def synthetic_kicks(key, F, M, dt, steps: int, realisations: int = 2000):

@@ -213,7 +213,7 @@ def paper_report(results: dict, out: Path) -> str:
     late = ts >= ts[-1] / 10
     a_syn, a_syn_err, _ = fit_power_law(ts[late], r_syn[late])
     b_syn, b_syn_err, _ = fit_power_law(ts[late], v_syn[late])
-    pred_r, pred_v = random_walk_prediction(F_eff, mass, dt_mean, t)
+    pred_r, pred_v, pred_r_int = random_walk_prediction(F_eff, mass, dt_mean, t)
     # the force autocorrelation: independent kicks (the assumption of eq. 36) have none
     fvec = np.concatenate([r["net_force"][1:] for r in ens[:1]])
     fc = fvec - fvec.mean(0)
@@ -224,6 +224,7 @@ def paper_report(results: dict, out: Path) -> str:
         ax1.loglog(t, d_rms, label=f"SPH ensemble ({len(ens)} runs): T^{a_d:.2f}")
         ax1.loglog(ts, r_syn, "--", label=f"synthetic kicks: T^{a_syn:.2f}")
         ax1.loglog(t, pred_r, ":", label="eq. (37)")
+        ax1.loglog(t, pred_r_int, "-.", label="integrated (37)/sqrt(3)")
         ax2.loglog(t, v_rms, label=f"SPH ensemble: T^{a_v:.2f}")
         ax2.loglog(ts, v_syn, "--", label=f"synthetic kicks: T^{b_syn:.2f}")
         ax2.loglog(t, pred_v, ":", label="eq. (38)")
@@ -238,14 +239,17 @@ def paper_report(results: dict, out: Path) -> str:
     extrap = d_rms[-1] * (PAPER_T / t[-1]) ** a_d
     lines += [f"### Eq. (37)-(38): the random walk with memory (N = {ens[0]['n']}, "
               f"{len(ens)} realisations, theta = 0.5, phantom walk, stepwise kernel)", "",
-              "| quantity | SPH ensemble | synthetic kicks (F_eff, mean dt) | eq. (37)/(38) |",
-              "|---|---|---|---|",
+              "| quantity | SPH ensemble | synthetic kicks (F_eff, mean dt) | eq. (37)/(38) | "
+              "integrated |",
+              "|---|---|---|---|---|",
               f"| exponent of rms displacement (t >= T/10) | {a_d:.3f} +- {a_d_err:.3f} | "
-              f"{a_syn:.3f} +- {a_syn_err:.3f} | 1.5 |",
+              f"{a_syn:.3f} +- {a_syn_err:.3f} | 1.5 | 1.5 |",
               f"| exponent of rms COM velocity | {a_v:.3f} +- {a_v_err:.3f} | "
-              f"{b_syn:.3f} +- {b_syn_err:.3f} | 0.5 |",
+              f"{b_syn:.3f} +- {b_syn_err:.3f} | 0.5 | 0.5 |",
               f"| rms displacement at T = {t[-1]:.4g} [km] | {d_rms[-1]:.3g} | {r_syn[-1]:.3g} | "
-              f"{pred_r[-1]:.3g} |",
+              f"{pred_r[-1]:.3g} | {pred_r_int[-1]:.3g} |",
+              f"| rms COM velocity at T | {v_rms[-1]:.3g} | {v_syn[-1]:.3g} | {pred_v[-1]:.3g} | "
+              f"{pred_v[-1]:.3g} |",
               "", f"F_eff = sqrt(3 <f^2>) = {F_eff:.3g} (ensemble mean of max f: {F_ens:.3g}), "
               f"mean dt = {dt_mean:.3g}, M = {mass:g}; lag-1 autocorrelation of the net-force "
               f"vector (seed 0) = {lag1:.3f} (eq. 36 assumes independent kicks: 0).",

@@ -340,7 +340,7 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                    kernel: str = "symmetric", order: int = 3, leaf_size: int = 10,
                    mac: str = "source", steps_per_chunk: int = 64, mesh=None,
                    progress: bool = True, checkpoint: str | os.PathLike | None = None,
-                   dtype=jnp.float64):
+                   max_chunks: int | None = None, dtype=jnp.float64):
     """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
     jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
     pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
@@ -424,7 +424,9 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     t_min = float(np.min(np.asarray(state.t)[:b]))
     if bar is not None:
         bar.update(t_min)
-    while t_min < t_end * (1 - 1e-12):
+    chunks = 0
+    while t_min < t_end * (1 - 1e-12) and (max_chunks is None or chunks < max_chunks):
+        chunks += 1
         for _ in range(8):
             _, chunk = _batched_programs(cfg, steps_per_chunk, mesh)
             new_state, chunk_diag, bad = chunk(state, m, theta_arr, params, damping, t_end_arr)

@@ -1,0 +1,141 @@
+"""Batches (vmap, theta scans, sharding) and the drift measurements of sections 5-6."""
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+import fmmjax
+from fmmjax import drift, integrator, scenes
+
+N_BATCH = 500
+STEPS = 4  # steps per compiled chunk, shared by every batch test (one program)
+T_BATCH = 6.0
+
+
+@pytest.fixture(scope="module")
+def phantom_batch():
+    stars = [scenes.neutron_star(N_BATCH, seed=s) for s in (0, 1)]
+    thetas = [0.5, 0.3]
+    state, diags = integrator.simulate_batch(stars, T_BATCH, theta=thetas, walk="phantom",
+                                             kernel="stepwise", steps_per_chunk=STEPS,
+                                             progress=False)
+    return stars, thetas, state, diags
+
+
+def test_batch_members_equal_single_runs(phantom_batch):
+    """vmap over (realisation, theta) == one simulate() per member, to the last bit."""
+    stars, thetas, state, diags = phantom_batch
+    for i, (star, th) in enumerate(zip(stars, thetas)):
+        single_state, single = fmmjax.simulate(star, T_BATCH, theta=th, walk="phantom",
+                                               kernel="stepwise", steps_per_chunk=STEPS,
+                                               progress=False)
+        assert len(single["t"]) == len(diags[i]["t"])
+        for k in single:
+            np.testing.assert_array_equal(diags[i][k], single[k], err_msg=k)
+        np.testing.assert_array_equal(np.asarray(state.x[i]), np.asarray(single_state.x))
+    # the two members really differ (another seed and theta): not one run copied twice
+    assert not np.array_equal(diags[0]["com"][-1], diags[1]["com"][-1])
+
+
+def _batch_programs():
+    """The (initial, chunk) jitted programs that the phantom_batch fixture compiled (a cache
+    hit of integrator._batched_programs for its configuration)."""
+    cfg = integrator.RunConfig(walk="phantom", kernel=fmmjax.get_kernel("stepwise"),
+                               gravity_capacity=integrator.DEFAULT_CAPACITY["phantom"])
+    return integrator._batched_programs(integrator._learned(cfg, N_BATCH), STEPS, None)
+
+
+def test_new_theta_values_do_not_recompile(phantom_batch):
+    stars, _, _, _ = phantom_batch
+    before = integrator._batched_programs.cache_info().currsize
+    integrator.simulate_batch(stars, 2.0, theta=[0.45, 0.35], walk="phantom",
+                              kernel="stepwise", steps_per_chunk=STEPS, progress=False)
+    assert integrator._batched_programs.cache_info().currsize == before
+    for program in _batch_programs():
+        assert program._cache_size() == 1  # compiled once; theta and t_end are traced
+
+
+def test_batch_checkpoint_resumes_to_the_same_result(phantom_batch, tmp_path):
+    """Interrupted after one chunk, then resumed: the same as the uninterrupted run."""
+    stars, thetas, state, diags = phantom_batch
+    ck = tmp_path / "batch.npz"
+    kw = dict(theta=thetas, walk="phantom", kernel="stepwise", steps_per_chunk=STEPS,
+              progress=False, checkpoint=ck)
+    _, partial = integrator.simulate_batch(stars, T_BATCH, max_chunks=1, **kw)
+    assert ck.exists() and partial[0]["t"][-1] < T_BATCH
+    resumed_state, resumed = integrator.simulate_batch(stars, T_BATCH, **kw)
+    for i in range(2):
+        for k in resumed[i]:
+            np.testing.assert_array_equal(resumed[i][k], diags[i][k], err_msg=k)
+    np.testing.assert_array_equal(np.asarray(resumed_state.x), np.asarray(state.x))
+
+
+SHARDED = textwrap.dedent("""
+    import os
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    from fmmjax import integrator, scenes
+    assert len(jax.devices()) == 2
+    stars = [scenes.plummer(200, seed=s).replace(h=np.full(200, 0.05)) for s in range(3)]
+    kw = dict(theta=[0.3, 0.5, 0.7], walk="mutual", kernel="symmetric", order=3,
+              steps_per_chunk=4, progress=False)
+    _, split = integrator.simulate_batch(stars, 0.05, mesh=integrator.batch_mesh(), **kw)
+    _, one = integrator.simulate_batch(stars, 0.05, **kw)
+    for a, b in zip(split, one):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+    print("OK", [len(d["t"]) for d in split])
+""")
+
+
+def test_batch_split_over_two_devices_equals_one_device():
+    """jax.sharding on 2 forced host devices (3 members: padded to 4) == unsharded."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
+                         env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "OK" in out.stdout
+
+
+def test_synthetic_kicks_follow_the_integrated_law_not_eq37():
+    """The process of eq. (36): rms velocity = eq. (38); rms displacement = (F/M) sqrt(dt/9)
+    T^(3/2) (velocity integrated), which is eq. (37) / sqrt(3). 4000 realisations: the rms has
+    a relative sampling error ~ 1/sqrt(2 * 4000 / 3) ~ 2%; bound 6%."""
+    F, M, dt, steps = 2e-7, 1.0, 0.5, 400
+    t, r, v = drift.synthetic_kicks(jax.random.PRNGKey(1), F, M, dt, steps, realisations=4000)
+    r37, v38, r_int = drift.random_walk_prediction(F, M, dt, t)
+    late = slice(steps // 2, None)
+    np.testing.assert_allclose(v[late] / v38[late], 1.0, atol=0.06)
+    np.testing.assert_allclose(r[late] / r_int[late], 1.0, atol=0.06)
+    assert abs(r[-1] / r37[-1] - 1 / np.sqrt(3)) < 0.04
+    a, a_err, _ = drift.fit_power_law(t[t >= t[-1] / 10], r[t >= t[-1] / 10])
+    assert abs(a - 1.5) < 0.05 and a_err < 0.05
+
+
+def test_fit_power_law_recovers_exponent_and_error():
+    rng = np.random.default_rng(0)
+    x = np.geomspace(1, 100, 30)
+    y = 3.0 * x**0.3 * np.exp(rng.normal(0, 0.05, x.size))
+    a, err, c = drift.fit_power_law(x, y)
+    assert abs(a - 0.3) < 3 * err and 0.005 < err < 0.03
+    assert abs(c / 3.0 - 1) < 0.1
+
+
+def test_drift_group_runs_saves_and_reloads(tmp_path, phantom_batch):
+    """run_group: phantom theta 0.5 drifts, theta 0 (direct sum) stays at round-off; the saved
+    group is reloaded, not rerun."""
+    g = drift.RunGroup(n=N_BATCH, t_end=T_BATCH, thetas=(0.0, 0.5))
+    runs = drift.run_group(g, tmp_path, steps_per_chunk=STEPS, progress=False)
+    rows = {r["theta"]: drift.run_summary(r) for r in runs}
+    print(rows)
+    assert rows[0.0]["F_max"] < 1e-17  # direct sum: sum m a ~ 1e-3 here, round-off
+    assert rows[0.5]["F_max"] > 1e3 * rows[0.0]["F_max"]
+    assert rows[0.5]["displacement"] > 1e3 * rows[0.0]["displacement"]
+    again = drift.run_group(g, tmp_path, steps_per_chunk=STEPS, progress=False)
+    np.testing.assert_array_equal(again[1]["com"], runs[1]["com"])
+    assert again[1]["wall_s"] == runs[1]["wall_s"]
