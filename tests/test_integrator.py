@@ -110,3 +110,44 @@ def test_relaxation_damps_and_keeps_the_centre_of_mass(mutual_run):
     np.testing.assert_allclose(relaxed.masses @ relaxed.positions, 0.0, atol=1e-15)
     assert np.linalg.norm(diag["com"][-1] - diag["com"][0]) < 1e-14
     assert np.all(relaxed.velocities == 0) and relaxed.damping == 0.0
+
+
+T_DYN = float(np.sqrt(10.0**3 / 1.0))  # sqrt(R^3 / G M) = 31.6 for the R = 10, M = 1 star
+
+
+def test_relaxed_star_stays_in_equilibrium_and_conserves_energy():
+    """Relax the N = 400 neutron star for 3 t_dyn (damping rate 1/t_dyn), then run it freely
+    for 10 t_dyn (mutual walk, theta 0.5). Measured (this configuration): E drifts by 1.7e-3 of
+    |E|; SPH density / sin(xi)/xi in radial shells r < 6 km: 0.91 (the kernel, h = 1.8-2.2 km
+    against a = R/pi = 3.2 km, smooths the central peak), 6-8 km: 0.99; the 90%-mass radius moves
+    by 0.17 km (h there: 2.8 km); the outermost particle sits 2.1 km inside R (about one h:
+    the kernel support carries the density to R). Bounds below are these with margin."""
+    from fmmjax import sph
+
+    star = scenes.neutron_star(N_STAR)
+    relaxed, _ = fmmjax.integrator.relax(star, 3 * T_DYN, steps_per_chunk=8, progress=False)
+    state, diag = fmmjax.simulate(relaxed, 10 * T_DYN, theta=0.5, steps_per_chunk=8,
+                                  progress=False)
+    e = diag["e_kin"] + diag["e_therm"] + diag["e_pot"]
+    energy_error = np.max(np.abs(e - e[0])) / abs(e[0])
+    x = np.asarray(state.x)
+    r = np.linalg.norm(x, axis=1)
+    rho, h, _ = sph.density(x, relaxed.masses, np.asarray(state.h))
+    rho, h = np.asarray(rho), np.asarray(h)
+    xi = r / star.meta["a"]
+    lane_emden = star.meta["rho_c"] * np.sinc(np.minimum(xi, np.pi) / np.pi)
+    inner, outer = r < 6.0, (r >= 6.0) & (r < 8.0)
+    ratio_inner = np.median(rho[inner] / lane_emden[inner])
+    ratio_outer = np.median(rho[outer] / lane_emden[outer])
+    r0 = np.linalg.norm(relaxed.positions, axis=1)
+    r90_change = abs(np.quantile(r, 0.9) - np.quantile(r0, 0.9))
+    h_outer = np.median(h[r > np.quantile(r, 0.9)])
+    print(f"energy error {energy_error:.2e}; rho/LE inner {ratio_inner:.3f} outer "
+          f"{ratio_outer:.3f}; r90 change {r90_change:.3f} (h {h_outer:.2f}); "
+          f"R - r_max {10 - r.max():.2f}; steps {len(diag['t'])}")
+    assert len(diag["t"]) > 100 and diag["t"][-1] == pytest.approx(10 * T_DYN)
+    assert energy_error < 5e-3
+    assert 0.85 < ratio_inner < 1.05 and 0.9 < ratio_outer < 1.1
+    assert r90_change < 0.5 * h_outer
+    assert 0 < 10.0 - r.max() < 1.5 * h_outer
+    assert np.linalg.norm(diag["com"][-1] - diag["com"][0]) < 1e-13
