@@ -144,6 +144,14 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
 
 FAR_CHUNK = 8192   # far pairs per scan step
 NEAR_CHUNK = 1024  # near leaf pairs per scan step (x S^2 particle pairs)
+NEAR_CHUNK_INTERACTIONS = 1024 * 16 * 16  # particle pairs per near scan step, at most
+
+
+def near_chunk(leaf_slots: int) -> int:
+    """Near leaf pairs per scan step: NEAR_CHUNK, fewer for large leaves so that one step
+    holds at most NEAR_CHUNK_INTERACTIONS particle pairs (a leaf of 1000 slots would otherwise
+    make (1024, 1000, 1000) arrays, 8 GB each). Unchanged for leaves of <= 16 slots."""
+    return max(1, min(NEAR_CHUNK, NEAR_CHUNK_INTERACTIONS // (leaf_slots * leaf_slots)))
 
 
 class Slots(NamedTuple):
@@ -222,7 +230,7 @@ def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel:
 def near_field(slots: Slots, layout: TreeLayout, lists: InteractionLists, walk: str):
     """The P2P stage: near-field accelerations (n_pad, 3) and potentials (n_pad,) per slot."""
     return _near_field(slots.x, slots.m, slots.h, slots.valid, lists.near, lists.near_valid,
-                       layout.leaf_slots, walk == "mutual", NEAR_CHUNK)
+                       layout.leaf_slots, walk == "mutual", near_chunk(layout.leaf_slots))
 
 
 @functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac"))

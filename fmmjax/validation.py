@@ -61,8 +61,11 @@ def check_particles(positions, masses, h=None, theta=None, *, h_name: str = "h")
     # value checks, in numpy, on whatever is concrete (each array may be traced on its own, e.g.
     # under jax.grad with respect to the masses only; numpy keeps a check on a closed-over
     # constant from being staged into an outer jit)
-    if _concrete(positions) and not np.all(np.isfinite(_values(positions))):
-        raise ValueError("positions contain NaN or inf")
+    if _concrete(positions):
+        x = _values(positions)
+        if not np.all(np.isfinite(x)):
+            raise ValueError("positions contain NaN or inf")
+        _warn_if_unresolved(x)
     if _concrete(masses):
         m = _values(masses)
         if not np.all(np.isfinite(m)) or np.any(m < 0):
@@ -77,6 +80,26 @@ def check_particles(positions, masses, h=None, theta=None, *, h_name: str = "h")
         t = float(np.asarray(theta))
         if not 0.0 <= t <= 1.0:  # also false for NaN
             raise ValueError(f"theta must lie in [0, 1], got {theta}")
+
+
+RESOLVED_VALUES = 1000  # fewer distinct representable coordinates across the system: warn
+
+
+def _warn_if_unresolved(x) -> None:
+    """Warn (RuntimeWarning) when the dtype cannot resolve the particle distribution: the
+    extent of the positions spans fewer than RESOLVED_VALUES units in the last place of the
+    largest coordinate (e.g. float32 coordinates offset by 1e8: one ulp is 8)."""
+    if x.size == 0 or x.shape[0] < 2:
+        return
+    ulp = float(np.spacing(np.max(np.abs(x)).astype(x.dtype)))
+    extent = float(np.max(np.ptp(x, axis=0)))
+    if ulp > 0 and 0 < extent < RESOLVED_VALUES * ulp:
+        import warnings
+
+        warnings.warn(f"positions ({x.dtype}) span {extent:.3g} but one unit in the last place "
+                      f"of the largest coordinate is {ulp:.3g}: only ~{extent / ulp:.0f} "
+                      "distinct values across the system; subtract the centre or use float64",
+                      RuntimeWarning, stacklevel=3)
 
 
 def _positive_int(value, name):
