@@ -1,5 +1,5 @@
 """Command line: ``python -m fmmjax drift`` (``--help``) | ``python -m fmmjax pairs`` | ``python -m fmmjax stability`` |
-``python -m fmmjax bench derivatives|gravity|stages|momentum|step`` (each bench but
+``python -m fmmjax bench derivatives|gravity|stages|momentum|step|batch`` (each bench but
 ``derivatives`` has its own options: ``python -m fmmjax bench gravity --help``)."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import sys
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     own_options = {"gravity": "bench_gravity", "stages": "bench_stages",
-                   "momentum": "bench_momentum", "step": "bench_step"}
+                   "momentum": "bench_momentum", "step": "bench_step", "batch": "bench_batch"}
     if argv and argv[0] == "drift":
         from .drift_report import main as drift_main
 

@@ -1,0 +1,111 @@
+"""``python -m fmmjax bench batch``: how to batch drift runs -- vmap at fixed N, and over N.
+
+Table 1 (fixed N): time per leapfrog step of a vmapped batch of B neutron-star runs (one
+program, :func:`fmmjax.integrator.simulate_batch`'s chunk) against B single runs one after the
+other; vmap turns the lists' ``lax.cond`` chunk skips into selects, so a member may do more work
+than alone -- the ratio says whether batching pays on this machine.
+
+Table 2 (over N): compile seconds and seconds per step for each N. A run over several N either
+compiles once per N (cost: sum over N of compile + steps x t(N)) or pads every member to the
+largest N in one program (cost at least: one compile + steps x B x t(N_max), since a padded
+member does the work of N_max particles -- and SPH cannot pad with massless particles at all:
+their density is zero and h = h_fact (m/rho)^(1/3) undefined, so padding would need masks in
+every SPH sum). The table prints both for a run of ``--steps`` steps.
+
+Each time: median of ``--repeats`` calls of one compiled chunk after a warm-up,
+``block_until_ready``; compile separately.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def _chunk_timing(scenes, walk, kernel, theta, steps, repeats):
+    """(compile s, run s per step) of one vmapped chunk over the given scenes (B = len)."""
+    import jax
+    import jax.numpy as jnp
+
+    from . import integrator
+
+    # size the lists (and learn the configuration) with a short batch run
+    integrator.simulate_batch(scenes, 1e-3, theta=theta, walk=walk, kernel=kernel,
+                              steps_per_chunk=steps, progress=False)
+    cfg = integrator.RunConfig(walk=walk, kernel=integrator.get_kernel(kernel, 3),
+                               gravity_capacity=integrator.DEFAULT_CAPACITY[walk])
+    cfg = integrator._learned(cfg, scenes[0].n)
+    initial, chunk = integrator._batched_programs(cfg, steps, None)
+    b = len(scenes)
+
+    def stack(get):
+        return jnp.asarray(np.stack([np.asarray(get(s), float) for s in scenes]))
+
+    x, v, m, h = (stack(lambda s: s.positions), stack(lambda s: s.velocities),
+                  stack(lambda s: s.masses), stack(lambda s: s.h))
+    params = jax.tree.map(lambda *p: jnp.asarray(np.asarray(p, float)), *[s.params for s in scenes])
+    th = jnp.full((b,), theta)
+    state, _, _ = initial(x, v, m, h, th, params)
+    damping = jnp.zeros((b,))
+    t_end = jnp.asarray(1e9)
+    jax.clear_caches()  # a true compile, not a hit of the program simulate_batch just ran
+    t0 = time.perf_counter()
+    lowered = jax.jit(chunk).lower(state, m, th, params, damping, t_end).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(lowered(state, m, th, params, damping, t_end))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(lowered(state, m, th, params, damping, t_end))
+        times.append(time.perf_counter() - t0)
+    return compile_s, float(np.median(times)) / steps
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m fmmjax bench batch", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--n", type=int, default=500, help="N of table 1")
+    p.add_argument("--batch", type=int, nargs="+", default=[1, 2, 4])
+    p.add_argument("--ns", type=int, nargs="+", default=[500, 1000, 2000])
+    p.add_argument("--walk", default="phantom")
+    p.add_argument("--kernel", default="stepwise")
+    p.add_argument("--theta", type=float, default=0.5)
+    p.add_argument("--chunk", type=int, default=8, help="steps per compiled chunk")
+    p.add_argument("--steps", type=int, default=1000, help="run length for table 2's totals")
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from . import scenes
+
+    print(f"\nTable 1: vmapped batch at N = {args.n} ({args.walk}, {args.kernel}, theta "
+          f"{args.theta}), seconds per step")
+    print("| B | batch s/step | B single runs s/step | batch / singles | compile s |")
+    print("|---|---|---|---|---|")
+    single = None
+    for b in args.batch:
+        stars = [scenes.neutron_star(args.n, seed=s) for s in range(b)]
+        c, t = _chunk_timing(stars, args.walk, args.kernel, args.theta, args.chunk, args.repeats)
+        if b == 1:
+            single = t
+        ref = b * single if single is not None else float("nan")
+        print(f"| {b} | {t:.4f} | {ref:.4f} | {t / ref:.2f} | {c:.1f} |", flush=True)
+
+    print(f"\nTable 2: one program per N, {args.walk} {args.kernel} theta {args.theta}")
+    print("| N | compile s | s/step |\n|---|---|---|")
+    rows = []
+    for n in args.ns:
+        c, t = _chunk_timing([scenes.neutron_star(n)], args.walk, args.kernel, args.theta,
+                             args.chunk, args.repeats)
+        rows.append((n, c, t))
+        print(f"| {n} | {c:.1f} | {t:.4f} |", flush=True)
+    loop = sum(c + args.steps * t for _, c, t in rows)
+    n_max = max(rows)
+    padded = n_max[1] + args.steps * len(rows) * n_max[2]
+    print(f"\nA run of {args.steps} steps at each N: compile once per N = {loop:.0f} s; padded to "
+          f"N = {n_max[0]} in one program >= {padded:.0f} s (lower bound, see above). "
+          f"{'compile-once-per-N' if loop < padded else 'padding'} is faster here.")
+    return 0
