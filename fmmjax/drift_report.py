@@ -1,6 +1,6 @@
 """``python -m fmmjax drift``: the drift experiments as a command -- runs, figures, tables.
 
-Default (README's main job): the neutron star at N = 1000 to T = 300 u_time under PHANTOM's
+Default (README's main job): the neutron star at N = 500 to T = 400 u_time under PHANTOM's
 walk with theta = 0 and 0.5 (one vmapped batch) and under the mutual walk at theta = 0.5, both
 with PHANTOM's stepwise kernel: Fig. 4's comparison plus the mutual walk, at a size this CPU
 runs in minutes. ``--paper`` runs the scaled reproduction of sections 5-6 (Figs. 3-5, sigma,
@@ -288,8 +288,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m fmmjax drift", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", default="neutron_star", choices=["neutron_star", "white_dwarf"])
-    p.add_argument("--n", type=int, default=1000)
-    p.add_argument("--t-end", type=float, default=300.0)
+    p.add_argument("--n", type=int, default=500)
+    p.add_argument("--t-end", type=float, default=400.0)
     p.add_argument("--walk", nargs="+", default=["phantom", "mutual"],
                    choices=["phantom", "mutual"])
     p.add_argument("--kernel", default="stepwise", choices=["stepwise", "symmetric"])
