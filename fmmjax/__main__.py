@@ -26,6 +26,11 @@ def main(argv=None) -> int:
         return module.main(argv[2:]) or 0
     parser = argparse.ArgumentParser(prog="python -m fmmjax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+    # drift, stability and most benches parse their own options (dispatched above); listed here
+    # so that --help shows them
+    sub.add_parser("drift", help="the drift experiments of sections 5-6 (README's main job; "
+                                 "python -m fmmjax drift --help)")
+    sub.add_parser("stability", help="the stability suite's report table (--help)")
     p_pairs = sub.add_parser("pairs", help="the paper's section 3-4 pair results as tables")
     p_pairs.add_argument("--max-order", type=int, default=8)
     p_pairs.add_argument("--seeds", type=int, default=16)
@@ -33,7 +38,7 @@ def main(argv=None) -> int:
                          help="leave JAX in its default float32 mode (float32 tables are "
                               "always included)")
     p_bench = sub.add_parser("bench", help="benchmarks that print tables")
-    p_bench.add_argument("what", choices=["derivatives", "gravity", "stages", "momentum", "step"])
+    p_bench.add_argument("what", choices=["derivatives"] + sorted(own_options))
     p_bench.add_argument("--max-order", type=int, default=8)
     p_bench.add_argument("--n", type=int, default=20000, help="separations per call")
     p_bench.add_argument("--repeats", type=int, default=7)

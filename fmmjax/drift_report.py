@@ -43,6 +43,7 @@ PAPER_T_END = 400.0
 PAPER_N = (500, 750, 1000, 1500, 2000)
 PAPER_N_FIG4 = 1000
 PAPER_ENSEMBLE = dict(n=500, seeds=tuple(range(8)))
+PAPER_THETAS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
 
 def paper_groups(t_end: float = PAPER_T_END) -> dict[str, list[RunGroup]]:
@@ -54,7 +55,9 @@ def paper_groups(t_end: float = PAPER_T_END) -> dict[str, list[RunGroup]]:
              for w in ("phantom", "mutual") for k in ("stepwise", "symmetric")]
     ensemble = [RunGroup(n=PAPER_ENSEMBLE["n"], t_end=t_end, seeds=PAPER_ENSEMBLE["seeds"])]
     wd = [RunGroup(n=PAPER_N_FIG4, t_end=t_end, scene="white_dwarf")]
-    return dict(fig3=fig3, fig4=fig4, table=table, ensemble=ensemble, white_dwarf=wd)
+    theta_scan = [RunGroup(n=PAPER_ENSEMBLE["n"], t_end=t_end / 4, thetas=PAPER_THETAS)]
+    return dict(fig3=fig3, fig4=fig4, table=table, ensemble=ensemble, white_dwarf=wd,
+                theta_scan=theta_scan)
 
 
 def _fmt(x, digits=3):
@@ -266,6 +269,14 @@ def paper_report(results: dict, out: Path) -> str:
               f"{s_ns['displacement'] / max(s_wd['displacement'], 1e-300):.3g} (the paper: ~600); "
               f"relative to the radius: {s_ns['displacement_over_R'] / max(s_wd['displacement_over_R'], 1e-300):.3g}.",
               ""]
+
+    # theta scan (one vmapped batch)
+    scan = [run_summary(r) for r in results["theta_scan"]]
+    lines += [f"### The net force against theta (N = {scan[0]['n']}, T = {scan[0]['T']:g}, "
+              "phantom walk, stepwise kernel; one vmapped batch)", "",
+              markdown_table(scan, [("theta", "theta"), ("steps", "steps"),
+                                    ("d(T) [km]", "displacement"), ("F=max f", "F_max"),
+                                    ("median f", "f_median"), ("group wall s", "wall_s")]), ""]
 
     # walk x kernel
     tab = [run_summary(r) for r in results["table"]]
