@@ -96,12 +96,13 @@ def direct_gravity(positions, masses, h=None, *, block: int = 256):
     """Exact O(N^2) self-gravity with the same softening as the FMM near field; G = 1.
 
     positions (N, 3), masses (N,), h None or (N,) (or a scalar) softening lengths.
-    Returns accelerations (N, 3) and potentials (N,) (negative; self pair excluded).
+    Returns accelerations (N, 3) and potentials (N,) (negative; self pair excluded), in the
+    dtype of ``positions`` (masses and h are cast to it).
     Memory O(N * block). jit-able and differentiable in positions and masses.
     """
     check_particles(positions, masses, h)  # before jnp.asarray, which compiles a conversion
     positions = jnp.asarray(positions)
-    masses = jnp.asarray(masses)
+    masses = jnp.asarray(masses, positions.dtype)  # dtype follows the positions, as gravity
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
     return _direct(positions, masses, h, block=min(block, positions.shape[0]))

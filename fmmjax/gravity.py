@@ -274,6 +274,7 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     theta^2 r^2 < (s_a + s_b)^2). ``kernel``: "symmetric" (total order ``order``, eq. 26-28) or
     "stepwise" (eq. 6-8; ``order`` ignored). Every walk works with every kernel.
 
+    The computation runs in the dtype of ``positions`` (masses and h are cast to it).
     jit-able and differentiable in positions, masses and h. Interaction lists that overflow are
     rebuilt with more room (a recompile), up to MAX_RETRIES times; under an outer ``jit`` the
     retry is impossible and an overflow raises at run time instead. Pass ``capacity`` (from a
@@ -289,7 +290,9 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     check_particles(positions, masses, h, theta)
     k = get_kernel(kernel, order)
     positions = jnp.asarray(positions)
-    masses = jnp.asarray(masses)
+    # dtype follows the positions: float64 masses with float32 positions would otherwise
+    # promote half the tree and fail inside a scan (measured: a carry dtype mismatch)
+    masses = jnp.asarray(masses, positions.dtype)
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
     key = (walk, positions.shape[0], leaf_size, k, mac)

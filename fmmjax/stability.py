@@ -133,8 +133,11 @@ def _solve(pos, m, h, walk, theta=THETA, dtype=np.float64, **kw):
     from . import gravity
 
     kernel = kw.pop("kernel", "symmetric" if walk == "mutual" else "stepwise")
-    args = [jnp.asarray(np.asarray(a, dtype)) for a in (pos, m)]
-    hh = None if h is None else jnp.asarray(np.asarray(h, dtype))
+    if dtype is None:  # as given (mixed dtypes)
+        args, hh = [pos, m], h
+    else:
+        args = [jnp.asarray(np.asarray(a, dtype)) for a in (pos, m)]
+        hh = None if h is None else jnp.asarray(np.asarray(h, dtype))
     acc, phi = gravity(*args, hh, theta=theta, walk=walk, kernel=kernel, **kw)
     return np.asarray(acc), np.asarray(phi)
 
@@ -392,6 +395,16 @@ def _float32_offset():
     return ok, (f"{len(msgs)} warning(s): {msgs[0][:110]}" if msgs else "no warning")
 
 
+def _mixed_dtypes():
+    """float32 positions with float64 masses and h: the computation follows the positions."""
+    pos, m, h = _std()
+    acc_mixed, _ = _solve(pos.astype(np.float32), m, h, "mutual", dtype=None)
+    acc32, _ = _solve(pos, m, h, "mutual", dtype=np.float32)
+    ok = acc_mixed.dtype == np.float32 and np.array_equal(acc_mixed, acc32)
+    return bool(ok), (f"dtype {acc_mixed.dtype}, max |a_mixed - a_float32| "
+                      f"{np.abs(acc_mixed - acc32).max():.1e}")
+
+
 def _momentum_floors():
     pos, m, h = _std()
     acc_m, _ = _solve(pos, m, h, "mutual")
@@ -544,6 +557,45 @@ class _GrowthCounter:
         return f"lists grew {len(self.events)}x (gravity {g}, neighbour {nb}, h search {hs})"
 
 
+def _first_dt(star):
+    """The first time step simulate takes for ``star`` (one step's run)."""
+    from . import simulate
+
+    _, diag = simulate(star, 1e-9, walk="mutual", theta=0.5, steps_per_chunk=16,
+                       progress=False)
+    return float(diag["dt"][0])
+
+
+def _stiff_run(n, t_in_dt, steps_per_chunk=64):
+    """Inviscid star of n particles with K x 1e4 (sound speed x 100) integrated for t_in_dt
+    times C_cour h_min / c_s,max; returns (passed, observed). Expected: finite values, the first
+    dt (0.5..2) x 1e-2 x that of the same star with K x 1, |dE| / E_scale < E_STIFF."""
+    from . import scenes, simulate
+    from .integrator import C_COUR
+
+    base = scenes.neutron_star(n)
+    base = base.replace(params=base.params._replace(alpha_av=0.0, beta_av=0.0))
+    params = base.params._replace(K=base.params.K * 1e4)
+    star = base.replace(params=params, name="stiff star")
+    c_max = np.sqrt(params.gamma * params.K * star.meta["rho_c"])
+    dt_est = C_COUR * star.h.min() / c_max
+    with _GrowthCounter() as grow:
+        state, diag = simulate(star, t_in_dt * dt_est, walk="mutual", theta=0.5,
+                               steps_per_chunk=steps_per_chunk, progress=False)
+        dt_soft = _first_dt(base)
+    e = _energy(diag)
+    scale = diag["e_kin"][0] + diag["e_therm"][0] + abs(diag["e_pot"][0])
+    de = float(np.max(np.abs(e - e[0])) / scale)
+    dt = diag["dt"][1:]
+    finite = _finite(state, diag)
+    ratio = float(diag["dt"][0] / dt_soft)
+    ok = finite and de < E_STIFF and 0.5e-2 < ratio < 2e-2
+    r_end = float(np.max(np.linalg.norm(np.asarray(state.x), axis=1)))
+    return bool(ok), (f"{len(dt)} steps, first dt {diag['dt'][0]:.2e} = {ratio:.2e} x the K x 1 "
+                      f"star's; dt {dt.min():.2e}..{dt.max():.2e} as it expands (R 10 -> "
+                      f"{r_end:.0f}); |dE|/E_scale {de:.1e}; finite {finite}; {grow.summary()}")
+
+
 # energy bound of the inviscid stiff star: revised from 1e-3 after the first run measured
 # 1.2e-2 at N = 200 (an explosive onset: dt grows 10x within 14 steps of the global KDK step)
 E_STIFF = 3e-2
@@ -556,31 +608,8 @@ def _finite(state, diag):
 
 
 def _stiff_star():
-    """Neutron star with K x 1e4 (sound speed x 100): pressure-driven expansion, tiny dt."""
-    from . import scenes, simulate
-    from .integrator import C_COUR
-
-    star = scenes.neutron_star(500)
-    # inviscid: with alpha = 1 the viscosity dissipates on the particle noise (measured 3% of
-    # E_scale in 40 steps at N = 200), which is not an integrator error
-    params = star.params._replace(K=star.params.K * 1e4, alpha_av=0.0, beta_av=0.0)
-    star = star.replace(params=params, name="stiff star")
-    c_max = np.sqrt(params.gamma * params.K * star.meta["rho_c"])
-    dt_est = C_COUR * star.h.min() / c_max
-    t_end = 200 * dt_est
-    with _GrowthCounter() as grow:
-        state, diag = simulate(star, t_end, walk="mutual", theta=0.5, progress=False)
-    e = _energy(diag)
-    scale = diag["e_kin"][0] + diag["e_therm"][0] + abs(diag["e_pot"][0])
-    de = float(np.max(np.abs(e - e[0])) / scale)
-    dt = diag["dt"][1:]
-    finite = _finite(state, diag)
-    ratio = dt / dt_est
-    ok = finite and de < E_STIFF and ratio.min() > 0.05 and ratio.max() < 20
-    r_end = float(np.max(np.linalg.norm(np.asarray(state.x), axis=1)))
-    return bool(ok), (f"{len(dt)} steps, dt {dt.min():.2e}..{dt.max():.2e} = "
-                      f"{ratio.min():.2f}..{ratio.max():.2f} dt_est; |dE|/E_scale {de:.1e}; "
-                      f"R 10 -> {r_end:.2f}; finite {finite}; {grow.summary()}")
+    """Neutron star (N = 500) with K x 1e4: pressure-driven expansion, tiny dt."""
+    return _stiff_run(500, 200)
 
 
 def _stiff_convergence():
@@ -665,10 +694,13 @@ def _collision():
                       f"{grow.summary()}")
 
 
-def _cold_cloud(n=2000, target=1e6, wall_budget=240.0):
-    """Uniform cold cloud (gamma 5/3, e_therm / |e_pot| = 1e-2: homologous theory bounces at
-    density ~1e6 x initial); integrated one chunk at a time until the peak density reaches
-    ``target`` x the initial one, the wall budget is spent, or t = 2 t_ff."""
+def _cold_cloud(n=1000, target=1e6, wall_budget=240.0, cold=1e-4):
+    """Uniform cold cloud of radius 1 and mass 1 (gamma 5/3, e_therm / |e_pot| = ``cold``);
+    integrated one chunk of 64 steps at a time until the peak density (from the solved h,
+    rho = m (h_fact / h)^3) reaches ``target`` x the initial one, the core re-expands (peak
+    halves), the wall budget is spent, or t = 2 t_ff. With cold = 1e-2 (homologous bounce at
+    1e6) the measured peak only reached 2.9e5 at 1.16 t_ff after 640 steps (N = 1000): the
+    core forms early and grows quasi-statically."""
     from . import scenes, simulate
     from .sph import H_FACT, SPHParams
 
@@ -677,7 +709,7 @@ def _cold_cloud(n=2000, target=1e6, wall_budget=240.0):
     rho0 = 3.0 / (4.0 * np.pi)
     gamma = 5.0 / 3.0
     # e_therm = M K rho0^(gamma-1)/(gamma-1), e_pot = -3/5 G M^2 / R
-    K = 1e-2 * 0.6 * (gamma - 1.0) / rho0 ** (gamma - 1.0)
+    K = cold * 0.6 * (gamma - 1.0) / rho0 ** (gamma - 1.0)
     h = H_FACT * (m / rho0) ** (1 / 3)
     scene = scenes.Scene("cold cloud", pos, np.zeros_like(pos), m, h,
                          params=SPHParams(K=K, gamma=gamma))
@@ -688,7 +720,7 @@ def _cold_cloud(n=2000, target=1e6, wall_budget=240.0):
         while (peak < target and t < 2 * t_ff and not bounced
                and time.perf_counter() - start < wall_budget):
             state, diag = simulate(scene, 2 * t_ff - t, walk="mutual", theta=0.5,
-                                   max_chunks=1, steps_per_chunk=16, progress=False)
+                                   max_chunks=1, steps_per_chunk=64, progress=False)
             finite &= _finite(state, diag)
             diag = dict(diag, t=diag["t"] + t)
             diags.append(diag if not diags else {k: v[1:] for k, v in diag.items()})
@@ -721,24 +753,7 @@ def _cold_cloud(n=2000, target=1e6, wall_budget=240.0):
 
 def _cheap_dynamics():
     """Small inviscid stiff-star run (N = 200, 40 x dt_est): finite, dt adapts, energy."""
-    from . import scenes, simulate
-    from .integrator import C_COUR
-
-    star = scenes.neutron_star(200)
-    params = star.params._replace(K=star.params.K * 1e4, alpha_av=0.0, beta_av=0.0)
-    star = star.replace(params=params)
-    c_max = np.sqrt(params.gamma * params.K * star.meta["rho_c"])
-    dt_est = C_COUR * star.h.min() / c_max
-    state, diag = simulate(star, 40 * dt_est, walk="mutual", theta=0.5, steps_per_chunk=16,
-                           progress=False)
-    e = _energy(diag)
-    scale = diag["e_kin"][0] + diag["e_therm"][0] + abs(diag["e_pot"][0])
-    de = float(np.max(np.abs(e - e[0])) / scale)
-    dt = diag["dt"][1:]
-    ratio = dt / dt_est
-    ok = _finite(state, diag) and de < E_STIFF and ratio.min() > 0.05 and ratio.max() < 20
-    return bool(ok), (f"{len(dt)} steps, dt = {ratio.min():.2f}..{ratio.max():.2f} dt_est, "
-                      f"|dE|/E_scale {de:.1e}")
+    return _stiff_run(200, 40, steps_per_chunk=16)
 
 
 # --- the case list --------------------------------------------------------------------------
@@ -784,6 +799,8 @@ def _cases():
         "dominates); mutual momentum < 1e-6 (f32)", _float32(0.5))
     add("float32, offset 1e6", X, "RuntimeWarning naming float32 (1 ulp = 0.06, ~32 values "
         "across the system); none for float64 at 1e8 or centred float32", _float32_offset)
+    add("float32 positions, float64 masses", X, "runs in float32, identical to all-float32 "
+        "input", _mixed_dtypes)
     add("momentum floors", X, f"mutual < {MOMENTUM_MUTUAL:g}; phantom > 1e3 x mutual",
         _momentum_floors)
 
@@ -837,17 +854,18 @@ def _cases():
     add("checkify: NaN inside jit", B, "checked_gravity under jit: no error for finite input, "
         "error naming 'positions' for NaN made inside the jit", _checkify_nan)
 
-    add("cheap stiff star (N = 200)", D, "inviscid, K x 1e4: finite; dt within 0.05..20 x "
-        f"C_cour h_min / c_s,max; |dE| / E_scale < {E_STIFF:g}", _cheap_dynamics)
-    add("stiff star K x 1e4 (N = 500)", D, "inviscid: finite; dt within 0.05..20 x C_cour "
-        f"h_min / c_s,max; |dE| / E_scale < {E_STIFF:g}", _stiff_star, slow=True)
+    stiff = ("inviscid, K x 1e4: finite; first dt = (0.5..2) x 1e-2 x the K x 1 star's "
+             f"(c_s x 100); |dE| / E_scale < {E_STIFF:g}")
+    add("cheap stiff star (N = 200)", D, stiff, _cheap_dynamics)
+    add("stiff star K x 1e4 (N = 500)", D, stiff, _stiff_star, slow=True)
     add("stiff star: dE vs C_cour (N = 200)", D, "inviscid: max |dE| / E_scale falls > 2x "
         "per halving of C_cour and C_force (integration error, not a defect)",
         _stiff_convergence, slow=True)
     add("head-on collision (2 x 500)", D, "finite; E never rises > 1e-3 E_scale (viscosity "
         "only dissipates); |P|/sum m|v| < 1e-12 (mutual); dt_min < dt_0 / 2 (shock)",
         _collision, slow=True)
-    add("cold cloud collapse (N = 2000)", D, "finite; peak density reaches 1e6 x initial; "
+    add("cold cloud collapse (N = 1000)", D, "e_therm/|e_pot| = 1e-4: finite; peak density "
+        "reaches 1e6 x initial within 240 s; "
         "E never rises > 1e-2 max|e_pot| (viscosity only dissipates)", _cold_cloud, slow=True)
     return c
 

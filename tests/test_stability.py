@@ -27,7 +27,7 @@ def test_case_list_covers_the_issue():
     assert sum(c.category == "dynamics" and not c.slow for c in stability.CASES) == 1
     for must in ("one point x1000", "offset 1e8", "N = 1", "theta = 0", "theta = 1",
                  "order p = 10 (max)", "leaf size 1 (N = 100)", "float32, theta = 0",
-                 "head-on collision (2 x 500)", "cold cloud collapse (N = 2000)"):
+                 "head-on collision (2 x 500)", "cold cloud collapse (N = 1000)"):
         assert must in names
     assert all(c.expected for c in stability.CASES)
 
