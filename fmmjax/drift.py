@@ -32,7 +32,7 @@ import numpy as np
 from . import scenes as scene_lib
 from .integrator import simulate_batch
 
-__all__ = ["RunGroup", "run_group", "displacement", "net_force", "run_summary",
+__all__ = ["RunGroup", "run_group", "displacement", "net_force", "run_summary", "list_census",
            "fit_power_law", "random_walk_prediction", "synthetic_kicks", "SCENES"]
 
 SCENES = {"neutron_star": scene_lib.neutron_star, "white_dwarf": scene_lib.white_dwarf}
@@ -114,7 +114,9 @@ def net_force(diag) -> np.ndarray:
 
 def run_summary(run: dict) -> dict:
     """One table row: final displacement, its ratio to R, F = max f, median f, mean dt, the
-    prediction of eq. (37) from this run's F, mean dt and T, steps, final |V_com|."""
+    prediction of eq. (37) from this run's F, mean dt and T, steps, final |V_com|, and the
+    coherence |sum_n f_n dt_n| / sum_n |f_n| dt_n of the net-force vectors (1: every kick in one
+    direction; about 1/sqrt(steps) for the independent random kicks of eq. 36)."""
     d = displacement(run)
     f = net_force(run)[1:]
     dt = run["dt"][1:]
@@ -126,8 +128,35 @@ def run_summary(run: dict) -> dict:
                 displacement_over_R=float(d[-1] / run["radius"]) if run["radius"] else np.nan,
                 F_max=float(f.max()), f_median=float(np.median(f)),
                 v_com=float(np.linalg.norm(run["com_velocity"][-1])),
+                coherence=float(np.linalg.norm(run["net_force"][1:].T @ dt)
+                                / max(float(net_force(run)[1:] @ dt), 1e-300)),
                 eq37=float(random_walk_prediction(f.max(), mass, dt.mean(), T)[0]),
                 wall_s=float(run["wall_s"]))
+
+
+def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):
+    """How the walk splits the initial scene's interactions: for each theta, (far pairs, near
+    leaf pairs, all leaf pairs) of ``walk`` on the scene's tree with its h (criteria (4) and
+    (5)). With the phantom walk a far pair is (leaf, node); near pairs are (leaf, leaf)."""
+    import importlib
+
+    gravity_mod = importlib.import_module(".gravity", __package__)
+    from .tree import build_tree, tree_layout
+    from .walks import WalkCapacity
+
+    x = jnp.asarray(scene.positions)
+    m = jnp.asarray(scene.masses, x.dtype)
+    h = jnp.asarray(scene.h, x.dtype)
+    layout = tree_layout(scene.n, leaf_size)
+    tree = build_tree(x, m, h, leaf_size=leaf_size)
+    n_leaves = 1 << layout.depth
+    capacity = WalkCapacity(n_leaves, n_leaves, 2 * n_leaves)  # room for everything
+    rows = []
+    for th in thetas:
+        lists = gravity_mod.interaction_lists(tree, layout, th, walk, capacity)
+        far = sum(int(v.sum()) for v in lists.far_valid)
+        rows.append((float(th), far, int(lists.near_valid.sum()), n_leaves * n_leaves))
+    return rows
 
 
 def fit_power_law(x, y):

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .drift import (RunGroup, displacement, fit_power_law, net_force, random_walk_prediction,
-                    run_group, run_summary, synthetic_kicks)
+from .drift import (SCENES, RunGroup, displacement, fit_power_law, list_census, net_force,
+                    random_walk_prediction, run_group, run_summary, synthetic_kicks)
 
 PAPER_T = 4.0e4  # the paper's run length in u_time (section 6)
 
@@ -43,7 +43,7 @@ PAPER_T_END = 400.0
 PAPER_N = (500, 750, 1000, 1500, 2000)
 PAPER_N_FIG4 = 1000
 PAPER_ENSEMBLE = dict(n=500, seeds=tuple(range(8)))
-PAPER_THETAS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+PAPER_THETAS = (0.2, 0.3, 0.4, 0.5, 0.7)
 
 
 def paper_groups(t_end: float = PAPER_T_END) -> dict[str, list[RunGroup]]:
@@ -54,8 +54,8 @@ def paper_groups(t_end: float = PAPER_T_END) -> dict[str, list[RunGroup]]:
     table = [RunGroup(n=PAPER_N_FIG4, t_end=t_end, walk=w, kernel=k, order=3)
              for w in ("phantom", "mutual") for k in ("stepwise", "symmetric")]
     ensemble = [RunGroup(n=PAPER_ENSEMBLE["n"], t_end=t_end, seeds=PAPER_ENSEMBLE["seeds"])]
-    wd = [RunGroup(n=PAPER_N_FIG4, t_end=t_end, scene="white_dwarf")]
-    theta_scan = [RunGroup(n=PAPER_ENSEMBLE["n"], t_end=t_end / 4, thetas=PAPER_THETAS)]
+    wd = [RunGroup(n=PAPER_N_FIG4, t_end=PAPER_T, scene="white_dwarf")]
+    theta_scan = [RunGroup(n=PAPER_N[-1], t_end=t_end / 4, thetas=PAPER_THETAS)]
     return dict(fig3=fig3, fig4=fig4, table=table, ensemble=ensemble, white_dwarf=wd,
                 theta_scan=theta_scan)
 
@@ -81,7 +81,8 @@ RUN_COLUMNS = [("scene", "scene"), ("N", "n"), ("walk", "walk"), ("kernel", "ker
                ("theta", "theta"), ("seed", "seed"), ("T", "T"), ("steps", "steps"),
                ("mean dt", "mean_dt"), ("d(T) [km]", "displacement"), ("d/R", "displacement_over_R"),
                ("F=max f", "F_max"), ("median f", "f_median"), ("eq.37 with F", "eq37"),
-               ("|V_com|(T)", "v_com"), ("group wall s", "wall_s")]
+               ("|V_com|(T)", "v_com"), ("coherence", "coherence"),
+               ("group wall s", "wall_s")]
 
 
 def _common_grid(runs, points=200):
@@ -240,6 +241,7 @@ def paper_report(results: dict, out: Path) -> str:
 
     _figure(out / "random_walk.png", draw_rw)
     extrap = d_rms[-1] * (PAPER_T / t[-1]) ** a_d
+    coherence = [run_summary(r)["coherence"] for r in ens]
     lines += [f"### Eq. (37)-(38): the random walk with memory (N = {ens[0]['n']}, "
               f"{len(ens)} realisations, theta = 0.5, phantom walk, stepwise kernel)", "",
               "| quantity | SPH ensemble | synthetic kicks (F_eff, mean dt) | eq. (37)/(38) | "
@@ -255,20 +257,32 @@ def paper_report(results: dict, out: Path) -> str:
               f"{pred_v[-1]:.3g} |",
               "", f"F_eff = sqrt(3 <f^2>) = {F_eff:.3g} (ensemble mean of max f: {F_ens:.3g}), "
               f"mean dt = {dt_mean:.3g}, M = {mass:g}; lag-1 autocorrelation of the net-force "
-              f"vector (seed 0) = {lag1:.3f} (eq. 36 assumes independent kicks: 0).",
+              f"vector (seed 0) = {lag1:.3f} (eq. 36 assumes independent kicks: 0); coherence "
+              f"|sum f dt| / sum |f| dt over each run: {min(coherence):.2f}-{max(coherence):.2f} "
+              f"(independent kicks: ~{1 / np.sqrt(np.mean([len(r['t']) for r in ens])):.2f}).",
               f"Extrapolation (assumption: the fitted law d ~ T^{a_d:.2f} holds from T = "
               f"{t[-1]:.4g} to the paper's 4e4 at this N): d(4e4) ~ {extrap:.3g} km.", ""]
 
-    # white dwarf, eq. (53)
+    # white dwarf, eq. (53): the WD runs to the paper's T (its steps are long); the NS run at the
+    # same N is extrapolated from its T with its own fitted late exponent and with T^(3/2)
     wd = results["white_dwarf"][0]
     ns_ref = [r for r in fig3 if r["n"] == wd["n"]][0]
     s_ns, s_wd = run_summary(ns_ref), run_summary(wd)
+    d_ns = displacement(ns_ref)
+    late_ns = ns_ref["t"] >= ns_ref["t"][-1] / 10
+    a_ns, a_ns_err, _ = fit_power_law(ns_ref["t"][late_ns], d_ns[late_ns])
+    scale = s_wd["T"] / s_ns["T"]
+    ns_fit, ns_32 = s_ns["displacement"] * scale**a_ns, s_ns["displacement"] * scale**1.5
     lines += ["### Eq. (53): the white dwarf (the star stretched 600x, gamma = 5/3)", "",
               markdown_table([s_ns, s_wd], RUN_COLUMNS), "",
-              f"displacement ratio NS / WD at T = {s_ns['T']:g}: "
-              f"{s_ns['displacement'] / max(s_wd['displacement'], 1e-300):.3g} (the paper: ~600); "
-              f"relative to the radius: {s_ns['displacement_over_R'] / max(s_wd['displacement_over_R'], 1e-300):.3g}.",
-              ""]
+              f"The white dwarf ran to T = {s_wd['T']:g} in {s_wd['steps']} steps (mean dt "
+              f"{s_wd['mean_dt']:.3g}); the neutron star at the same N is extrapolated from T = "
+              f"{s_ns['T']:g} to {s_wd['T']:g} (assumption: its law holds over the gap): with its "
+              f"fitted late exponent {a_ns:.2f} +- {a_ns_err:.2f}, d_NS = {ns_fit:.3g} km, ratio "
+              f"NS/WD = {ns_fit / max(s_wd['displacement'], 1e-300):.3g}; with T^(3/2), d_NS = "
+              f"{ns_32:.3g} km, ratio {ns_32 / max(s_wd['displacement'], 1e-300):.3g} (the paper, "
+              f"eq. 53: ~600). F_NS / F_WD = {s_ns['F_max'] / max(s_wd['F_max'], 1e-300):.3g} "
+              f"(eq. 48 at equal N: (R_WD/R_NS)^2 = 3.6e5).", ""]
 
     # theta scan (one vmapped batch)
     scan = [run_summary(r) for r in results["theta_scan"]]
@@ -277,6 +291,17 @@ def paper_report(results: dict, out: Path) -> str:
               markdown_table(scan, [("theta", "theta"), ("steps", "steps"),
                                     ("d(T) [km]", "displacement"), ("F=max f", "F_max"),
                                     ("median f", "f_median"), ("group wall s", "wall_s")]), ""]
+
+    census = []
+    for n in (PAPER_N[0], PAPER_N[-1]):
+        for th, far, near, total in list_census(SCENES["neutron_star"](n), PAPER_THETAS):
+            census.append(dict(n=n, theta=th, far=far, near=near,
+                               near_fraction=near / total))
+    lines += ["### How the phantom walk splits the initial star (criteria (4) and (5))", "",
+              markdown_table(census, [("N", "n"), ("theta", "theta"), ("far (leaf, node) pairs",
+                                                                          "far"),
+                                      ("near leaf pairs", "near"),
+                                      ("near / all leaf pairs", "near_fraction")]), ""]
 
     # walk x kernel
     tab = [run_summary(r) for r in results["table"]]

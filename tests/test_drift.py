@@ -139,3 +139,14 @@ def test_drift_group_runs_saves_and_reloads(tmp_path, phantom_batch):
     again = drift.run_group(g, tmp_path, steps_per_chunk=STEPS, progress=False)
     np.testing.assert_array_equal(again[1]["com"], runs[1]["com"])
     assert again[1]["wall_s"] == runs[1]["wall_s"]
+
+
+def test_list_census_theta_zero_is_all_near_and_theta_saturates():
+    """theta = 0: every leaf pair near, no far pair (direct summation). At N = 500 the smoothing
+    criterion (5) (h ~ leaf size) decides: the lists are the same for theta 0.4 and 0.7
+    (measured: 245 far pairs, 3834 of 4096 leaf pairs near)."""
+    star = scenes.neutron_star(N_BATCH)
+    rows = drift.list_census(star, [0.0, 0.4, 0.7])
+    (_, far0, near0, total), (_, far4, near4, _), (_, far7, near7, _) = rows
+    assert far0 == 0 and near0 == total
+    assert (far4, near4) == (far7, near7) and 0 < far4 and near4 < total
