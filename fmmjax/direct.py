@@ -44,8 +44,17 @@ def pair_interaction_r2(r2, h_i=None, h_j=None):
     r_true = r2 * inv_r
 
     def side(h):
+        # beyond the support (q >= 2) the kernel is exactly Newtonian: use 1/r^2 and -1/r
+        # directly, since F(q)/h^2 = (1/q^2)/h^2 is 0/0 once h^2 underflows (measured: NaN
+        # accelerations for h <= 1e-155 in float64)
         q = r_true / h
-        return spline_force_kernel(q) / h**2, spline_potential_kernel(q) / h
+        newton = q >= 2.0
+        # r = 0 (self pairs, masked by a zero weight, and coincident particles): no force,
+        # also when h^2 underflows (a masked 0/0 would still poison the sums)
+        f = jnp.where(newton, inv_r * inv_r,
+                      jnp.where(nonzero, spline_force_kernel(q) / h**2, 0.0))
+        p = jnp.where(newton, -inv_r, spline_potential_kernel(q) / h)
+        return f, p
 
     f_i, p_i = side(h_i)
     f_j, p_j = side(h_j)

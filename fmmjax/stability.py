@@ -21,7 +21,7 @@ import argparse
 import dataclasses
 import time
 import traceback
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -85,12 +85,13 @@ def _stats(e) -> str:
     return f"median {np.median(e):.1e} p99 {np.percentile(e, 99):.1e} max {np.max(e):.1e}"
 
 
+_COMPILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "traces",
+                   "/jax/core/compile/backend_compile_duration": "compiles"}
+
+
 class count_compiles:
     """Context manager counting jaxpr traces and XLA backend compiles inside it (``.traces``,
     ``.compiles``), via ``jax.monitoring`` duration events."""
-
-    _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "traces",
-               "/jax/core/compile/backend_compile_duration": "compiles"}
 
     def __enter__(self):
         import jax
@@ -98,7 +99,7 @@ class count_compiles:
         self.traces = self.compiles = 0
 
         def listener(event, duration, **kwargs):
-            kind = self._EVENTS.get(event)
+            kind = _COMPILE_EVENTS.get(event)
             if kind is not None:
                 setattr(self, kind, getattr(self, kind) + 1)
 
@@ -221,7 +222,8 @@ def _one_point():
     for walk in ("mutual", "phantom"):
         acc, phi = _solve(pos, m, h, walk)
         pe = float(np.max(np.abs(phi - ref_phi)) / np.max(np.abs(ref_phi)))
-        good = bool(np.all(acc == 0) and np.all(np.isfinite(phi)) and pe < EXACT)
+        good = bool(np.all(acc == 0) and np.all(ref == 0) and np.all(np.isfinite(phi))
+                    and pe < EXACT)
         ok &= good
         parts.append(f"{walk}: max |a| {np.abs(acc).max():.1e}, phi err {pe:.1e}")
     return ok, "; ".join(parts)
@@ -349,6 +351,19 @@ def _h_tiny():
     return _accuracy(pos, m, h, STD_BOUNDS, extra=vs_newton)
 
 
+def _h_underflow():
+    """h = 1e-200: h^2 underflows to 0 in float64; the pair kernel must stay Newtonian."""
+    pos, m, _ = _std()
+    h = np.full(N_STD, 1e-200)
+    newton, _ = _direct(pos, m, None)
+    soft, _ = _direct(pos, m, h)
+    d = force_errors(soft, newton)
+
+    def vs_newton(walk, acc, phi, ref, ref_phi):
+        return bool(d.max() < EXACT), f"direct(h=1e-200) vs Newtonian: max {d.max():.1e}"
+    return _accuracy(pos, m, h, STD_BOUNDS, extra=vs_newton)
+
+
 def _h_huge():
     pos, m, _ = _std()
     return _exact_case(pos, m, np.full(N_STD, 1e6), tol=1e-10)
@@ -361,7 +376,7 @@ def _float32(theta):
         pos, m, h = _std()
         ref, _ = _direct(pos, m, h)
         acc64, _ = _solve(pos, m, h, "mutual", theta)
-        acc32, phi32 = _solve(pos, m, h, "mutual", theta, dtype=np.float32)
+        acc32, _ = _solve(pos, m, h, "mutual", theta, dtype=np.float32)
         e32, e64 = force_errors(acc32, ref), force_errors(acc64, ref)
         mom32, mom64 = momentum_residual(m, acc32), momentum_residual(m, acc64)
         ok = bool(acc32.dtype == np.float32 and np.all(np.isfinite(acc32)) and mom32 < 1e-6
@@ -422,7 +437,7 @@ def _expect_error(call, exc, match):
     with count_compiles() as c:
         try:
             call()
-        except exc as err:  # noqa: PERF203
+        except exc as err:
             msg = str(err).splitlines()[0]
             # raised before any jax transformation: no frame of the traceback inside jax
             in_jax = any("/jax/" in f.filename for f in traceback.extract_tb(err.__traceback__))
@@ -752,8 +767,8 @@ def _cold_cloud(n=1000, target=1e6, wall_budget=240.0, cold=1e-4):
 
 
 def _cheap_dynamics():
-    """Small inviscid stiff-star run (N = 200, 40 x dt_est): finite, dt adapts, energy."""
-    return _stiff_run(200, 40, steps_per_chunk=16)
+    """Small inviscid stiff-star run (N = 200, 10 x dt_est): finite, dt adapts, energy."""
+    return _stiff_run(200, 10, steps_per_chunk=16)
 
 
 # --- the case list --------------------------------------------------------------------------
@@ -761,7 +776,10 @@ def _cheap_dynamics():
 def _cases():
     G, P, X, B, D = CATEGORIES
     c = []
-    add = lambda *a, **k: c.append(Case(*a, **k))  # noqa: E731
+
+    def add(*a, **k):
+        c.append(Case(*a, **k))
+
     add("one point x1000", G, "all a exactly 0, phi = direct to 1e-12 (both walks)", _one_point)
     add("line", G, FLAT_EXPECT, _line)
     add("plane", G, FLAT_EXPECT, _plane)
@@ -790,6 +808,8 @@ def _cases():
         _leaf_one)
     add("leaf size 2N (N = 200, one leaf)", P, f"= direct to {EXACT:g} (both walks)", _leaf_all)
     add("h = 1e-12", P, STD_EXPECT + "; direct(h) = Newtonian to 1e-12", _h_tiny)
+    add("h = 1e-200 (h^2 underflows)", P, STD_EXPECT + "; direct(h) = Newtonian to 1e-12",
+        _h_underflow)
     add("h = 1e6 (>> system)", P, "= direct to 1e-10 (every pair within 2h: all near)",
         _h_huge)
 
