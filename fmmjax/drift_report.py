@@ -104,6 +104,12 @@ def ensemble_law(runs):
                                                                                 v_rms[late])
 
 
+def early_exponents(t, d_rms, v_rms):
+    """Exponents of rms displacement and velocity over the window T/100 <= t <= T/4."""
+    win = (t >= t[-1] / 100) & (t <= t[-1] / 4)
+    return fit_power_law(t[win], d_rms[win]), fit_power_law(t[win], v_rms[win])
+
+
 def _figure(path, draw):
     import matplotlib
 
@@ -242,6 +248,8 @@ def paper_report(results: dict, out: Path) -> str:
     _figure(out / "random_walk.png", draw_rw)
     extrap = d_rms[-1] * (PAPER_T / t[-1]) ** a_d
     coherence = [run_summary(r)["coherence"] for r in ens]
+    (e_d, e_d_err, _), (e_v, e_v_err, _) = early_exponents(t, d_rms, v_rms)
+    e_win = f"{t[-1] / 100:.3g} <= t <= {t[-1] / 4:.3g}"
     lines += [f"### Eq. (37)-(38): the random walk with memory (N = {ens[0]['n']}, "
               f"{len(ens)} realisations, theta = 0.5, phantom walk, stepwise kernel)", "",
               "| quantity | SPH ensemble | synthetic kicks (F_eff, mean dt) | eq. (37)/(38) | "
@@ -251,6 +259,9 @@ def paper_report(results: dict, out: Path) -> str:
               f"{a_syn:.3f} +- {a_syn_err:.3f} | 1.5 | 1.5 |",
               f"| exponent of rms COM velocity | {a_v:.3f} +- {a_v_err:.3f} | "
               f"{b_syn:.3f} +- {b_syn_err:.3f} | 0.5 | 0.5 |",
+              f"| same, early window {e_win}: displacement | {e_d:.3f} +- {e_d_err:.3f} | | 1.5 "
+              f"| 1.5 |",
+              f"| same, early window: velocity | {e_v:.3f} +- {e_v_err:.3f} | | 0.5 | 0.5 |",
               f"| rms displacement at T = {t[-1]:.4g} [km] | {d_rms[-1]:.3g} | {r_syn[-1]:.3g} | "
               f"{pred_r[-1]:.3g} | {pred_r_int[-1]:.3g} |",
               f"| rms COM velocity at T | {v_rms[-1]:.3g} | {v_syn[-1]:.3g} | {pred_v[-1]:.3g} | "
