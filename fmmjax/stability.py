@@ -924,7 +924,7 @@ def format_table(results) -> str:
     for r in results:
         cells = [r.case.name, r.case.category, r.case.expected, r.observed,
                  "yes" if r.passed else "**NO**", f"{r.seconds:.1f}"]
-        lines.append("| " + " | ".join(c.replace("|", "/") for c in cells) + " |")
+        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     n_ok = sum(r.passed for r in results)
     lines.append("")
     lines.append(f"{n_ok} of {len(results)} cases pass; {sum(r.seconds for r in results):.0f} s")
