@@ -22,7 +22,7 @@ def test_case(case):
 
 def test_case_list_covers_the_issue():
     names = {c.name for c in stability.CASES}
-    assert set(c.category for c in stability.CASES) == set(stability.CATEGORIES)
+    assert {c.category for c in stability.CASES} == set(stability.CATEGORIES)
     assert CHEAP_DYNAMICS in {c.name for c in FAST}
     assert sum(c.category == "dynamics" and not c.slow for c in stability.CASES) == 1
     for must in ("one point x1000", "offset 1e8", "N = 1", "theta = 0", "theta = 1",
