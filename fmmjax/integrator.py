@@ -168,6 +168,29 @@ def run_chunk(state: State, m, theta, params, damping, t_end, *, cfg: RunConfig,
     return final, diags, bad
 
 
+def _check_step_factors(c_cour, c_force):
+    for name, c in (("c_cour", c_cour), ("c_force", c_force)):
+        if not (np.isfinite(c) and c > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {c}")
+
+
+def _check_progress(old: State, new: State, t_end: float, label: str):
+    """A chunk must leave finite positions, velocities and next steps and, unless the run has
+    ended, advance t: a NaN or zero dt would otherwise repeat no-op chunks forever."""
+    t_old, t_new = np.asarray(old.t), np.asarray(new.t)
+    finite = (np.isfinite(np.asarray(new.dt)) & np.all(np.isfinite(np.asarray(new.x)), axis=(-1, -2))
+              & np.all(np.isfinite(np.asarray(new.v)), axis=(-1, -2)))
+    stalled = (t_new <= t_old) & (t_new < t_end * (1 - 1e-12))
+    bad = ~finite | stalled
+    if np.any(bad):
+        where = np.flatnonzero(np.atleast_1d(bad))
+        raise RuntimeError(
+            f"fmmjax.{label}: the run stopped at t = {np.atleast_1d(t_new)[where].tolist()} "
+            f"(members {where.tolist()}): "
+            + ("non-finite positions, velocities or dt" if np.any(~np.atleast_1d(finite))
+               else "dt = 0, t did not advance"))
+
+
 def _to_numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
@@ -201,24 +224,30 @@ def _grow(cfg: RunConfig, bad) -> RunConfig:
 def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = "symmetric",
              order: int = 3, theta: float = 0.5, leaf_size: int = 10, mac: str = "source",
              steps_per_chunk: int = 64, max_chunks: int | None = None, progress: bool = True,
-             checkpoint: str | os.PathLike | None = None, dtype=jnp.float64):
+             checkpoint: str | os.PathLike | None = None, c_cour: float = C_COUR,
+             c_force: float = C_FORCE, dtype=jnp.float64):
     """Integrate ``scene`` to ``t_end``: returns (final State, diagnostics dict of per-step
     numpy arrays named as :data:`DIAGNOSTIC_NAMES`, row 0 = t = 0).
 
     The run goes in chunks of ``steps_per_chunk`` steps (one compiled scan); a chunk whose lists
     overflowed or whose h outgrew its neighbour search is redone from its start with more room.
     With ``checkpoint`` (a .npz path) the state and diagnostics are saved after every chunk and
-    an existing checkpoint is resumed: the result is the same as an uninterrupted run."""
-    if t_end <= 0:
-        raise ValueError(f"t_end must be > 0, got {t_end}")
+    an existing checkpoint is resumed: the result is the same as an uninterrupted run.
+    ``c_cour`` and ``c_force`` are the step factors of (39) and of the force criterion. A chunk
+    that leaves non-finite values or does not advance t raises RuntimeError (never a silent
+    endless loop)."""
+    if not (np.isfinite(t_end) and t_end > 0):
+        raise ValueError(f"t_end must be finite and > 0, got {t_end}")
     if scene.h is None:
         raise ValueError("the scene needs h (smoothing or softening lengths) for the time step")
     check_scene(scene)
     if not 0.0 <= theta <= 1.0:
         raise ValueError(f"theta must lie in [0, 1], got {theta}")
+    _check_step_factors(c_cour, c_force)
     cfg = RunConfig(hydro=scene.hydro, gravity=scene.gravity, walk=walk,
                     kernel=get_kernel(kernel, order), leaf_size=leaf_size, mac=mac,
-                    gravity_capacity=DEFAULT_CAPACITY[walk])
+                    gravity_capacity=DEFAULT_CAPACITY[walk], c_cour=float(c_cour),
+                    c_force=float(c_force))
     start_cfg = cfg
     cfg = _learned(start_cfg, scene.n)
     m = jnp.asarray(scene.masses, dtype)
@@ -263,6 +292,7 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
         else:
             raise RuntimeError("fmmjax.simulate: lists kept overflowing; see RunConfig")
         _remember(start_cfg, scene.n, cfg)
+        _check_progress(state, new_state, t_end, "simulate")
         chunk_diag = _to_numpy(chunk_diag)
         keep = chunk_diag["dt"] > 0
         diags = {k: np.concatenate([diags[k], chunk_diag[k][keep]]) for k in DIAGNOSTIC_NAMES}
@@ -340,7 +370,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                    kernel: str = "symmetric", order: int = 3, leaf_size: int = 10,
                    mac: str = "source", steps_per_chunk: int = 64, mesh=None,
                    progress: bool = True, checkpoint: str | os.PathLike | None = None,
-                   max_chunks: int | None = None, dtype=jnp.float64):
+                   max_chunks: int | None = None, c_cour: float = C_COUR,
+                   c_force: float = C_FORCE, dtype=jnp.float64):
     """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
     jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
     pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
@@ -356,8 +387,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     scenes = list(scenes)
     if not scenes:
         raise ValueError("simulate_batch needs at least one scene")
-    if t_end <= 0:
-        raise ValueError(f"t_end must be > 0, got {t_end}")
+    if not (np.isfinite(t_end) and t_end > 0):
+        raise ValueError(f"t_end must be finite and > 0, got {t_end}")
     first = scenes[0]
     for s in scenes:
         check_scene(s)
@@ -389,9 +420,11 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
         x0, v0, m, h0, params, damping, theta_arr = jax.device_put(
             (x0, v0, m, h0, params, damping, theta_arr), sharding)
+    _check_step_factors(c_cour, c_force)
     cfg = RunConfig(hydro=first.hydro, gravity=first.gravity, walk=walk,
                     kernel=get_kernel(kernel, order), leaf_size=leaf_size, mac=mac,
-                    gravity_capacity=DEFAULT_CAPACITY[walk])
+                    gravity_capacity=DEFAULT_CAPACITY[walk], c_cour=float(c_cour),
+                    c_force=float(c_force))
     start_cfg = cfg
     cfg = _learned(start_cfg, first.n)
 
@@ -437,6 +470,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
         else:
             raise RuntimeError("fmmjax.simulate_batch: lists kept overflowing; see RunConfig")
         _remember(start_cfg, first.n, cfg)
+        _check_progress(jax.tree.map(lambda a: a[:b], state),
+                        jax.tree.map(lambda a: a[:b], new_state), t_end, "simulate_batch")
         chunk_diag = _to_numpy(chunk_diag)
         for i in range(b):
             keep = chunk_diag["dt"][i] > 0

@@ -151,3 +151,43 @@ def test_relaxed_star_stays_in_equilibrium_and_conserves_energy():
     assert r90_change < 0.5 * h_outer
     assert 0 < 10.0 - r.max() < 1.5 * h_outer
     assert np.linalg.norm(diag["com"][-1] - diag["com"][0]) < 1e-13
+
+
+def test_bad_run_arguments_raise_before_any_work():
+    star = scenes.neutron_star(50)
+    for t_end in (float("nan"), float("inf"), 0.0):
+        with pytest.raises(ValueError, match="t_end"):
+            fmmjax.simulate(star, t_end)
+    with pytest.raises(ValueError, match="c_cour"):
+        fmmjax.simulate(star, 1.0, c_cour=0.0)
+    with pytest.raises(ValueError, match="c_force"):
+        fmmjax.integrator.simulate_batch([star], 1.0, c_force=float("nan"))
+
+
+@pytest.mark.parametrize("failure", ["nan", "stall"])
+def test_a_chunk_that_breaks_or_stalls_raises(monkeypatch, failure):
+    """A NaN (or a zero dt that stops t) from a chunk must raise, not loop forever. The compiled
+    step is replaced by a stand-in that produces the failure, so nothing is compiled."""
+    import jax.numpy as jnp
+
+    from fmmjax import integrator
+
+    star = scenes.neutron_star(50)
+
+    def fake_initial(x, v, m, h, theta, params, cfg):
+        st = integrator.State(jnp.zeros(()), x, v, h, jnp.zeros_like(x), jnp.ones(()))
+        diag = {k: jnp.zeros((3,) if k in ("com", "com_velocity", "momentum", "net_force")
+                             else ()) for k in DIAGNOSTIC_NAMES}
+        return st, diag, jnp.zeros((3,), bool)
+
+    def fake_chunk(state, m, theta, params, damping, t_end, *, cfg, steps):
+        if failure == "nan":
+            state = state._replace(t=state.t + 1.0, x=state.x * jnp.nan)
+        diag = {k: jnp.zeros((steps, 3) if k in ("com", "com_velocity", "momentum", "net_force")
+                             else (steps,)) for k in DIAGNOSTIC_NAMES}
+        return state, diag, jnp.zeros((3,), bool)
+
+    monkeypatch.setattr(integrator, "initial_state", fake_initial)
+    monkeypatch.setattr(integrator, "run_chunk", fake_chunk)
+    with pytest.raises(RuntimeError, match="non-finite" if failure == "nan" else "did not advance"):
+        integrator.simulate(star, 10.0, steps_per_chunk=4, progress=False)
