@@ -145,7 +145,8 @@ def white_dwarf(n_particles: int, *, stretch: float = 600.0, mass: float = 1.0,
     pressure is the stretched n = 1 star's, K_5/3 = K_1 rho_c^(1/3) (P = K_1 rho^2 of the
     stretched star at the centre): the profile is then near, not exactly at, equilibrium for
     gamma = 5/3. (Keeping the n = 1 K with gamma = 5/3, as before, is dimensionally a different
-    star: its pressure was ~1e4 times too high and it exploded.)"""
+    star: its central pressure K rho_c^(5/3) was rho_c^(-1/3) = 6.5e3 times the equilibrium
+    K rho_c^2.)"""
     star = polytrope(n_particles, 1.0, mass=mass, radius=10.0 * stretch, gamma=5.0 / 3.0,
                      seed=seed, name="white dwarf")
     k53 = star.meta["K"] * star.meta["rho_c"] ** (1.0 / 3.0)
