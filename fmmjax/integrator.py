@@ -168,6 +168,19 @@ def run_chunk(state: State, m, theta, params, damping, t_end, *, cfg: RunConfig,
     return final, diags, bad
 
 
+def _sized(run, cfg: RunConfig, what: str):
+    """Call ``run(cfg)`` (returning a tuple whose last element is the problem flags, (3,) or
+    (B, 3)) until no flag is set, growing ``cfg`` by :func:`_grow` after each problem (at most 8
+    tries). Returns (run's outputs without the flags, the configuration that fitted)."""
+    for _ in range(8):
+        *out, bad = run(cfg)
+        bad = np.asarray(bad).reshape(-1, 3).any(axis=0)
+        if not bad.any():
+            return out, cfg
+        cfg = _grow(cfg, bad)
+    raise RuntimeError(f"fmmjax.{what}; see RunConfig")
+
+
 def _check_step_factors(c_cour, c_force):
     for name, c in (("c_cour", c_cour), ("c_force", c_force)):
         if not (np.isfinite(c) and c > 0):
@@ -265,32 +278,21 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
         state = State(*(jnp.asarray(saved[f"state_{f}"]) for f in State._fields))
         diags = {k: saved[f"diag_{k}"] for k in DIAGNOSTIC_NAMES}
     else:
-        for _ in range(8):
-            state, diag0, bad = initial_state(x0, v0, m, h0, theta, params, cfg)
-            if not bool(jnp.any(bad)):
-                break
-            cfg = _grow(cfg, bad)
-        else:
-            raise RuntimeError("fmmjax.simulate: could not size the lists for the first step")
+        (state, diag0), cfg = _sized(
+            lambda c: initial_state(x0, v0, m, h0, theta, params, c), cfg,
+            "simulate: could not size the lists for the first step")
         diags = {k: np.asarray(v)[None] for k, v in diag0.items()}
 
     bar = None
     if progress:
-        try:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=float(t_end), initial=float(state.t), unit="t", desc=scene.name)
-        except ImportError:
-            bar = None
+        from tqdm.auto import tqdm
+        bar = tqdm(total=float(t_end), initial=float(state.t), unit="t", desc=scene.name)
     chunks = 0
     while float(state.t) < t_end * (1 - 1e-12) and (max_chunks is None or chunks < max_chunks):
-        for _ in range(8):
-            new_state, chunk_diag, bad = run_chunk(state, m, theta, params, damping, t_end_arr,
-                                                   cfg=cfg, steps=steps_per_chunk)
-            if not bool(jnp.any(bad)):
-                break
-            cfg = _grow(cfg, bad)
-        else:
-            raise RuntimeError("fmmjax.simulate: lists kept overflowing; see RunConfig")
+        (new_state, chunk_diag), cfg = _sized(
+            lambda c: run_chunk(state, m, theta, params, damping, t_end_arr, cfg=c,
+                                steps=steps_per_chunk), cfg,
+            "simulate: lists kept overflowing")
         _remember(start_cfg, scene.n, cfg)
         _check_progress(state, new_state, t_end, "simulate")
         chunk_diag = _to_numpy(chunk_diag)
@@ -437,16 +439,10 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
             state = jax.device_put(state, sharding)
         diags = [{k: saved[f"diag_{k}_{i}"] for k in DIAGNOSTIC_NAMES} for i in range(b)]
     else:
-        for _ in range(8):
-            initial, _chunk = _batched_programs(cfg, steps_per_chunk, mesh)
-            state, diag0, bad = initial(x0, v0, m, h0, theta_arr, params)
-            bad = np.asarray(bad).any(axis=0)
-            if not bad.any():
-                break
-            cfg = _grow(cfg, bad)
-        else:
-            raise RuntimeError("fmmjax.simulate_batch: could not size the lists for the first "
-                               "step")
+        (state, diag0), cfg = _sized(
+            lambda c: _batched_programs(c, steps_per_chunk, mesh)[0](x0, v0, m, h0, theta_arr,
+                                                                      params), cfg,
+            "simulate_batch: could not size the lists for the first step")
         diag0 = _to_numpy(diag0)
         diags = [{k: diag0[k][i][None] for k in DIAGNOSTIC_NAMES} for i in range(b)]
 
@@ -460,15 +456,10 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     chunks = 0
     while t_min < t_end * (1 - 1e-12) and (max_chunks is None or chunks < max_chunks):
         chunks += 1
-        for _ in range(8):
-            _, chunk = _batched_programs(cfg, steps_per_chunk, mesh)
-            new_state, chunk_diag, bad = chunk(state, m, theta_arr, params, damping, t_end_arr)
-            bad = np.asarray(bad).any(axis=0)
-            if not bad.any():
-                break
-            cfg = _grow(cfg, bad)
-        else:
-            raise RuntimeError("fmmjax.simulate_batch: lists kept overflowing; see RunConfig")
+        (new_state, chunk_diag), cfg = _sized(
+            lambda c: _batched_programs(c, steps_per_chunk, mesh)[1](state, m, theta_arr, params,
+                                                                      damping, t_end_arr), cfg,
+            "simulate_batch: lists kept overflowing")
         _remember(start_cfg, first.n, cfg)
         _check_progress(jax.tree.map(lambda a: a[:b], state),
                         jax.tree.map(lambda a: a[:b], new_state), t_end, "simulate_batch")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import time
 import traceback
 from collections.abc import Callable
@@ -339,28 +340,17 @@ def _leaf_all():
     return _exact_case(pos, m, h, leaf_size=400)
 
 
-def _h_tiny():
+def _h_newtonian(h_value):
+    """h = 1e-12 and 1e-200 (h^2 underflows to 0 in float64): the pair kernel must stay
+    Newtonian, and the tree code within the standard bounds."""
     pos, m, _ = _std()
-    h = np.full(N_STD, 1e-12)
+    h = np.full(N_STD, h_value)
     newton, _ = _direct(pos, m, None)
     soft, _ = _direct(pos, m, h)
     d = force_errors(soft, newton)
 
     def vs_newton(walk, acc, phi, ref, ref_phi):
-        return bool(d.max() < EXACT), f"direct(h=1e-12) vs Newtonian: max {d.max():.1e}"
-    return _accuracy(pos, m, h, STD_BOUNDS, extra=vs_newton)
-
-
-def _h_underflow():
-    """h = 1e-200: h^2 underflows to 0 in float64; the pair kernel must stay Newtonian."""
-    pos, m, _ = _std()
-    h = np.full(N_STD, 1e-200)
-    newton, _ = _direct(pos, m, None)
-    soft, _ = _direct(pos, m, h)
-    d = force_errors(soft, newton)
-
-    def vs_newton(walk, acc, phi, ref, ref_phi):
-        return bool(d.max() < EXACT), f"direct(h=1e-200) vs Newtonian: max {d.max():.1e}"
+        return bool(d.max() < EXACT), f"direct(h={h_value:g}) vs Newtonian: max {d.max():.1e}"
     return _accuracy(pos, m, h, STD_BOUNDS, extra=vs_newton)
 
 
@@ -807,9 +797,10 @@ def _cases():
         f"{MOMENTUM_MUTUAL:g}; p99 falls > 5x from theta 0.5 to 0.25 (truncation, theta^4)",
         _leaf_one)
     add("leaf size 2N (N = 200, one leaf)", P, f"= direct to {EXACT:g} (both walks)", _leaf_all)
-    add("h = 1e-12", P, STD_EXPECT + "; direct(h) = Newtonian to 1e-12", _h_tiny)
+    add("h = 1e-12", P, STD_EXPECT + "; direct(h) = Newtonian to 1e-12",
+        functools.partial(_h_newtonian, 1e-12))
     add("h = 1e-200 (h^2 underflows)", P, STD_EXPECT + "; direct(h) = Newtonian to 1e-12",
-        _h_underflow)
+        functools.partial(_h_newtonian, 1e-200))
     add("h = 1e6 (>> system)", P, "= direct to 1e-10 (every pair within 2h: all near)",
         _h_huge)
 
