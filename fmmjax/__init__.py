@@ -4,25 +4,36 @@
 ``fmmjax.direct_gravity`` compute self-gravity (G = 1); ``fmmjax.simulate(fmmjax.scenes.neutron_star(N), t_end)`` runs the
 jitted SPH leapfrog loop (:mod:`fmmjax.sph`, :mod:`fmmjax.integrator`). The foundation underneath: Green's-function derivatives by autodiff
 (:mod:`fmmjax.green`), the Cartesian multipole algebra (:mod:`fmmjax.expansion`), the two
-far-field kernels (:mod:`fmmjax.kernels`), PHANTOM's literal formulas
-(:mod:`fmmjax.phantom_m2l`) and the paper's pair experiments (:mod:`fmmjax.pairs`).
+far-field kernels (:mod:`fmmjax.kernels`) and PHANTOM's literal formulas
+(:mod:`fmmjax.phantom_m2l`); the tree solver's stages live in :mod:`fmmjax.solver`.
+
+The experiments (:mod:`fmmjax.lab`) and the benchmarks (:mod:`fmmjax.bench`) are built on this
+package and are not imported by it.
 
 Library code never changes JAX's global configuration; call
 ``jax.config.update("jax_enable_x64", True)`` yourself for float64.
 """
-from . import expansion, green, integrator, kernels, multiindex, pairs, phantom_m2l, scenes, sph
+from . import (direct, expansion, green, integrator, kernels, multiindex, phantom_m2l, scenes,
+               solver, sph, tree, validation, walks)
 from .direct import direct_gravity
-from .gravity import gravity
+from .solver import gravity, tree_gravity
 from .green import green_derivatives, radial_derivatives
-from .integrator import simulate
+from .integrator import simulate, simulate_batch
 from .kernels import Kernel, get_kernel, stepwise_kernel, symmetric_kernel
 
 __version__ = "0.1.0"
 
 __all__ = [
     "gravity",
+    "tree_gravity",
     "direct_gravity",
     "simulate",
+    "simulate_batch",
+    "direct",
+    "solver",
+    "tree",
+    "walks",
+    "validation",
     "integrator",
     "scenes",
     "sph",
@@ -30,7 +41,6 @@ __all__ = [
     "green",
     "kernels",
     "multiindex",
-    "pairs",
     "phantom_m2l",
     "green_derivatives",
     "radial_derivatives",

@@ -1,66 +1,50 @@
-"""Command line: ``python -m fmmjax drift`` (``--help``) | ``python -m fmmjax pairs`` | ``python -m fmmjax stability`` |
-``python -m fmmjax bench derivatives|gravity|stages|momentum|step|batch`` (each bench but
-``derivatives`` has its own options: ``python -m fmmjax bench gravity --help``)."""
+"""Command line: ``python -m fmmjax COMMAND [options]``; each command parses its own options
+(``python -m fmmjax drift --help``, ``python -m fmmjax bench gravity --help``).
+
+  drift                 the drift experiments of sections 5-6 (README's main job)
+  pairs                 the pair results of sections 3-4 as tables
+  stability             the stability suite's report table
+  bench NAME            a benchmark table; NAME in gravity, stages, momentum, step, batch,
+                        derivatives
+"""
 from __future__ import annotations
 
-import argparse
+import importlib
 import sys
+
+COMMANDS = {"drift": "fmmjax.lab.drift_report", "pairs": "fmmjax.lab.pair_report",
+            "stability": "fmmjax.lab.stability"}
+BENCHMARKS = {name: f"fmmjax.bench.{name}"
+              for name in ("gravity", "stages", "momentum", "step", "batch", "derivatives")}
+
+
+def _usage(stream) -> int:
+    print(__doc__.strip(), file=stream)
+    return 2 if stream is sys.stderr else 0
 
 
 def main(argv=None) -> int:
+    """Dispatch to the ``main(argv)`` of the command's module (imported only when asked)."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    own_options = {"gravity": "bench_gravity", "stages": "bench_stages",
-                   "momentum": "bench_momentum", "step": "bench_step", "batch": "bench_batch"}
-    if argv and argv[0] == "drift":
-        from .drift_report import main as drift_main
-
-        return drift_main(argv[1:]) or 0
-    if argv and argv[0] == "stability":
-        from .stability import main as stability_main
-
-        return stability_main(argv[1:]) or 0
-    if len(argv) >= 2 and argv[0] == "bench" and argv[1] in own_options:
-        import importlib
-
-        module = importlib.import_module(f".{own_options[argv[1]]}", __package__)
-        return module.main(argv[2:]) or 0
-    parser = argparse.ArgumentParser(prog="python -m fmmjax", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    # drift, stability and most benches parse their own options (dispatched above); listed here
-    # so that --help shows them
-    sub.add_parser("drift", help="the drift experiments of sections 5-6 (README's main job; "
-                                 "python -m fmmjax drift --help)")
-    sub.add_parser("stability", help="the stability suite's report table (--help)")
-    p_pairs = sub.add_parser("pairs", help="the paper's section 3-4 pair results as tables")
-    p_pairs.add_argument("--max-order", type=int, default=8)
-    p_pairs.add_argument("--seeds", type=int, default=16)
-    p_pairs.add_argument("--float32", action="store_true",
-                         help="leave JAX in its default float32 mode (float32 tables are "
-                              "always included)")
-    p_bench = sub.add_parser("bench", help="benchmarks that print tables")
-    p_bench.add_argument("what", choices=["derivatives"] + sorted(own_options))
-    p_bench.add_argument("--max-order", type=int, default=8)
-    p_bench.add_argument("--n", type=int, default=20000, help="separations per call")
-    p_bench.add_argument("--repeats", type=int, default=7)
-    p_bench.add_argument("--csv", default=None, help="also write the table as CSV here")
-    args = parser.parse_args(argv)
-
-    import jax
-
-    # The CLI is an application, so it may choose the precision (library code never does).
-    if not getattr(args, "float32", False):
-        jax.config.update("jax_enable_x64", True)
-
-    if args.command == "pairs":
-        from .pair_report import pair_report
-
-        print(pair_report(max_order=args.max_order, n_seeds=args.seeds))
-    elif args.command == "bench":
-        from .bench_derivatives import derivative_benchmark
-
-        print(derivative_benchmark(max_order=args.max_order, n=args.n, repeats=args.repeats,
-                                   csv_path=args.csv))
-    return 0
+    if not argv or argv[0] in ("-h", "--help"):
+        return _usage(sys.stdout if argv else sys.stderr)
+    command, rest = argv[0], argv[1:]
+    if command == "bench":
+        if not rest or rest[0] in ("-h", "--help"):
+            print(f"python -m fmmjax bench NAME [options]; NAME in {', '.join(BENCHMARKS)}")
+            return 0 if rest else 2
+        if rest[0] not in BENCHMARKS:
+            print(f"unknown benchmark {rest[0]!r}; choose from {', '.join(BENCHMARKS)}",
+                  file=sys.stderr)
+            return 2
+        module = BENCHMARKS[rest[0]]
+        rest = rest[1:]
+    elif command in COMMANDS:
+        module = COMMANDS[command]
+    else:
+        print(f"unknown command {command!r}\n", file=sys.stderr)
+        return _usage(sys.stderr)
+    return importlib.import_module(module).main(rest) or 0
 
 
 if __name__ == "__main__":

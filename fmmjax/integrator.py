@@ -1,7 +1,8 @@
 """The jitted leapfrog loop: kick-drift-kick with a global step, every step (tree rebuild, walk,
 density, forces) inside ``jax.lax.scan`` under ``jit``; a long run goes in chunks.
 
-Step (PHANTOM's ``step_leapfrog``, reference notes section 11), dt from the previous forces:
+Step (PHANTOM's ``step_leapfrog``; Price et al. 2018, PASA 35, e031, section 3.2), dt from the
+previous forces:
 
     v_1/2 = v + dt/2 a,   x' = x + dt v_1/2,   v_pred = v_1/2 + dt/2 a,
     (a', h', rho') = derivatives(x', v_pred),    v' = v_1/2 + dt/2 a',
@@ -13,10 +14,11 @@ zero total momentum stays zero). The next step is the global
 
 C_cour = 0.3, C_force = 0.25, clipped so the run ends exactly at t_end.
 
-Fixed-capacity lists inside the scan cannot be regrown, so every step reports overflow, a
-neighbour search radius that the solved h outgrew, or an unconverged h iteration; the chunk
-driver (:func:`simulate`) redoes the whole chunk from its saved start with more room. Nothing is
-truncated or clamped silently.
+Fixed-capacity lists inside the scan cannot be regrown, so every step reports a
+:class:`fmmjax.capacity.Problems` record (a list overflow, a neighbour search radius that the
+solved h outgrew, or an unconverged h iteration); the one chunk driver behind :func:`simulate`
+and :func:`simulate_batch` redoes the whole chunk from its saved start with more room
+(:meth:`RunConfig.grown`). Nothing is truncated or clamped silently.
 
 Diagnostics per step (:data:`DIAGNOSTIC_NAMES`): t, dt, centre of mass and its velocity, total
 momentum, the net force sum_i m_i a_i (the paper's f), kinetic, thermal (barotropic:
@@ -34,14 +36,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import sph
-from .gravity import DEFAULT_CAPACITY, tree_gravity
+from .capacity import CapacityCache, Problems
 from .kernels import Kernel, get_kernel
 from .scenes import Scene
-from .validation import check_scene
+from .solver import DEFAULT_CAPACITY, tree_gravity
+from .validation import (check_options, check_scene, check_step_factors, check_t_end,
+                         check_theta)
 from .walks import WalkCapacity
 
-__all__ = ["RunConfig", "State", "DIAGNOSTIC_NAMES", "derivatives", "initial_state", "relax",
-           "run_chunk", "simulate", "simulate_batch", "batch_mesh"]
+__all__ = ["RunConfig", "State", "Derivs", "DIAGNOSTIC_NAMES", "derivatives", "initial_state",
+           "relax", "run_chunk", "run_config", "learned_config", "simulate", "simulate_batch",
+           "batch_mesh", "batched_programs", "stack_scenes", "LEARNED_RUN_CONFIGS",
+           "BATCHED_PROGRAMS"]
 
 DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "net_force", "e_kin",
                     "e_therm", "e_pot")
@@ -60,10 +66,22 @@ class RunConfig:
     leaf_size: int = 10
     mac: str = "source"
     gravity_capacity: WalkCapacity = DEFAULT_CAPACITY["mutual"]
-    neighbour_capacity: WalkCapacity = WalkCapacity(64, 64, 128)
+    neighbour_capacity: WalkCapacity = sph.DEFAULT_NEIGHBOUR_CAPACITY
     search_factor: float = 1.3
     c_cour: float = C_COUR
     c_force: float = C_FORCE
+
+    def grown(self, problems: Problems) -> "RunConfig":
+        """The configuration for a redo after ``problems`` (host bools): the overflowed list
+        capacities doubled, the neighbour search radius x1.25 when an h outgrew it."""
+        changes = {}
+        if problems.gravity_overflow:
+            changes["gravity_capacity"] = self.gravity_capacity.grown(2)
+        if problems.neighbour_overflow:
+            changes["neighbour_capacity"] = self.neighbour_capacity.grown(2)
+        if problems.h_search:
+            changes["search_factor"] = self.search_factor * 1.25
+        return dataclasses.replace(self, **changes)
 
 
 class State(NamedTuple):
@@ -85,7 +103,7 @@ class Derivs(NamedTuple):
     h: jax.Array
     rho: jax.Array
     vsig: jax.Array
-    problems: jax.Array  # (3,) bool: gravity overflow, neighbour overflow, h search/convergence
+    problems: Problems
 
 
 def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig) -> Derivs:
@@ -98,15 +116,15 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig) -> Der
     nb_bad = jnp.zeros((), bool)
     h_bad = jnp.zeros((), bool)
     if cfg.hydro:
-        rho, h, omega, converged, list_ok, _, _, nb_over = sph._density_jit(
-            x, m, h, cfg.search_factor, params.h_fact, leaf_size=cfg.leaf_size,
-            capacity=cfg.neighbour_capacity)
-        acc_h, vsig, _, nb_over2 = sph._hydro_jit(x, v, m, rho, h, omega, params,
-                                                  leaf_size=cfg.leaf_size,
-                                                  capacity=cfg.neighbour_capacity)
-        acc = acc + acc_h
-        nb_bad = nb_over | nb_over2
-        h_bad = ~(converged & list_ok)
+        dens = sph.density_on_tree(x, m, h, cfg.search_factor, params.h_fact,
+                                   leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity)
+        rho, h = dens.rho, dens.h
+        hydro = sph.hydro_on_tree(x, v, m, rho, h, dens.omega, params, leaf_size=cfg.leaf_size,
+                                  capacity=cfg.neighbour_capacity)
+        acc = acc + hydro.acc
+        vsig = hydro.vsig
+        nb_bad = dens.overflow | hydro.overflow
+        h_bad = ~(dens.converged & dens.list_ok)
     acc_g = jnp.zeros((n, 3), dtype)
     phi = jnp.zeros((n,), dtype)
     g_bad = jnp.zeros((), bool)
@@ -115,7 +133,7 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig) -> Der
                                             leaf_size=cfg.leaf_size,
                                             capacity=cfg.gravity_capacity, mac=cfg.mac)
         acc = acc + acc_g
-    return Derivs(acc, acc_g, phi, h, rho, vsig, jnp.stack([g_bad, nb_bad, h_bad]))
+    return Derivs(acc, acc_g, phi, h, rho, vsig, Problems(g_bad, nb_bad, h_bad))
 
 
 def _next_dt(d: Derivs, cfg: RunConfig):
@@ -137,7 +155,7 @@ def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool):
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def initial_state(x, v, m, h, theta, params, cfg: RunConfig):
-    """Forces at t = 0 and the first step: (State, diagnostics of t = 0, problems)."""
+    """Forces at t = 0 and the first step: (State, diagnostics of t = 0, Problems)."""
     d = derivatives(x, v, m, h, theta, params, cfg)
     dt = _next_dt(d, cfg)
     t0 = jnp.zeros((), x.dtype)
@@ -148,7 +166,8 @@ def initial_state(x, v, m, h, theta, params, cfg: RunConfig):
 @functools.partial(jax.jit, static_argnames=("cfg", "steps"))
 def run_chunk(state: State, m, theta, params, damping, t_end, *, cfg: RunConfig, steps: int):
     """``steps`` leapfrog steps in one ``lax.scan`` (steps past t_end have dt = 0 and change
-    nothing). Returns (final State, per-step diagnostics (steps, ...), problems (3,) any)."""
+    nothing). Returns (final State, per-step diagnostics (steps, ...), Problems of any active
+    step)."""
 
     def step(carry, _):
         st, bad = carry
@@ -162,29 +181,10 @@ def run_chunk(state: State, m, theta, params, damping, t_end, *, cfg: RunConfig,
         new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg))
         new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, st)
         diag = _diagnostics(new.t, dt, new.x, new.v, m, d, params, cfg.hydro)
-        return (new, bad | (d.problems & active)), diag
+        return (new, bad.merge(d.problems, where=active)), diag
 
-    (final, bad), diags = jax.lax.scan(step, (state, jnp.zeros((3,), bool)), None, length=steps)
+    (final, bad), diags = jax.lax.scan(step, (state, Problems.none()), None, length=steps)
     return final, diags, bad
-
-
-def _sized(run, cfg: RunConfig, what: str):
-    """Call ``run(cfg)`` (returning a tuple whose last element is the problem flags, (3,) or
-    (B, 3)) until no flag is set, growing ``cfg`` by :func:`_grow` after each problem (at most 8
-    tries). Returns (run's outputs without the flags, the configuration that fitted)."""
-    for _ in range(8):
-        *out, bad = run(cfg)
-        bad = np.asarray(bad).reshape(-1, 3).any(axis=0)
-        if not bad.any():
-            return out, cfg
-        cfg = _grow(cfg, bad)
-    raise RuntimeError(f"fmmjax.{what}; see RunConfig")
-
-
-def _check_step_factors(c_cour, c_force):
-    for name, c in (("c_cour", c_cour), ("c_force", c_force)):
-        if not (np.isfinite(c) and c > 0):
-            raise ValueError(f"{name} must be finite and > 0, got {c}")
 
 
 def _check_progress(old: State, new: State, t_end: float, label: str):
@@ -210,59 +210,143 @@ def _to_numpy(tree):
 
 # run configurations grown after a problem, remembered per (N, starting configuration) so the
 # next run of the same shape starts with enough room instead of redoing its chunks again
-_LEARNED_CONFIG: dict = {}
+LEARNED_RUN_CONFIGS = CapacityCache("run configurations per (N, starting RunConfig)")
+MAX_REDOS = 8  # a chunk (or the first step) is redone at most this often with more room
 
 
-def _learned(cfg: RunConfig, n: int) -> RunConfig:
-    return _LEARNED_CONFIG.get((n, cfg), cfg)
+def learned_config(cfg: RunConfig, n: int) -> RunConfig:
+    """The configuration a run of N particles that starts from ``cfg`` grew to before (or
+    ``cfg``): what :func:`simulate` and :func:`simulate_batch` start from."""
+    return LEARNED_RUN_CONFIGS.get((n, cfg), cfg)
 
 
-def _remember(start: RunConfig, n: int, cfg: RunConfig) -> None:
-    if cfg != start:
-        _LEARNED_CONFIG[(n, start)] = cfg
+def run_config(*, hydro: bool, gravity: bool, walk: str = "mutual", kernel: str = "symmetric",
+               order: int = 3, leaf_size: int = 10, mac: str = "source",
+               c_cour: float = C_COUR, c_force: float = C_FORCE) -> RunConfig:
+    """The starting :class:`RunConfig` of a run (default capacities for the walk)."""
+    return RunConfig(hydro=hydro, gravity=gravity, walk=walk, kernel=get_kernel(kernel, order),
+                     leaf_size=leaf_size, mac=mac, gravity_capacity=DEFAULT_CAPACITY[walk],
+                     c_cour=float(c_cour), c_force=float(c_force))
 
 
-def _grow(cfg: RunConfig, bad) -> RunConfig:
-    g, nb, hb = (bool(b) for b in bad)
-    changes = {}
-    if g:
-        changes["gravity_capacity"] = cfg.gravity_capacity.grown(2)
-    if nb:
-        changes["neighbour_capacity"] = cfg.neighbour_capacity.grown(2)
-    if hb:
-        changes["search_factor"] = cfg.search_factor * 1.25
-    return dataclasses.replace(cfg, **changes)
+def _check_run(scenes, t_end, theta, c_cour, c_force, options) -> None:
+    """Every check of a run, before any array is made."""
+    check_t_end(t_end)
+    for s in scenes:
+        check_scene(s)
+        if s.h is None:
+            raise ValueError(f"scene {s.name!r} needs h (smoothing or softening lengths) for "
+                             "the time step")
+    check_theta(theta)
+    check_step_factors(c_cour, c_force)
+    check_options(**options)
+
+
+def _save_checkpoint(path, state: State, diags) -> None:
+    """Write state and per-member diagnostics to ``path`` atomically (a temporary file, then a
+    rename), so an interrupted write never leaves a file that cannot be resumed."""
+    path = os.fspath(path)
+    tmp = path + ".tmp.npz"  # np.savez keeps a name that ends in .npz as it is
+    np.savez(tmp, **{f"state_{f}": np.asarray(getattr(state, f)) for f in State._fields},
+             **{f"diag_{k}_{i}": d[k] for i, d in enumerate(diags) for k in d})
+    os.replace(tmp, path)
+
+
+def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, t_end: float,
+           initial, chunk, *, batched: bool, checkpoint, progress: bool, max_chunks,
+           on_problem, check_state=None):
+    """The one chunk driver of :func:`simulate` and :func:`simulate_batch`.
+
+    ``initial(cfg)`` -> (State, diagnostics of t = 0, Problems) and ``chunk(cfg, state)`` ->
+    (State, per-step diagnostics, Problems) are the jitted programs for a configuration; with
+    ``batched`` every array has a leading axis of the padded batch, of which the first
+    ``n_members`` are real. The driver starts from the configuration learned for (N,
+    start_cfg), sizes the first step, then runs chunks until every member reached t_end (or
+    ``max_chunks``): a chunk with any problem flag is redone from its start with
+    ``cfg.grown(problems)`` (``on_problem(problems, grown_cfg)`` is told), at most MAX_REDOS
+    times. Each chunk must advance t with finite values; with ``checkpoint`` the run is saved
+    after each chunk and resumed from an existing file (``check_state`` vets its shape).
+    Returns (final State, one diagnostics dict per member)."""
+    def sized(run, cfg, what):
+        for _ in range(MAX_REDOS):
+            *out, problems = run(cfg)
+            problems = problems.on_host()
+            if not any(problems):
+                return out, cfg
+            grown = cfg.grown(problems)
+            if on_problem is not None:
+                on_problem(problems, grown)
+            cfg = grown
+        raise RuntimeError(f"fmmjax.{label}: {what} after {MAX_REDOS} tries ("
+                           f"{problems.describe()}); last configuration {cfg}")
+
+    def members(tree):
+        return [jax.tree.map(lambda a: a[i], tree) for i in range(n_members)] if batched \
+            else [tree]
+
+    cfg = learned_config(start_cfg, n)
+    if checkpoint is not None and os.path.exists(checkpoint):
+        saved = np.load(checkpoint, allow_pickle=False)
+        state = State(*(jnp.asarray(saved[f"state_{f}"]) for f in State._fields))
+        if check_state is not None:
+            state = check_state(state)
+        diags = [{k: saved[f"diag_{k}_{i}"] for k in DIAGNOSTIC_NAMES} for i in range(n_members)]
+    else:
+        (state, diag0), cfg = sized(initial, cfg, "could not size the lists for the first step")
+        diags = [{k: np.asarray(v)[None] for k, v in d.items()}
+                 for d in members(_to_numpy(diag0))]
+
+    def t_min(st):
+        return float(np.min(np.asarray(st.t)[:n_members] if batched else st.t))
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=float(t_end), initial=t_min(state), unit="t", desc=desc)
+    chunks = 0
+    while t_min(state) < t_end * (1 - 1e-12) and (max_chunks is None or chunks < max_chunks):
+        (new_state, chunk_diag), cfg = sized(lambda c: chunk(c, state), cfg,
+                                             "lists kept overflowing")
+        if cfg != start_cfg:
+            LEARNED_RUN_CONFIGS.remember((n, start_cfg), cfg)
+        real = (lambda st: jax.tree.map(lambda a: a[:n_members], st)) if batched else (lambda st: st)
+        _check_progress(real(state), real(new_state), t_end, label)
+        for i, d in enumerate(members(_to_numpy(chunk_diag))):
+            keep = d["dt"] > 0
+            diags[i] = {k: np.concatenate([diags[i][k], d[k][keep]]) for k in DIAGNOSTIC_NAMES}
+        if bar is not None:
+            bar.update(t_min(new_state) - t_min(state))
+        state = new_state
+        chunks += 1
+        if checkpoint is not None:
+            _save_checkpoint(checkpoint, state, diags)
+    if bar is not None:
+        bar.close()
+    return state, diags
 
 
 def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = "symmetric",
              order: int = 3, theta: float = 0.5, leaf_size: int = 10, mac: str = "source",
              steps_per_chunk: int = 64, max_chunks: int | None = None, progress: bool = True,
              checkpoint: str | os.PathLike | None = None, c_cour: float = C_COUR,
-             c_force: float = C_FORCE, dtype=jnp.float64):
+             c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None):
     """Integrate ``scene`` to ``t_end``: returns (final State, diagnostics dict of per-step
     numpy arrays named as :data:`DIAGNOSTIC_NAMES`, row 0 = t = 0).
 
     The run goes in chunks of ``steps_per_chunk`` steps (one compiled scan); a chunk whose lists
-    overflowed or whose h outgrew its neighbour search is redone from its start with more room.
-    With ``checkpoint`` (a .npz path) the state and diagnostics are saved after every chunk and
-    an existing checkpoint is resumed: the result is the same as an uninterrupted run.
+    overflowed or whose h outgrew its neighbour search is redone from its start with more room
+    (``on_problem(problems, grown_config)``, if given, is called each time: a
+    :class:`fmmjax.capacity.Problems` and the :class:`RunConfig` of the redo). With
+    ``checkpoint`` (a path) the state and diagnostics are saved after every chunk (atomically)
+    and an existing checkpoint is resumed: the result is the same as an uninterrupted run.
     ``c_cour`` and ``c_force`` are the step factors of (39) and of the force criterion. A chunk
     that leaves non-finite values or does not advance t raises RuntimeError (never a silent
     endless loop)."""
-    if not (np.isfinite(t_end) and t_end > 0):
-        raise ValueError(f"t_end must be finite and > 0, got {t_end}")
-    if scene.h is None:
-        raise ValueError("the scene needs h (smoothing or softening lengths) for the time step")
-    check_scene(scene)
-    if not 0.0 <= theta <= 1.0:
-        raise ValueError(f"theta must lie in [0, 1], got {theta}")
-    _check_step_factors(c_cour, c_force)
-    cfg = RunConfig(hydro=scene.hydro, gravity=scene.gravity, walk=walk,
-                    kernel=get_kernel(kernel, order), leaf_size=leaf_size, mac=mac,
-                    gravity_capacity=DEFAULT_CAPACITY[walk], c_cour=float(c_cour),
-                    c_force=float(c_force))
-    start_cfg = cfg
-    cfg = _learned(start_cfg, scene.n)
+    _check_run([scene], t_end, theta, c_cour, c_force,
+               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order))
+    start_cfg = run_config(hydro=scene.hydro, gravity=scene.gravity, walk=walk, kernel=kernel,
+                           order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
+                           c_force=c_force)
     m = jnp.asarray(scene.masses, dtype)
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
     theta = jnp.asarray(theta, dtype)
@@ -271,44 +355,14 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     x0 = jnp.asarray(scene.positions, dtype)
     v0 = jnp.asarray(scene.velocities, dtype)
     h0 = jnp.asarray(scene.h, dtype)
-
-    diags = None
-    if checkpoint is not None and os.path.exists(checkpoint):
-        saved = np.load(checkpoint, allow_pickle=False)
-        state = State(*(jnp.asarray(saved[f"state_{f}"]) for f in State._fields))
-        diags = {k: saved[f"diag_{k}"] for k in DIAGNOSTIC_NAMES}
-    else:
-        (state, diag0), cfg = _sized(
-            lambda c: initial_state(x0, v0, m, h0, theta, params, c), cfg,
-            "simulate: could not size the lists for the first step")
-        diags = {k: np.asarray(v)[None] for k, v in diag0.items()}
-
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=float(t_end), initial=float(state.t), unit="t", desc=scene.name)
-    chunks = 0
-    while float(state.t) < t_end * (1 - 1e-12) and (max_chunks is None or chunks < max_chunks):
-        (new_state, chunk_diag), cfg = _sized(
-            lambda c: run_chunk(state, m, theta, params, damping, t_end_arr, cfg=c,
-                                steps=steps_per_chunk), cfg,
-            "simulate: lists kept overflowing")
-        _remember(start_cfg, scene.n, cfg)
-        _check_progress(state, new_state, t_end, "simulate")
-        chunk_diag = _to_numpy(chunk_diag)
-        keep = chunk_diag["dt"] > 0
-        diags = {k: np.concatenate([diags[k], chunk_diag[k][keep]]) for k in DIAGNOSTIC_NAMES}
-        if bar is not None:
-            bar.update(float(new_state.t) - float(state.t))
-        state = new_state
-        chunks += 1
-        if checkpoint is not None:
-            np.savez(checkpoint, **{f"state_{f}": np.asarray(getattr(state, f))
-                                    for f in State._fields},
-                     **{f"diag_{k}": v for k, v in diags.items()})
-    if bar is not None:
-        bar.close()
-    return state, diags
+    state, diags = _drive(
+        "simulate", scene.name, scene.n, 1, start_cfg, t_end,
+        lambda c: initial_state(x0, v0, m, h0, theta, params, c),
+        lambda c, st: run_chunk(st, m, theta, params, damping, t_end_arr, cfg=c,
+                                steps=steps_per_chunk),
+        batched=False, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
+        on_problem=on_problem)
+    return state, diags[0]
 
 
 def relax(scene: Scene, t_relax: float, *, damping: float | None = None, theta: float = 0.5,
@@ -344,11 +398,23 @@ def batch_mesh(devices=None):
     return jax.sharding.Mesh(np.asarray(devices), ("batch",))
 
 
-@functools.lru_cache(maxsize=None)
-def _batched_programs(cfg: RunConfig, steps: int, mesh):
+BATCHED_PROGRAMS = CapacityCache("vmapped (initial, chunk) programs per (RunConfig, steps, mesh)")
+
+
+def batched_programs(cfg: RunConfig, steps: int, mesh=None):
     """(initial, chunk) jitted programs vmapped over a leading batch axis of every argument but
     t_end; with a mesh, each device runs the vmapped program on its slice (``jax.shard_map``):
-    the members never communicate, so the split changes nothing but where they run."""
+    the members never communicate, so the split changes nothing but where they run. Built once
+    per (cfg, steps, mesh) and kept in :data:`BATCHED_PROGRAMS`."""
+    key = (cfg, steps, mesh)
+    programs = BATCHED_PROGRAMS.get(key, None)
+    if programs is None:
+        programs = _build_batched_programs(cfg, steps, mesh)
+        BATCHED_PROGRAMS.remember(key, programs)
+    return programs
+
+
+def _build_batched_programs(cfg: RunConfig, steps: int, mesh):
 
     def initial(x, v, m, h, theta, params):
         return jax.vmap(functools.partial(initial_state, cfg=cfg))(x, v, m, h, theta, params)
@@ -373,7 +439,7 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                    mac: str = "source", steps_per_chunk: int = 64, mesh=None,
                    progress: bool = True, checkpoint: str | os.PathLike | None = None,
                    max_chunks: int | None = None, c_cour: float = C_COUR,
-                   c_force: float = C_FORCE, dtype=jnp.float64):
+                   c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None):
     """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
     jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
     pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
@@ -383,101 +449,63 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     Every member has its own global dt; the chunk loop runs until every member reached t_end
     (a member that has arrived takes dt = 0 steps, which change nothing and are dropped). If
     any member overflows a list or outgrows its search radius, the chunk is redone for all with
-    more room. With ``checkpoint`` (a .npz path) the batch is saved after every chunk and an
-    existing checkpoint is resumed, as in :func:`simulate`. Returns (final States stacked
-    (B, ...), list of B diagnostics dicts as from :func:`simulate`)."""
+    more room. ``checkpoint``, ``on_problem`` and the step factors as in :func:`simulate`.
+    Returns (final States stacked (B, ...), list of B diagnostics dicts as from
+    :func:`simulate`)."""
     scenes = list(scenes)
     if not scenes:
         raise ValueError("simulate_batch needs at least one scene")
-    if not (np.isfinite(t_end) and t_end > 0):
-        raise ValueError(f"t_end must be finite and > 0, got {t_end}")
+    _check_run(scenes, t_end, theta, c_cour, c_force,
+               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order))
     first = scenes[0]
     for s in scenes:
-        check_scene(s)
-        if s.h is None:
-            raise ValueError(f"scene {s.name!r} needs h for the time step")
         if s.n != first.n or s.hydro != first.hydro or s.gravity != first.gravity:
             raise ValueError("simulate_batch: every scene needs the same N and physics switches "
                              f"({first.name!r}: N={first.n}; {s.name!r}: N={s.n})")
     b = len(scenes)
     thetas = np.broadcast_to(np.asarray(theta, float), (b,))
-    if np.any((thetas < 0) | (thetas > 1)):
-        raise ValueError(f"theta must lie in [0, 1], got {thetas}")
     n_dev = 1 if mesh is None else mesh.size
     b_pad = -(-b // n_dev) * n_dev
     members = scenes + [scenes[-1]] * (b_pad - b)
     thetas = np.concatenate([thetas, np.full(b_pad - b, thetas[-1])])
-
-    def stack(get):
-        return jnp.asarray(np.stack([np.asarray(get(s), float) for s in members]), dtype)
-
-    x0, v0 = stack(lambda s: s.positions), stack(lambda s: s.velocities)
-    m, h0 = stack(lambda s: s.masses), stack(lambda s: np.broadcast_to(s.h, (s.n,)))
-    params = jax.tree.map(lambda *p: jnp.asarray(np.asarray(p, float), dtype),
-                          *[s.params for s in members])
-    damping = stack(lambda s: s.damping)
+    x0, v0, m, h0, params, damping = stack_scenes(members, dtype)
     theta_arr = jnp.asarray(thetas, dtype)
     t_end_arr = jnp.asarray(t_end, dtype)
-    if mesh is not None and mesh.size > 1:
+    sharded = mesh is not None and mesh.size > 1
+    if sharded:
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
         x0, v0, m, h0, params, damping, theta_arr = jax.device_put(
             (x0, v0, m, h0, params, damping, theta_arr), sharding)
-    _check_step_factors(c_cour, c_force)
-    cfg = RunConfig(hydro=first.hydro, gravity=first.gravity, walk=walk,
-                    kernel=get_kernel(kernel, order), leaf_size=leaf_size, mac=mac,
-                    gravity_capacity=DEFAULT_CAPACITY[walk], c_cour=float(c_cour),
-                    c_force=float(c_force))
-    start_cfg = cfg
-    cfg = _learned(start_cfg, first.n)
+    start_cfg = run_config(hydro=first.hydro, gravity=first.gravity, walk=walk, kernel=kernel,
+                           order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
+                           c_force=c_force)
 
-    if checkpoint is not None and os.path.exists(checkpoint):
-        saved = np.load(checkpoint, allow_pickle=False)
-        if saved["state_x"].shape != (b_pad,) + x0.shape[1:]:
+    def check_state(state):
+        if state.x.shape != (b_pad,) + x0.shape[1:]:
             raise ValueError(f"checkpoint {checkpoint} holds another batch shape")
-        state = State(*(jnp.asarray(saved[f"state_{f}"]) for f in State._fields))
-        if mesh is not None and mesh.size > 1:
-            state = jax.device_put(state, sharding)
-        diags = [{k: saved[f"diag_{k}_{i}"] for k in DIAGNOSTIC_NAMES} for i in range(b)]
-    else:
-        (state, diag0), cfg = _sized(
-            lambda c: _batched_programs(c, steps_per_chunk, mesh)[0](x0, v0, m, h0, theta_arr,
-                                                                      params), cfg,
-            "simulate_batch: could not size the lists for the first step")
-        diag0 = _to_numpy(diag0)
-        diags = [{k: diag0[k][i][None] for k in DIAGNOSTIC_NAMES} for i in range(b)]
+        return jax.device_put(state, sharding) if sharded else state
 
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=float(t_end), unit="t", desc=f"batch of {b} x {first.name}")
-    t_min = float(np.min(np.asarray(state.t)[:b]))
-    if bar is not None:
-        bar.update(t_min)
-    chunks = 0
-    while t_min < t_end * (1 - 1e-12) and (max_chunks is None or chunks < max_chunks):
-        chunks += 1
-        (new_state, chunk_diag), cfg = _sized(
-            lambda c: _batched_programs(c, steps_per_chunk, mesh)[1](state, m, theta_arr, params,
-                                                                      damping, t_end_arr), cfg,
-            "simulate_batch: lists kept overflowing")
-        _remember(start_cfg, first.n, cfg)
-        _check_progress(jax.tree.map(lambda a: a[:b], state),
-                        jax.tree.map(lambda a: a[:b], new_state), t_end, "simulate_batch")
-        chunk_diag = _to_numpy(chunk_diag)
-        for i in range(b):
-            keep = chunk_diag["dt"][i] > 0
-            diags[i] = {k: np.concatenate([diags[i][k], chunk_diag[k][i][keep]])
-                        for k in DIAGNOSTIC_NAMES}
-        state = new_state
-        if checkpoint is not None:
-            np.savez(checkpoint, **{f"state_{f}": np.asarray(getattr(state, f))
-                                    for f in State._fields},
-                     **{f"diag_{k}_{i}": d[k] for i, d in enumerate(diags) for k in d})
-        t_new = float(np.min(np.asarray(state.t)[:b]))
-        if bar is not None:
-            bar.update(t_new - t_min)
-        t_min = t_new
-    if bar is not None:
-        bar.close()
+    state, diags = _drive(
+        "simulate_batch", f"batch of {b} x {first.name}", first.n, b, start_cfg, t_end,
+        lambda c: batched_programs(c, steps_per_chunk, mesh)[0](x0, v0, m, h0, theta_arr,
+                                                                params),
+        lambda c, st: batched_programs(c, steps_per_chunk, mesh)[1](st, m, theta_arr, params,
+                                                                    damping, t_end_arr),
+        batched=True, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
+        on_problem=on_problem, check_state=check_state)
     state = jax.tree.map(lambda a: a[:b], state)
     return state, diags
+
+
+def stack_scenes(scenes, dtype=jnp.float64):
+    """Scene arrays stacked along a leading batch axis, as :func:`batched_programs` takes them:
+    (positions (B, N, 3), velocities (B, N, 3), masses (B, N), h (B, N), SPHParams of (B,)
+    fields, damping (B,))."""
+    def stack(get):
+        return jnp.asarray(np.stack([np.asarray(get(s), float) for s in scenes]), dtype)
+
+    params = jax.tree.map(lambda *p: jnp.asarray(np.asarray(p, float), dtype),
+                          *[s.params for s in scenes])
+    return (stack(lambda s: s.positions), stack(lambda s: s.velocities),
+            stack(lambda s: s.masses), stack(lambda s: np.broadcast_to(s.h, (s.n,))), params,
+            stack(lambda s: s.damping))

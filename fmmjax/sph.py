@@ -1,5 +1,6 @@
 """Smoothed-particle hydrodynamics on the gravity tree: density with h(rho), grad-h pressure
-forces and artificial viscosity, as in PHANTOM (Price et al. 2018; reference notes section 8).
+forces and artificial viscosity, as in PHANTOM (Price et al. 2018, PASA 35, e031, sections
+2.1-2.2).
 
 Kernel: the M4 cubic spline with support R_kern h = 2h,
 
@@ -39,8 +40,12 @@ from .tree import DEFAULT_LEAF_SIZE, build_tree, from_slots, to_slots, tree_layo
 from .validation import check_density_inputs, check_hydro_inputs, check_options
 from .walks import WalkCapacity, mutual_walk
 
-__all__ = ["H_FACT", "SPHParams", "DensityResult", "kernel_w", "kernel_dw", "neighbour_pairs",
-           "density", "hydro_accelerations", "sound_speed", "pressure"]
+__all__ = ["H_FACT", "SPHParams", "DensityResult", "TreeDensity", "TreeHydro", "kernel_w",
+           "kernel_dw", "neighbour_pairs", "solve_density", "hydro_pair_accelerations",
+           "density_on_tree", "hydro_on_tree", "density", "hydro_accelerations", "sound_speed",
+           "pressure", "DEFAULT_NEIGHBOUR_CAPACITY"]
+
+DEFAULT_NEIGHBOUR_CAPACITY = WalkCapacity(64, 64, 128)  # near leaf pairs per leaf etc.
 
 H_FACT = 1.2
 
@@ -228,8 +233,30 @@ def hydro_pair_accelerations(x, v, m, slot_valid, rho, h, omega, pairs, pair_val
     return acc, vsig
 
 
+class TreeDensity(NamedTuple):
+    """What :func:`density_on_tree` returns, per particle (N,) in input order: rho, h, omega;
+    and the state of the search: converged (the h iteration met its tolerance), list_ok (every
+    h <= its search radius), iterations, the neighbour list's needed (3,) and overflow. Unless
+    converged & list_ok & ~overflow, the result is incomplete and must be redone."""
+
+    rho: jax.Array
+    h: jax.Array
+    omega: jax.Array
+    converged: jax.Array
+    list_ok: jax.Array
+    iterations: jax.Array
+    needed: jax.Array
+    overflow: jax.Array
+
+
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity"))
-def _density_jit(positions, masses, h_guess, search_factor, h_fact, *, leaf_size, capacity):
+def density_on_tree(positions, masses, h_guess, search_factor, h_fact, *, leaf_size: int,
+                    capacity: WalkCapacity) -> TreeDensity:
+    """Density and h (eq. 40) with fixed capacities, for use inside a caller's ``jit``/``scan``:
+    builds the tree with search radii h_search = search_factor * h_guess, takes the neighbour
+    leaf pairs (:func:`neighbour_pairs`) and solves h and rho on them (:func:`solve_density`).
+    positions (N, 3), masses (N,), h_guess (N,). Nothing is validated or retried here
+    (:func:`density` does both); the caller checks the flags of the :class:`TreeDensity`."""
     n = positions.shape[0]
     layout = tree_layout(n, leaf_size)
     h_search = h_guess * search_factor
@@ -239,9 +266,9 @@ def _density_jit(positions, masses, h_guess, search_factor, h_fact, *, leaf_size
     res = solve_density(x, m, tree.valid, to_slots(h_guess, tree, 1.0),
                         to_slots(h_search, tree, 1.0), pairs, pair_valid, layout.leaf_slots,
                         h_fact=h_fact)
-    return (from_slots(res.rho, tree, n), from_slots(res.h, tree, n),
-            from_slots(res.omega, tree, n), res.converged, res.list_ok,
-            res.iterations, needed, overflow)
+    return TreeDensity(from_slots(res.rho, tree, n), from_slots(res.h, tree, n),
+                       from_slots(res.omega, tree, n), res.converged, res.list_ok,
+                       res.iterations, needed, overflow)
 
 
 def density(positions, masses, h_guess, *, h_fact: float = H_FACT, search_factor: float = 1.3,
@@ -258,9 +285,9 @@ def density(positions, masses, h_guess, *, h_fact: float = H_FACT, search_factor
     positions = jnp.asarray(positions)
     masses = jnp.asarray(masses, positions.dtype)
     h_guess = jnp.broadcast_to(jnp.asarray(h_guess, positions.dtype), masses.shape)
-    capacity = capacity or WalkCapacity(64, 64, 128)
+    capacity = capacity or DEFAULT_NEIGHBOUR_CAPACITY
     for _ in range(8):
-        rho, h, omega, converged, list_ok, iters, needed, overflow = _density_jit(
+        rho, h, omega, converged, list_ok, iters, needed, overflow = density_on_tree(
             positions, masses, h_guess, search_factor, h_fact, leaf_size=leaf_size,
             capacity=capacity)
         if bool(overflow):
@@ -284,9 +311,9 @@ def hydro_accelerations(positions, velocities, masses, rho, h, omega, params: SP
     check_hydro_inputs(positions, velocities, masses, rho, h, omega, params)
     check_options(leaf_size=leaf_size)
     positions = jnp.asarray(positions)
-    capacity = capacity or WalkCapacity(64, 64, 128)
+    capacity = capacity or DEFAULT_NEIGHBOUR_CAPACITY
     for _ in range(8):
-        acc, vsig, needed, overflow = _hydro_jit(positions, jnp.asarray(velocities), masses,
+        acc, vsig, needed, overflow = hydro_on_tree(positions, jnp.asarray(velocities), masses,
                                                  rho, h, omega, params, leaf_size=leaf_size,
                                                  capacity=capacity)
         if not bool(overflow):
@@ -295,8 +322,23 @@ def hydro_accelerations(positions, velocities, masses, rho, h, omega, params: SP
     raise RuntimeError("fmmjax.sph.hydro_accelerations: neighbour lists still overflow")
 
 
+class TreeHydro(NamedTuple):
+    """What :func:`hydro_on_tree` returns: accelerations (N, 3), signal speeds (N,), and the
+    neighbour list's needed (3,) and overflow (if set, the result is incomplete)."""
+
+    acc: jax.Array
+    vsig: jax.Array
+    needed: jax.Array
+    overflow: jax.Array
+
+
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity"))
-def _hydro_jit(positions, velocities, masses, rho, h, omega, params, *, leaf_size, capacity):
+def hydro_on_tree(positions, velocities, masses, rho, h, omega, params, *, leaf_size: int,
+                  capacity: WalkCapacity) -> TreeHydro:
+    """Pressure and viscosity accelerations with fixed capacities, for use inside a caller's
+    ``jit``/``scan``: the tree built with the solved h, its neighbour leaf pairs and
+    :func:`hydro_pair_accelerations`. Nothing is validated or retried here
+    (:func:`hydro_accelerations` does both); the caller checks ``overflow``."""
     n = positions.shape[0]
     layout = tree_layout(n, leaf_size)
     tree = build_tree(positions, masses, h, leaf_size=leaf_size)
@@ -310,4 +352,4 @@ def _hydro_jit(positions, velocities, masses, rho, h, omega, params, *, leaf_siz
         slots(positions, 0.0), slots(velocities, 0.0), slots(masses, 0.0), tree.valid,
         slots(rho, 1.0), slots(h, 1.0), slots(omega, 1.0), pairs, pair_valid,
         layout.leaf_slots, params)
-    return from_slots(acc, tree, n), from_slots(vsig, tree, n), needed, overflow
+    return TreeHydro(from_slots(acc, tree, n), from_slots(vsig, tree, n), needed, overflow)

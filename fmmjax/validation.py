@@ -3,7 +3,7 @@
 Every check runs in numpy/Python on the arguments as given, before anything is traced or
 compiled, and the message names the argument. Shapes, dtypes, finiteness, mass sign, h > 0 and
 theta in [0, 1] are checked on concrete arrays; under ``jit`` (tracers) only the static
-properties (shapes, dtypes) can be checked, and :func:`checked_gravity` adds
+properties (shapes, dtypes) can be checked, and :func:`fmmjax.solver.checked_gravity` adds
 ``jax.experimental.checkify`` checks for values that only appear during a run. Nothing is
 clamped.
 """
@@ -15,8 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .walks import MACS, WALKS
+
 __all__ = ["check_particles", "check_options", "check_scene", "check_sph_params",
-           "check_density_inputs", "check_hydro_inputs", "checked_gravity"]
+           "check_density_inputs", "check_hydro_inputs", "check_theta", "check_step_factors",
+           "check_t_end"]
 
 
 def _concrete(x) -> bool:
@@ -76,10 +79,7 @@ def check_particles(positions, masses, h=None, theta=None, *, h_name: str = "h")
             raise TypeError(f"{h_name} must be a real array, got {hv.dtype}")
         if not np.all(np.isfinite(hv)) or np.any(hv <= 0):
             raise ValueError(f"{h_name} must be finite and > 0")
-    if theta is not None and _concrete(theta):
-        t = float(np.asarray(theta))
-        if not 0.0 <= t <= 1.0:  # also false for NaN
-            raise ValueError(f"theta must lie in [0, 1], got {theta}")
+    check_theta(theta)
 
 
 RESOLVED_VALUES = 1000  # fewer distinct representable coordinates across the system: warn
@@ -107,13 +107,21 @@ def _positive_int(value, name):
         raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
-def check_options(*, leaf_size=None, walk=None, walks=None, kernel=None, order=None):
-    """Static options of the tree solvers: leaf_size int >= 1, walk in ``walks``, kernel name
-    and order (through :func:`fmmjax.kernels.get_kernel`). Raises ValueError naming them."""
+def check_options(*, leaf_size=None, walk=None, mac=None, kernel=None, order=None):
+    """Static options of the tree solvers: leaf_size int >= 1, walk in
+    :data:`fmmjax.walks.WALKS`, mac in :data:`fmmjax.walks.MACS` (and "source" unless the walk is
+    "phantom": the mutual walk has one symmetric MAC), kernel name and order (through
+    :func:`fmmjax.kernels.get_kernel`). Raises ValueError naming them."""
     if leaf_size is not None:
         _positive_int(leaf_size, "leaf_size")
-    if walk is not None and walks is not None and walk not in walks:
-        raise ValueError(f"walk must be one of {walks}, got {walk!r}")
+    if walk is not None and walk not in WALKS:
+        raise ValueError(f"walk must be one of {WALKS}, got {walk!r}")
+    if mac is not None:
+        if mac not in MACS:
+            raise ValueError(f"mac must be one of {MACS}, got {mac!r}")
+        if walk is not None and walk != "phantom" and mac != "source":
+            raise ValueError("mac applies to walk='phantom' only (the mutual walk uses "
+                             "theta r > s_a + s_b)")
     if kernel is not None:
         from .kernels import get_kernel
 
@@ -198,28 +206,25 @@ def check_scene(scene) -> None:
                              f"by gamma - 1), got {scene.params.gamma}")
 
 
-def _gravity_with_checks(positions, masses, h=None, **kwargs):
-    from jax.experimental import checkify
-
-    from .gravity import gravity
-
-    checkify.check(jnp.all(jnp.isfinite(positions)), "fmmjax: positions contain NaN or inf")
-    checkify.check(jnp.all(jnp.isfinite(masses) & (masses >= 0)),
-                   "fmmjax: masses must be finite and >= 0")
-    if h is not None:
-        checkify.check(jnp.all(jnp.isfinite(h) & (h > 0)), "fmmjax: h must be finite and > 0")
-    acc, phi = gravity(positions, masses, h, **kwargs)
-    checkify.check(jnp.all(jnp.isfinite(acc)) & jnp.all(jnp.isfinite(phi)),
-                   "fmmjax: gravity produced NaN or inf from finite input")
-    return acc, phi
+def check_theta(theta) -> None:
+    """theta (a scalar or an array of values, where concrete) in [0, 1]: 0 is direct
+    summation, 1 the widest opening angle the walks accept. Raises ValueError."""
+    if theta is None or not _concrete(theta):
+        return
+    t = np.asarray(theta, float)
+    if not np.all((t >= 0.0) & (t <= 1.0)):  # also false for NaN
+        raise ValueError(f"theta must lie in [0, 1], got {theta}")
 
 
-def checked_gravity(positions, masses, h=None, **kwargs):
-    """:func:`fmmjax.gravity` with ``jax.experimental.checkify`` value checks that also work on
-    traced values (inside ``jit``, ``scan``): positions finite, masses finite and >= 0, h finite
-    and > 0, and the result finite. Returns (checkify.Error, (acc (N, 3), phi (N,))); call
-    ``err.throw()`` (outside jit) or ``err.get()`` to see a failed check."""
-    from jax.experimental import checkify
+def check_step_factors(c_cour, c_force) -> None:
+    """The time-step factors of the Courant condition (39) and the force criterion: finite
+    and > 0. Raises ValueError naming the factor."""
+    for name, c in (("c_cour", c_cour), ("c_force", c_force)):
+        if not (np.isfinite(c) and c > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {c}")
 
-    return checkify.checkify(lambda x, m, hh: _gravity_with_checks(x, m, hh, **kwargs))(
-        positions, masses, h)
+
+def check_t_end(t_end) -> None:
+    """The end time of a run: finite and > 0. Raises ValueError."""
+    if not (np.isfinite(t_end) and t_end > 0):
+        raise ValueError(f"t_end must be finite and > 0, got {t_end}")

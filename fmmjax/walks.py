@@ -40,9 +40,10 @@ import jax.numpy as jnp
 
 from .tree import Tree, TreeLayout
 
-__all__ = ["WalkCapacity", "InteractionLists", "mutual_walk", "phantom_walk", "MACS", "R_KERN",
-           "compact"]
+__all__ = ["WalkCapacity", "InteractionLists", "mutual_walk", "phantom_walk", "WALKS", "MACS",
+           "R_KERN", "compact"]
 
+WALKS = ("mutual", "phantom")  # the two walks: Dehnen's mutual dual walk, PHANTOM's leaf <- node
 R_KERN = 2.0  # support radius of the M4 cubic spline in units of h
 MACS = ("source", "pair")  # phantom_walk opening criteria: theta r vs s_b (eq. 4) or s_a + s_b
 
@@ -160,8 +161,6 @@ def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = 
 def phantom_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = WalkCapacity(),
                  r_kern: float = R_KERN, mac: str = "source") -> InteractionLists:
     """Build PHANTOM's leaf <- node interaction lists of ``tree`` (theta traced, rest static)."""
-    if mac not in MACS:
-        raise ValueError(f"mac must be one of {MACS}, got {mac!r}")
     depth = layout.depth
     n_leaves = layout.nodes(depth)
     leaf_com, leaf_size = tree.com[depth], tree.size[depth]
@@ -176,7 +175,9 @@ def phantom_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity =
                                   tree.count[level])
         empty = (leaf_count[leaf] == 0) | (count[node] == 0)
         r2 = jnp.sum((leaf_com[leaf] - com[node]) ** 2, axis=1)
-        reach = size[node] if mac == "source" else leaf_size[leaf] + size[node]
+        # mac is validated by the callers (fmmjax.validation.check_options); an unknown name
+        # fails here as a KeyError rather than choosing a criterion
+        reach = {"source": lambda: size[node], "pair": lambda: leaf_size[leaf] + size[node]}[mac]()
         overlap = leaf_size[leaf] + size[node] + r_kern * jnp.maximum(leaf_h[leaf], hmax[node])
         opened = (theta * theta * r2 <= reach * reach) | (r2 < overlap * overlap)
         live = cand_valid & ~empty

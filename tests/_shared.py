@@ -2,7 +2,7 @@
 import jax.numpy as jnp
 
 from fmmjax.kernels import stepwise_kernel, symmetric_kernel
-from fmmjax.pairs import (jitted_cell_field, jitted_fig2_leading_term, jitted_fig2_residual,
+from fmmjax.lab.pairs import (jitted_cell_field, jitted_fig2_leading_term, jitted_fig2_residual,
                           jitted_pair_force_residual)
 
 KERNELS = [stepwise_kernel()] + [symmetric_kernel(p) for p in range(1, 9)]

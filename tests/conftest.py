@@ -15,7 +15,7 @@ jax.config.update("jax_enable_x64", True)
 
 
 def _clear_fmmjax_caches():
-    from fmmjax import pairs
+    from fmmjax.lab import pairs
 
     for name in dir(pairs):
         obj = getattr(pairs, name)

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import fmmjax
-from fmmjax import drift, integrator, scenes
+from fmmjax import integrator, scenes
+from fmmjax.lab import drift
 
 N_BATCH = 500
 STEPS = 4  # steps per compiled chunk, shared by every batch test (one program)
@@ -43,18 +44,17 @@ def test_batch_members_equal_single_runs(phantom_batch):
 
 def _batch_programs():
     """The (initial, chunk) jitted programs that the phantom_batch fixture compiled (a cache
-    hit of integrator._batched_programs for its configuration)."""
-    cfg = integrator.RunConfig(walk="phantom", kernel=fmmjax.get_kernel("stepwise"),
-                               gravity_capacity=integrator.DEFAULT_CAPACITY["phantom"])
-    return integrator._batched_programs(integrator._learned(cfg, N_BATCH), STEPS, None)
+    hit of integrator.batched_programs for its configuration)."""
+    cfg = integrator.run_config(hydro=True, gravity=True, walk="phantom", kernel="stepwise")
+    return integrator.batched_programs(integrator.learned_config(cfg, N_BATCH), STEPS, None)
 
 
 def test_new_theta_values_do_not_recompile(phantom_batch):
     stars, _, _, _ = phantom_batch
-    before = integrator._batched_programs.cache_info().currsize
+    before = len(integrator.BATCHED_PROGRAMS)
     integrator.simulate_batch(stars, 2.0, theta=[0.45, 0.35], walk="phantom",
                               kernel="stepwise", steps_per_chunk=STEPS, progress=False)
-    assert integrator._batched_programs.cache_info().currsize == before
+    assert len(integrator.BATCHED_PROGRAMS) == before
     for program in _batch_programs():
         assert program._cache_size() == 1  # compiled once; theta and t_end are traced
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from fmmjax.kernels import stepwise_kernel, symmetric_kernel
-from fmmjax.pair_report import log_slope
-from fmmjax.pairs import dropped_source_order, fig2_configuration, fig2_eq33
+from fmmjax.lab.pair_report import log_slope
+from fmmjax.lab.pairs import dropped_source_order, fig2_configuration, fig2_eq33
 
 from _shared import fig2_fn, leading_fn
 

@@ -7,7 +7,7 @@ import pytest
 from jax.test_util import check_grads
 
 from fmmjax.kernels import cell_field, stepwise_kernel, symmetric_kernel
-from fmmjax.pairs import random_cluster_pair
+from fmmjax.lab.pairs import random_cluster_pair
 
 from _shared import field_fn
 

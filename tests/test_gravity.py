@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fmmjax.direct import direct_gravity
-from fmmjax.gravity import gravity, tree_gravity
+from fmmjax.solver import gravity, tree_gravity
 from fmmjax.kernels import get_kernel
 from fmmjax.walks import WalkCapacity
 

@@ -171,6 +171,7 @@ def test_a_chunk_that_breaks_or_stalls_raises(monkeypatch, failure):
     import jax.numpy as jnp
 
     from fmmjax import integrator
+    from fmmjax.capacity import Problems
 
     star = scenes.neutron_star(50)
 
@@ -178,14 +179,14 @@ def test_a_chunk_that_breaks_or_stalls_raises(monkeypatch, failure):
         st = integrator.State(jnp.zeros(()), x, v, h, jnp.zeros_like(x), jnp.ones(()))
         diag = {k: jnp.zeros((3,) if k in ("com", "com_velocity", "momentum", "net_force")
                              else ()) for k in DIAGNOSTIC_NAMES}
-        return st, diag, jnp.zeros((3,), bool)
+        return st, diag, Problems.none()
 
     def fake_chunk(state, m, theta, params, damping, t_end, *, cfg, steps):
         if failure == "nan":
             state = state._replace(t=state.t + 1.0, x=state.x * jnp.nan)
         diag = {k: jnp.zeros((steps, 3) if k in ("com", "com_velocity", "momentum", "net_force")
                              else (steps,)) for k in DIAGNOSTIC_NAMES}
-        return state, diag, jnp.zeros((3,), bool)
+        return state, diag, Problems.none()
 
     monkeypatch.setattr(integrator, "initial_state", fake_initial)
     monkeypatch.setattr(integrator, "run_chunk", fake_chunk)

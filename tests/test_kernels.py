@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from fmmjax import phantom_m2l
 from fmmjax.expansion import centre_of_mass
 from fmmjax.kernels import get_kernel, stepwise_kernel, symmetric_kernel
-from fmmjax.pairs import convergence_in_p, random_cluster_pair
+from fmmjax.lab.pairs import convergence_in_p, random_cluster_pair
 
 from _shared import KERNEL_IDS, KERNELS, field_fn, max_rel, residual_fn
 
@@ -149,7 +149,7 @@ def test_vmap_matches_loop():
     vm = jax.vmap(lambda *a: residual_fn(kernel)(*a)[1])(*batch)
     loop = jnp.stack([residual_fn(kernel)(*[b[i] for b in batch])[1] for i in range(4)])
     np.testing.assert_allclose(vm, loop, rtol=1e-13)
-    from fmmjax.pairs import pair_force_residual
+    from fmmjax.lab.pairs import pair_force_residual
 
     with jax.disable_jit():
         nojit = pair_force_residual(kernel, *[b[0] for b in batch])[1]

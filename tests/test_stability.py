@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import fmmjax
-from fmmjax import stability
+from fmmjax.lab import stability
 from fmmjax.validation import check_particles
 
 FAST = [c for c in stability.CASES if not c.slow]
@@ -67,5 +67,5 @@ def test_table_format():
 
 def test_checked_gravity_outside_jit_raises_on_nan():
     pos = np.random.default_rng(0).uniform(-1, 1, (12, 3))
-    err, (acc, _) = fmmjax.validation.checked_gravity(pos, np.ones(12), None, theta=0.0)
+    err, (acc, _) = fmmjax.solver.checked_gravity(pos, np.ones(12), None, theta=0.0)
     assert err.get() is None and np.all(np.isfinite(acc))

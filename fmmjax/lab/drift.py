@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import scenes as scene_lib
-from .integrator import simulate_batch
+from .. import scenes as scene_lib
+from ..integrator import simulate_batch
 
 __all__ = ["RunGroup", "run_group", "displacement", "net_force", "run_summary", "list_census",
            "fit_power_law", "random_walk_prediction", "synthetic_kicks", "SCENES"]
@@ -138,11 +138,9 @@ def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):
     """How the walk splits the initial scene's interactions: for each theta, (far pairs, near
     leaf pairs, all leaf pairs) of ``walk`` on the scene's tree with its h (criteria (4) and
     (5)). With the phantom walk a far pair is (leaf, node); near pairs are (leaf, leaf)."""
-    import importlib
-
-    gravity_mod = importlib.import_module(".gravity", __package__)
-    from .tree import build_tree, tree_layout
-    from .walks import WalkCapacity
+    from .. import solver as gravity_mod
+    from ..tree import build_tree, tree_layout
+    from ..walks import WalkCapacity
 
     x = jnp.asarray(scene.positions)
     m = jnp.asarray(scene.masses, x.dtype)

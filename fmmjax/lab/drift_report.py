@@ -355,7 +355,7 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from .integrator import batch_mesh
+    from ..integrator import batch_mesh
 
     mesh = batch_mesh() if args.devices else None
     out = Path(args.out)

@@ -132,7 +132,7 @@ def _std(n=N_STD, seed=0):
 def _solve(pos, m, h, walk, theta=THETA, dtype=np.float64, **kw):
     import jax.numpy as jnp
 
-    from . import gravity
+    from .. import gravity
 
     kernel = kw.pop("kernel", "symmetric" if walk == "mutual" else "stepwise")
     if dtype is None:  # as given (mixed dtypes)
@@ -147,7 +147,7 @@ def _solve(pos, m, h, walk, theta=THETA, dtype=np.float64, **kw):
 def _direct(pos, m, h):
     import jax.numpy as jnp
 
-    from . import direct_gravity
+    from .. import direct_gravity
 
     acc, phi = direct_gravity(jnp.asarray(pos), jnp.asarray(m),
                               None if h is None else jnp.asarray(h))
@@ -387,7 +387,7 @@ def _float32_offset():
     point, indistinguishable from a legitimate one: no warning is possible there.)"""
     import warnings
 
-    from .validation import check_particles
+    from ..validation import check_particles
 
     pos, m, _ = _std()
     with warnings.catch_warnings(record=True) as caught:
@@ -441,7 +441,7 @@ def _expect_error(call, exc, match):
 
 def _bad_gravity(mutate, exc, match, fn="gravity", **kw):
     def run():
-        from . import direct_gravity, gravity
+        from .. import direct_gravity, gravity
 
         pos, m, h = _std(20, seed=7)
         args = {"positions": pos, "masses": m, "h": h}
@@ -468,7 +468,7 @@ def _with(idx, value):
 
 def _bad_sph(which, exc, match):
     def run():
-        from . import sph
+        from .. import sph
 
         pos, m, h = _std(20, seed=8)
         if which.startswith("density"):
@@ -496,7 +496,7 @@ def _bad_sph(which, exc, match):
 
 def _bad_scene(change, exc, match, **kw):
     def run():
-        from . import scenes, simulate
+        from .. import scenes, simulate
 
         star = scenes.neutron_star(20)
         return _expect_error(lambda: simulate(change(star), 1.0, progress=False, **kw),
@@ -509,7 +509,7 @@ def _checkify_nan():
     import jax
     import jax.numpy as jnp
 
-    from .validation import checked_gravity
+    from ..solver import checked_gravity
 
     pos, m, h = _std(20, seed=9)
 
@@ -532,26 +532,14 @@ def _energy(diag):
 
 
 class _GrowthCounter:
-    """Counts the integrator's list-growth events (``integrator._grow`` calls) while active."""
+    """Collects the integrator's list-growth events: pass ``on_problem=counter.record`` to
+    simulate; each event is the (gravity, neighbour, h search) flags of one redo."""
 
-    def __enter__(self):
-        from . import integrator
-
+    def __init__(self):
         self.events = []
-        self._orig = integrator._grow
 
-        def counting(cfg, bad):
-            self.events.append(tuple(bool(b) for b in bad))
-            return self._orig(cfg, bad)
-
-        integrator._grow = counting
-        return self
-
-    def __exit__(self, *exc):
-        from . import integrator
-
-        integrator._grow = self._orig
-        return False
+    def record(self, problems, grown_config):
+        self.events.append(tuple(bool(b) for b in problems))
 
     def summary(self):
         if not self.events:
@@ -564,7 +552,7 @@ class _GrowthCounter:
 
 def _first_dt(star):
     """The first time step simulate takes for ``star`` (one step's run)."""
-    from . import simulate
+    from .. import simulate
 
     _, diag = simulate(star, 1e-9, walk="mutual", theta=0.5, steps_per_chunk=16,
                        progress=False)
@@ -575,8 +563,8 @@ def _stiff_run(n, t_in_dt, steps_per_chunk=64):
     """Inviscid star of n particles with K x 1e4 (sound speed x 100) integrated for t_in_dt
     times C_cour h_min / c_s,max; returns (passed, observed). Expected: finite values, the first
     dt (0.5..2) x 1e-2 x that of the same star with K x 1, |dE| / E_scale < E_STIFF."""
-    from . import scenes, simulate
-    from .integrator import C_COUR
+    from .. import scenes, simulate
+    from ..integrator import C_COUR
 
     base = scenes.neutron_star(n)
     base = base.replace(params=base.params._replace(alpha_av=0.0, beta_av=0.0))
@@ -584,10 +572,11 @@ def _stiff_run(n, t_in_dt, steps_per_chunk=64):
     star = base.replace(params=params, name="stiff star")
     c_max = np.sqrt(params.gamma * params.K * star.meta["rho_c"])
     dt_est = C_COUR * star.h.min() / c_max
-    with _GrowthCounter() as grow:
-        state, diag = simulate(star, t_in_dt * dt_est, walk="mutual", theta=0.5,
-                               steps_per_chunk=steps_per_chunk, progress=False)
-        dt_soft = _first_dt(base)
+    grow = _GrowthCounter()
+    state, diag = simulate(star, t_in_dt * dt_est, walk="mutual", theta=0.5,
+                           steps_per_chunk=steps_per_chunk, progress=False,
+                           on_problem=grow.record)
+    dt_soft = _first_dt(base)
     e = _energy(diag)
     scale = diag["e_kin"][0] + diag["e_therm"][0] + abs(diag["e_pot"][0])
     de = float(np.max(np.abs(e - e[0])) / scale)
@@ -624,9 +613,9 @@ def _stiff_convergence():
     import jax
     import jax.numpy as jnp
 
-    from . import scenes
-    from .integrator import C_COUR, RunConfig, initial_state, run_chunk
-    from .walks import WalkCapacity
+    from .. import scenes
+    from ..integrator import C_COUR, RunConfig, initial_state, run_chunk
+    from ..walks import WalkCapacity
 
     star = scenes.neutron_star(200)
     params = star.params._replace(K=star.params.K * 1e4, alpha_av=0.0, beta_av=0.0)
@@ -661,7 +650,7 @@ def _stiff_convergence():
 
 
 def _two_stars(n_each=500, separation=30.0, speed=0.3):
-    from . import scenes
+    from .. import scenes
 
     a = scenes.neutron_star(n_each, seed=1)
     b = scenes.neutron_star(n_each, seed=2)
@@ -674,13 +663,14 @@ def _two_stars(n_each=500, separation=30.0, speed=0.3):
 
 
 def _collision():
-    from . import simulate
-    from .sph import H_FACT
+    from .. import simulate
+    from ..sph import H_FACT
 
     scene = _two_stars()
     t_end = 60.0
-    with _GrowthCounter() as grow:
-        state, diag = simulate(scene, t_end, walk="mutual", theta=0.5, progress=False)
+    grow = _GrowthCounter()
+    state, diag = simulate(scene, t_end, walk="mutual", theta=0.5, progress=False,
+                       on_problem=grow.record)
     e = _energy(diag)
     scale = diag["e_kin"][0] + diag["e_therm"][0] + abs(diag["e_pot"][0])
     rise = float(np.max(e - e[0]) / scale)
@@ -706,8 +696,8 @@ def _cold_cloud(n=1000, target=1e6, wall_budget=240.0, cold=1e-4):
     halves), the wall budget is spent, or t = 2 t_ff. With cold = 1e-2 (homologous bounce at
     1e6) the measured peak only reached 2.9e5 at 1.16 t_ff after 640 steps (N = 1000): the
     core forms early and grows quasi-statically."""
-    from . import scenes, simulate
-    from .sph import H_FACT, SPHParams
+    from .. import scenes, simulate
+    from ..sph import H_FACT, SPHParams
 
     pos = _ball(n, seed=10)
     m = np.full(n, 1.0 / n)
@@ -721,24 +711,25 @@ def _cold_cloud(n=1000, target=1e6, wall_budget=240.0, cold=1e-4):
     t_ff = np.pi / 2 * np.sqrt(1.0 / 2.0)
     t, peak, t_peak, diags, start = 0.0, 1.0, 0.0, [], time.perf_counter()
     finite, bounced = True, False
-    with _GrowthCounter() as grow:
-        while (peak < target and t < 2 * t_ff and not bounced
-               and time.perf_counter() - start < wall_budget):
-            state, diag = simulate(scene, 2 * t_ff - t, walk="mutual", theta=0.5,
-                                   max_chunks=1, steps_per_chunk=64, progress=False)
-            finite &= _finite(state, diag)
-            diag = dict(diag, t=diag["t"] + t)
-            diags.append(diag if not diags else {k: v[1:] for k, v in diag.items()})
-            t = float(diag["t"][-1])
-            hh = np.asarray(state.h)
-            now = float(np.max(m * (H_FACT / hh) ** 3) / rho0)
-            if now > peak:
-                peak, t_peak = now, t
-            bounced = now < 0.5 * peak  # the core re-expands: the peak has passed
-            scene = scene.replace(positions=np.asarray(state.x), velocities=np.asarray(state.v),
-                                  h=hh)
-            if not finite:
-                break
+    grow = _GrowthCounter()
+    while (peak < target and t < 2 * t_ff and not bounced
+           and time.perf_counter() - start < wall_budget):
+        state, diag = simulate(scene, 2 * t_ff - t, walk="mutual", theta=0.5,
+                               max_chunks=1, steps_per_chunk=64, progress=False,
+                               on_problem=grow.record)
+        finite &= _finite(state, diag)
+        diag = dict(diag, t=diag["t"] + t)
+        diags.append(diag if not diags else {k: v[1:] for k, v in diag.items()})
+        t = float(diag["t"][-1])
+        hh = np.asarray(state.h)
+        now = float(np.max(m * (H_FACT / hh) ** 3) / rho0)
+        if now > peak:
+            peak, t_peak = now, t
+        bounced = now < 0.5 * peak  # the core re-expands: the peak has passed
+        scene = scene.replace(positions=np.asarray(state.x), velocities=np.asarray(state.v),
+                              h=hh)
+        if not finite:
+            break
     diag = {k: np.concatenate([d[k] for d in diags]) for k in diags[0]}
     e = _energy(diag)
     scale = float(np.max(np.abs(diag["e_pot"])))

@@ -28,23 +28,17 @@ def _chunk_timing(scenes, walk, kernel, theta, steps, repeats):
     import jax
     import jax.numpy as jnp
 
-    from . import integrator
+    from .. import integrator
 
     # size the lists (and learn the configuration) with a short batch run
     integrator.simulate_batch(scenes, 1e-3, theta=theta, walk=walk, kernel=kernel,
                               steps_per_chunk=steps, progress=False)
-    cfg = integrator.RunConfig(walk=walk, kernel=integrator.get_kernel(kernel, 3),
-                               gravity_capacity=integrator.DEFAULT_CAPACITY[walk])
-    cfg = integrator._learned(cfg, scenes[0].n)
-    initial, chunk = integrator._batched_programs(cfg, steps, None)
+    cfg = integrator.run_config(hydro=scenes[0].hydro, gravity=scenes[0].gravity, walk=walk,
+                                kernel=kernel)
+    cfg = integrator.learned_config(cfg, scenes[0].n)
+    initial, chunk = integrator.batched_programs(cfg, steps, None)
     b = len(scenes)
-
-    def stack(get):
-        return jnp.asarray(np.stack([np.asarray(get(s), float) for s in scenes]))
-
-    x, v, m, h = (stack(lambda s: s.positions), stack(lambda s: s.velocities),
-                  stack(lambda s: s.masses), stack(lambda s: s.h))
-    params = jax.tree.map(lambda *p: jnp.asarray(np.asarray(p, float)), *[s.params for s in scenes])
+    x, v, m, h, params, _ = integrator.stack_scenes(scenes)
     th = jnp.full((b,), theta)
     state, _, _ = initial(x, v, m, h, th, params)
     damping = jnp.zeros((b,))
@@ -79,7 +73,7 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from . import scenes
+    from .. import scenes
 
     print(f"\nTable 1: vmapped batch at N = {args.n} ({args.walk}, {args.kernel}, theta "
           f"{args.theta}), seconds per step")

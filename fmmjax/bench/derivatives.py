@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .green import DERIVATIVE_METHODS, green_derivatives
-from .multiindex import num_components
+from ..green import DERIVATIVE_METHODS, green_derivatives
+from ..multiindex import num_components
 
 __all__ = ["time_derivatives", "derivative_benchmark"]
 
@@ -80,3 +80,21 @@ def derivative_benchmark(max_order: int = 8, n: int = 20000, repeats: int = 7,
             lines.append(f"| {green} | {order} | {num_components(order)} | " + " | ".join(cost)
                          + " | " + " | ".join(comp) + " |")
     return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """CLI: ``python -m fmmjax bench derivatives [--max-order P] [--n N] [--repeats R]
+    [--csv PATH]``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m fmmjax bench derivatives",
+                                     description=__doc__)
+    parser.add_argument("--max-order", type=int, default=8)
+    parser.add_argument("--n", type=int, default=20000, help="separations per call")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--csv", default=None, help="also write the table as CSV here")
+    args = parser.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    print(derivative_benchmark(max_order=args.max_order, n=args.n, repeats=args.repeats,
+                               csv_path=args.csv))
+    return 0

@@ -12,9 +12,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import phantom_m2l
-from .expansion import centre_of_mass
-from .kernels import stepwise_kernel, symmetric_kernel
+from .. import phantom_m2l
+from ..expansion import centre_of_mass
+from ..kernels import stepwise_kernel, symmetric_kernel
 from .pairs import (convergence_in_p, dropped_source_order, fig2_configuration, fig2_eq33,
                     jitted_cell_field, jitted_fig2_leading_term, jitted_fig2_residual,
                     jitted_pair_force_residual, random_cluster_pair)
@@ -191,3 +191,21 @@ def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
                          ["{}", "{:.3e}", "{:.3e}", "{:.3e}", "{:.3e}"]))
     out.append(f"\n(report took {time.perf_counter() - t0:.1f} s)")
     return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    """CLI: ``python -m fmmjax pairs [--max-order P] [--seeds S] [--float32]``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m fmmjax pairs", description=__doc__)
+    parser.add_argument("--max-order", type=int, default=8, help="highest symmetric order p")
+    parser.add_argument("--seeds", type=int, default=16, help="random cluster pairs per kernel")
+    parser.add_argument("--float32", action="store_true",
+                        help="leave JAX in its default float32 mode (float32 tables are "
+                             "always included)")
+    args = parser.parse_args(argv)
+    # the CLI is an application, so it may choose the precision (library code never does)
+    if not args.float32:
+        jax.config.update("jax_enable_x64", True)
+    print(pair_report(max_order=args.max_order, n_seeds=args.seeds))
+    return 0

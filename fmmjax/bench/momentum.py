@@ -20,8 +20,8 @@ def residual_table(ns, thetas, kernels=("stepwise", "symmetric"), seed=0):
     """Rows (N, walk, mac, kernel, theta, momentum residual, p99 force error)."""
     import jax.numpy as jnp
 
-    from . import direct_gravity, gravity
-    from .bench_gravity import polytrope_n1
+    from .. import direct_gravity, gravity
+    from .gravity import polytrope_n1
 
     rows = []
     for n in ns:

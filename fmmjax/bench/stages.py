@@ -42,21 +42,19 @@ def print_stage_table(title: str, rows) -> None:
 def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="symmetric",
                 order=3, leaf_size=10, mac="source", repeats=5):
     """Rows (stage, run s, compile s) for one configuration, plus the full call."""
-    import importlib
-
     import jax.numpy as jnp
 
-    grav = importlib.import_module(".gravity", __package__)  # the module, not fmmjax.gravity()
-    from .kernels import get_kernel
-    from .tree import build_tree, tree_layout
+    from .. import solver as grav
+    from ..kernels import get_kernel
+    from ..tree import build_tree, tree_layout
 
     positions = jnp.asarray(positions)
     masses = jnp.asarray(masses)
     k = get_kernel(kernel, order)
     grav.gravity(positions, masses, h, theta=theta, walk=walk, kernel=kernel, order=order,
                  leaf_size=leaf_size, mac=mac)  # learns the capacities
-    cap = grav._LEARNED_CAPACITY.get((walk, positions.shape[0], leaf_size, k, mac),
-                                     grav.DEFAULT_CAPACITY[walk])
+    cap = grav.LEARNED_CAPACITIES.get((walk, positions.shape[0], leaf_size, k, mac),
+                                      grav.DEFAULT_CAPACITY[walk])
     layout = tree_layout(positions.shape[0], leaf_size)
     rows = []
     tree, t, c = time_jitted(lambda x, m: build_tree(x, m, h, leaf_size=leaf_size,
@@ -89,7 +87,7 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from .bench_gravity import plummer_sphere, polytrope_n1
+    from .gravity import plummer_sphere, polytrope_n1
 
     p = argparse.ArgumentParser(prog="python -m fmmjax bench stages", description=__doc__)
     p.add_argument("--n", type=int, nargs="+", default=[10000, 100000])

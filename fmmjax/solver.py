@@ -1,4 +1,4 @@
-"""``fmmjax.gravity``: tree-code self-gravity on the balanced kd-tree, either walk, any kernel.
+"""The tree solver behind :func:`fmmjax.gravity`: tree-code self-gravity on the balanced kd-tree, either walk, any kernel.
 
 Pipeline (each stage a separate module): build the tree with the kernel's moments
 (:mod:`fmmjax.tree`) -> interaction lists (:mod:`fmmjax.walks`: ``mutual_walk`` or
@@ -27,20 +27,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .direct import direct_gravity, pair_interaction_r2
+from .capacity import CapacityCache
+from .direct import pair_interaction_r2
 from .kernels import Kernel, get_kernel
 from .tree import (DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, from_slots, to_slots,
                    tree_layout)
 from .validation import check_options, check_particles
-from .walks import MACS, InteractionLists, WalkCapacity, mutual_walk, phantom_walk
+from .walks import InteractionLists, WalkCapacity, mutual_walk, phantom_walk
 
-__all__ = ["gravity", "direct_gravity", "tree_gravity", "WALKS", "DEFAULT_CAPACITY"]
+__all__ = ["gravity", "checked_gravity", "tree_gravity", "GravityResult", "DEFAULT_CAPACITY",
+           "LEARNED_CAPACITIES", "Slots", "slot_arrays", "interaction_lists", "far_field_locals",
+           "evaluate_locals", "near_field", "near_chunk"]
 
 # starting capacities; sized from N = 1e4 cube/Plummer/polytrope needs at theta = 0.5
 DEFAULT_CAPACITY = {"mutual": WalkCapacity(64, 96, 128), "phantom": WalkCapacity(96, 96, 160)}
 # capacities grown after an overflow, remembered per (walk, N, leaf size, kernel, mac) so that
 # repeated calls (a time loop, a theta scan) do not overflow and recompute every time
-_LEARNED_CAPACITY: dict = {}
+LEARNED_CAPACITIES = CapacityCache("gravity list capacities per (walk, N, leaf_size, kernel, mac)")
 
 MAX_RETRIES = 6
 
@@ -233,10 +236,35 @@ def near_field(slots: Slots, layout: TreeLayout, lists: InteractionLists, walk: 
                        layout.leaf_slots, walk == "mutual", near_chunk(layout.leaf_slots))
 
 
+class GravityResult(NamedTuple):
+    """What :func:`tree_gravity` returns: accelerations (N, 3) and potentials (N,) (G = 1), and
+    the state of its fixed-capacity lists: ``needed`` (3,) = requested / capacity of the far,
+    near and candidate lists (largest over the levels), and ``overflow`` (bool scalar) = any
+    needed > 1. When ``overflow`` is true, acc and phi are incomplete (interactions were
+    dropped) and must be recomputed with ``capacity.grown_to(needed)``."""
+
+    acc: jax.Array
+    phi: jax.Array
+    needed: jax.Array
+    overflow: jax.Array
+
+
 @functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac"))
 def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf_size: int,
-                 capacity: WalkCapacity, mac: str = "source"):
-    """One evaluation with fixed list capacities: (acc (N, 3), phi (N,), needed (3,), overflow).
+                 capacity: WalkCapacity, mac: str = "source") -> GravityResult:
+    """One evaluation with fixed list capacities, for use inside a caller's own ``jit``,
+    ``scan`` or ``vmap``: a :class:`GravityResult` (acc (N, 3), phi (N,), needed (3,), overflow).
+
+    Nothing is validated and nothing is retried here (:func:`gravity` does both, outside jit).
+    Like jax-md's ``did_buffer_overflow``, the caller must check ``overflow`` and, when it is
+    set, redo the call with ``capacity=capacity.grown_to(needed)`` (a new static argument, so a
+    recompile); an overflowed result is never to be used. A time loop carries the flag out of
+    its scan (:func:`fmmjax.simulate` redoes the chunk), e.g.::
+
+        res = tree_gravity(x, m, h, 0.5, walk="mutual", kernel=get_kernel("symmetric", 3),
+                           leaf_size=10, capacity=DEFAULT_CAPACITY["mutual"])
+        if res.overflow:   # outside jit
+            capacity = DEFAULT_CAPACITY["mutual"].grown_to(res.needed)
 
     The stages, each a function of this module: build_tree -> interaction_lists ->
     far_field_locals (M2L) -> evaluate_locals (L2P) + near_field (P2P) -> from_slots.
@@ -256,10 +284,7 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     acc_near, phi_near = near_field(slots, layout, lists, walk)
     acc = from_slots(acc_far + acc_near, tree, n)
     phi = from_slots(phi_far + phi_near, tree, n)
-    return acc, phi, lists.needed, lists.overflow
-
-
-WALKS = ("mutual", "phantom")
+    return GravityResult(acc, phi, lists.needed, lists.overflow)
 
 
 def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
@@ -281,12 +306,7 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     previous overflow message) to avoid the retry.
     """
     # every check before the first jnp call (jnp.asarray itself compiles a conversion)
-    check_options(leaf_size=leaf_size, walk=walk, walks=WALKS)
-    if mac not in MACS:
-        raise ValueError(f"mac must be one of {MACS}, got {mac!r}")
-    if walk == "mutual" and mac != "source":
-        raise ValueError("mac applies to walk='phantom' only (the mutual walk uses "
-                         "theta r > s_a + s_b)")
+    check_options(leaf_size=leaf_size, walk=walk, mac=mac, kernel=kernel, order=order)
     check_particles(positions, masses, h, theta)
     k = get_kernel(kernel, order)
     positions = jnp.asarray(positions)
@@ -297,7 +317,7 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
     key = (walk, positions.shape[0], leaf_size, k, mac)
     if capacity is None:
-        capacity = _LEARNED_CAPACITY.get(key, DEFAULT_CAPACITY[walk])
+        capacity = LEARNED_CAPACITIES.get(key, DEFAULT_CAPACITY[walk])
     for _ in range(MAX_RETRIES + 1):
         acc, phi, needed, overflow = tree_gravity(positions, masses, h, theta, walk=walk,
                                                   kernel=k, leaf_size=leaf_size,
@@ -315,5 +335,30 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
         if not bool(overflow):
             return acc, phi
         capacity = capacity.grown_to(np.asarray(needed))
-        _LEARNED_CAPACITY[key] = capacity
+        LEARNED_CAPACITIES.remember(key, capacity)
     raise RuntimeError(f"fmmjax.gravity: interaction lists still overflow at {capacity}")
+
+
+def _gravity_with_checks(positions, masses, h=None, **kwargs):
+    from jax.experimental import checkify
+
+    checkify.check(jnp.all(jnp.isfinite(positions)), "fmmjax: positions contain NaN or inf")
+    checkify.check(jnp.all(jnp.isfinite(masses) & (masses >= 0)),
+                   "fmmjax: masses must be finite and >= 0")
+    if h is not None:
+        checkify.check(jnp.all(jnp.isfinite(h) & (h > 0)), "fmmjax: h must be finite and > 0")
+    acc, phi = gravity(positions, masses, h, **kwargs)
+    checkify.check(jnp.all(jnp.isfinite(acc)) & jnp.all(jnp.isfinite(phi)),
+                   "fmmjax: gravity produced NaN or inf from finite input")
+    return acc, phi
+
+
+def checked_gravity(positions, masses, h=None, **kwargs):
+    """:func:`gravity` with ``jax.experimental.checkify`` value checks that also work on
+    traced values (inside ``jit``, ``scan``): positions finite, masses finite and >= 0, h finite
+    and > 0, and the result finite. Returns (checkify.Error, (acc (N, 3), phi (N,))); call
+    ``err.throw()`` (outside jit) or ``err.get()`` to see a failed check."""
+    from jax.experimental import checkify
+
+    return checkify.checkify(lambda x, m, hh: _gravity_with_checks(x, m, hh, **kwargs))(
+        positions, masses, h)

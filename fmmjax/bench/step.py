@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import resource
 
-from .bench_stages import print_stage_table, time_jitted
+from .stages import print_stage_table, time_jitted
 
 
 def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repeats=3):
@@ -20,9 +20,9 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
     import jax
     import jax.numpy as jnp
 
-    from . import integrator, scenes, sph
-    from .gravity import tree_gravity
-    from .kernels import get_kernel
+    from .. import integrator, scenes, sph
+    from ..solver import tree_gravity
+    from ..kernels import get_kernel
 
     star = scenes.neutron_star(n)
     cfg = integrator.RunConfig(walk=walk, kernel=get_kernel(kernel, order))
@@ -34,17 +34,17 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
     th = jnp.asarray(theta)
     for _ in range(8):  # size the lists as simulate would
         state, _, bad = integrator.initial_state(x, v, m, h, th, params, cfg)
-        if not bool(jnp.any(bad)):
+        if not any(bad.on_host()):
             break
-        cfg = integrator._grow(cfg, bad)
+        cfg = cfg.grown(bad.on_host())
     h = state.h
     rows = []
-    dens, t, c = time_jitted(lambda x, m, h: sph._density_jit(
+    dens, t, c = time_jitted(lambda x, m, h: sph.density_on_tree(
         x, m, h, cfg.search_factor, params.h_fact, leaf_size=cfg.leaf_size,
         capacity=cfg.neighbour_capacity), (x, m, h), repeats)
     rows.append(("density + h (tree, walk, Newton)", t, c))
     rho, h_new, omega = dens[0], dens[1], dens[2]
-    _, t, c = time_jitted(lambda x, v, m, r, hh, o: sph._hydro_jit(
+    _, t, c = time_jitted(lambda x, v, m, r, hh, o: sph.hydro_on_tree(
         x, v, m, r, hh, o, params, leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity),
         (x, v, m, rho, h_new, omega), repeats)
     rows.append(("hydro forces (tree, walk, pairs)", t, c))

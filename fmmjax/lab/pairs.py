@@ -25,11 +25,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .direct import direct_field_at
-from .expansion import centre_of_mass, p2m
-from .green import green_derivatives
-from .kernels import Kernel, cell_field, cell_force
-from .multiindex import tables
+from ..direct import direct_field_at
+from ..expansion import centre_of_mass, p2m
+from ..green import green_derivatives
+from ..kernels import Kernel, cell_field, cell_force
+from ..multiindex import tables
 
 __all__ = [
     "random_cluster_pair",
