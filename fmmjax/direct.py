@@ -1,6 +1,7 @@
 """Direct summation with PHANTOM's M4 cubic-spline softening: the near field and the reference.
 
-Pair interaction of receiver i with source j (reference notes section 8; the paper's eq. 18),
+Pair interaction of receiver i with source j (the paper's eq. 18; Price & Monaghan 2007, MNRAS
+374, 1347),
 r_ij = x_i - x_j, q = r / h:
 
     a_i += -m_j G_ij r_ij / r,   G_ij = 1/2 [F(q_i)/h_i^2 + F(q_j)/h_j^2],

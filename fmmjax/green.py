@@ -30,7 +30,8 @@ Softening kinds (``green``):
 * ``"newtonian"``: G = -1/r (``eps`` ignored);
 * ``"plummer"``: G = -1/sqrt(r^2 + eps^2);
 * ``"spline"``: PHANTOM's M4 cubic-spline softened potential with softening length h = eps,
-  G = phi~(r/h) / h, Newtonian for r >= 2h (reference notes section 8; Price & Monaghan 2007).
+  G = phi~(r/h) / h, Newtonian for r >= 2h (Price & Monaghan 2007, MNRAS 374, 1347, appendix A; the paper's
+  eq. 18).
 
 All functions are pure, jit-able and vmap-able over r; ``order`` and ``green``/``method`` are
 static Python values.
@@ -80,13 +81,6 @@ def _check_kind(green: str, method: str | None = None) -> None:
         raise ValueError(f"green must be one of {GREEN_KINDS}, got {green!r}")
     if method is not None and method not in DERIVATIVE_METHODS:
         raise ValueError(f"method must be one of {DERIVATIVE_METHODS}, got {method!r}")
-
-
-def _branch_sum(q, branches):
-    """Piecewise power series sum_a c_a q^a on the three spline branches (q >= 0)."""
-    vals = [sum(c * q**a for a, c in br.items()) for br in branches]
-    # the inner branches are never evaluated with q = 0 in a negative power: guard the division
-    return jnp.where(q < 1.0, vals[0], jnp.where(q < 2.0, vals[1], vals[2]))
 
 
 def spline_potential_kernel(q):

@@ -1,7 +1,7 @@
 """The jitted leapfrog loop: kick-drift-kick with a global step, every step (tree rebuild, walk,
 density, forces) inside ``jax.lax.scan`` under ``jit``; a long run goes in chunks.
 
-Step (PHANTOM's ``step_leapfrog``; Price et al. 2018, PASA 35, e031, section 3.2), dt from the
+Step (PHANTOM's ``step_leapfrog``; Price et al. 2018, PASA 35, e031), dt from the
 previous forces:
 
     v_1/2 = v + dt/2 a,   x' = x + dt v_1/2,   v_pred = v_1/2 + dt/2 a,

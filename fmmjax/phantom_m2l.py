@@ -1,8 +1,8 @@
 """PHANTOM's own far-field formulas, written out literally, as references for the kernels.
 
 These are independent of :mod:`fmmjax.expansion`: explicit tensor formulas in r, n = r/|r| and
-the quadrupole, exactly as PHANTOM evaluates them (reference notes section 6; the paper's
-eq. 6-8). Tests compare them with the generic series of :mod:`fmmjax.kernels`.
+the quadrupole, exactly as PHANTOM evaluates them (Price et al. 2018, PASA 35, e031, on self-gravity;
+the paper's eq. 6-8). Tests compare them with the generic series of :mod:`fmmjax.kernels`.
 
 The "fnode" of a receiver centre is (a (3,), J (3, 3), H (3, 3, 3), phi): the acceleration, its
 Jacobian d a_i / d x_j and Hessian d^2 a_i / d x_j d x_k, and the potential, so that for a

@@ -1,6 +1,6 @@
 """Smoothed-particle hydrodynamics on the gravity tree: density with h(rho), grad-h pressure
-forces and artificial viscosity, as in PHANTOM (Price et al. 2018, PASA 35, e031, sections
-2.1-2.2).
+forces and artificial viscosity, as in PHANTOM (Price et al. 2018, PASA 35,
+e031).
 
 Kernel: the M4 cubic spline with support R_kern h = 2h,
 

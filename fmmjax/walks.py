@@ -40,8 +40,8 @@ import jax.numpy as jnp
 
 from .tree import Tree, TreeLayout
 
-__all__ = ["WalkCapacity", "InteractionLists", "mutual_walk", "phantom_walk", "WALKS", "MACS",
-           "R_KERN", "compact"]
+__all__ = ["WalkCapacity", "InteractionLists", "MutualRules", "PhantomRules", "level_walk",
+           "mutual_walk", "phantom_walk", "WALKS", "MACS", "R_KERN", "compact"]
 
 WALKS = ("mutual", "phantom")  # the two walks: Dehnen's mutual dual walk, PHANTOM's leaf <- node
 R_KERN = 2.0  # support radius of the M4 cubic spline in units of h
@@ -114,14 +114,23 @@ def _lists(far, far_valid, near, near_valid, ratios) -> InteractionLists:
                             jnp.any(needed > 1))
 
 
-def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = WalkCapacity(),
-                r_kern: float = R_KERN) -> InteractionLists:
-    """Build the mutual (symmetric) interaction lists of ``tree``; theta traced, rest static."""
-    cand = jnp.zeros((1, 2), jnp.int32)
-    cand_valid = jnp.ones((1,), bool)
-    far, far_valid, ratios = [], [], []
-    near = near_valid = None
-    for level in range(layout.depth + 1):
+class MutualRules:
+    """The mutual walk's policy (Dehnen 2002): candidates are unordered pairs of cells of one
+    level, starting from the root's self pair. ``classify`` accepts a pair of distinct non-empty
+    cells as far when theta r > s_a + s_b and r > s_a + s_b + R_kern max(h_max^a, h_max^b) (the
+    symmetric MAC and the smoothing-overlap test (5)) and splits the rest; ``children`` replaces
+    a self pair by its two children's self pairs and their cross pair, any other pair by its
+    four children pairs. Capacities scale with the nodes of the level."""
+
+    children_per_pair = 4
+
+    def __init__(self, theta, r_kern: float = R_KERN):
+        self.theta, self.r_kern = theta, r_kern
+
+    def start(self, layout: TreeLayout):
+        return jnp.zeros((1, 2), jnp.int32), jnp.ones((1,), bool)
+
+    def classify(self, tree: Tree, layout: TreeLayout, level: int, cand, cand_valid):
         a, b = cand[:, 0], cand[:, 1]
         com, size, hmax, count = (tree.com[level], tree.size[level], tree.hmax[level],
                                   tree.count[level])
@@ -129,21 +138,15 @@ def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = 
         empty = (count[a] == 0) | (count[b] == 0)
         r = jnp.linalg.norm(com[a] - com[b], axis=1)
         reach = size[a] + size[b]
-        separated = (theta * r > reach) & (r > reach + r_kern * jnp.maximum(hmax[a], hmax[b]))
+        separated = ((self.theta * r > reach)
+                     & (r > reach + self.r_kern * jnp.maximum(hmax[a], hmax[b])))
         live = cand_valid & ~empty
         accept = live & ~same & separated
-        split = live & ~accept
-        cap_far = capacity.far_per_node * layout.nodes(level)
-        buf, val, req = compact(cand, accept, cap_far)
-        far.append(buf)
-        far_valid.append(val)
-        ratios.append((0, req / cap_far))
-        if level == layout.depth:
-            cap_near = capacity.near_per_leaf * layout.nodes(level)
-            near, near_valid, req = compact(cand, split, cap_near)
-            ratios.append((1, req / cap_near))
-            break
-        # children pairs: self pair -> (2a, 2a), (2a+1, 2a+1), (2a, 2a+1); otherwise 4 pairs
+        return accept, live & ~accept
+
+    def children(self, cand, split):
+        a, b = cand[:, 0], cand[:, 1]
+        same = a == b
         ca, cb = 2 * a, 2 * b
         kids = jnp.stack([
             jnp.stack([ca, cb], 1),
@@ -151,52 +154,111 @@ def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = 
             jnp.stack([ca, cb + 1], 1),
             jnp.stack([ca + 1, cb], 1),
         ], axis=1)  # (K, 4, 2)
-        kid_ok = jnp.stack([split, split, split, split & ~same], axis=1)
-        cap_next = capacity.candidates_per_node * layout.nodes(level + 1)
-        cand, cand_valid, req = compact(kids.reshape(-1, 2), kid_ok.reshape(-1), cap_next)
-        ratios.append((2, req / cap_next))
-    return _lists(far, far_valid, near, near_valid, ratios)
+        return kids, jnp.stack([split, split, split, split & ~same], axis=1)
+
+    def far_capacity(self, capacity: WalkCapacity, layout: TreeLayout, level: int) -> int:
+        return capacity.far_per_node * layout.nodes(level)
+
+    def near_capacity(self, capacity: WalkCapacity, layout: TreeLayout) -> int:
+        return capacity.near_per_leaf * layout.nodes(layout.depth)
+
+    def candidate_capacity(self, capacity: WalkCapacity, layout: TreeLayout, level: int) -> int:
+        return capacity.candidates_per_node * layout.nodes(level)
 
 
-def phantom_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = WalkCapacity(),
-                 r_kern: float = R_KERN, mac: str = "source") -> InteractionLists:
-    """Build PHANTOM's leaf <- node interaction lists of ``tree`` (theta traced, rest static)."""
-    depth = layout.depth
-    n_leaves = layout.nodes(depth)
-    leaf_com, leaf_size = tree.com[depth], tree.size[depth]
-    leaf_h, leaf_count = tree.hmax[depth], tree.count[depth]
-    cand = jnp.stack([jnp.arange(n_leaves, dtype=jnp.int32), jnp.zeros(n_leaves, jnp.int32)], 1)
-    cand_valid = jnp.ones((n_leaves,), bool)
-    far, far_valid, ratios = [], [], []
-    near = near_valid = None
-    for level in range(depth + 1):
+class PhantomRules:
+    """PHANTOM's policy (its ``getneigh``): candidates are (leaf, node of level l) pairs,
+    starting from every leaf with the root. ``classify`` opens the node when
+    theta^2 r^2 <= s_b^2 (``mac="source"``, criterion (4)) or theta^2 r^2 <= (s_a + s_b)^2
+    (``mac="pair"``), or r^2 < (s_a + s_b + R_kern max(h_max^a, h_max^b))^2 (5), and accepts it
+    otherwise; ``children`` replaces an opened node by its two children. Capacities scale with
+    the number of leaves (a leaf has at most 2^l candidates at level l)."""
+
+    children_per_pair = 2
+
+    def __init__(self, theta, r_kern: float = R_KERN, mac: str = "source"):
+        # mac is validated by the callers (fmmjax.validation.check_options); an unknown name
+        # fails here as a KeyError rather than choosing a criterion
+        self.theta, self.r_kern, self.mac = theta, r_kern, {"source": "source", "pair": "pair"}[mac]
+
+    def start(self, layout: TreeLayout):
+        n_leaves = layout.nodes(layout.depth)
+        cand = jnp.stack([jnp.arange(n_leaves, dtype=jnp.int32), jnp.zeros(n_leaves, jnp.int32)],
+                         1)
+        return cand, jnp.ones((n_leaves,), bool)
+
+    def classify(self, tree: Tree, layout: TreeLayout, level: int, cand, cand_valid):
+        depth = layout.depth
+        leaf_com, leaf_size = tree.com[depth], tree.size[depth]
+        leaf_h, leaf_count = tree.hmax[depth], tree.count[depth]
         leaf, node = cand[:, 0], cand[:, 1]
         com, size, hmax, count = (tree.com[level], tree.size[level], tree.hmax[level],
                                   tree.count[level])
         empty = (leaf_count[leaf] == 0) | (count[node] == 0)
         r2 = jnp.sum((leaf_com[leaf] - com[node]) ** 2, axis=1)
-        # mac is validated by the callers (fmmjax.validation.check_options); an unknown name
-        # fails here as a KeyError rather than choosing a criterion
-        reach = {"source": lambda: size[node], "pair": lambda: leaf_size[leaf] + size[node]}[mac]()
-        overlap = leaf_size[leaf] + size[node] + r_kern * jnp.maximum(leaf_h[leaf], hmax[node])
-        opened = (theta * theta * r2 <= reach * reach) | (r2 < overlap * overlap)
+        reach = size[node] if self.mac == "source" else leaf_size[leaf] + size[node]
+        overlap = leaf_size[leaf] + size[node] + self.r_kern * jnp.maximum(leaf_h[leaf],
+                                                                           hmax[node])
+        opened = (self.theta * self.theta * r2 <= reach * reach) | (r2 < overlap * overlap)
         live = cand_valid & ~empty
-        accept = live & ~opened
-        split = live & opened
-        cap_far = n_leaves * min(capacity.far_per_node, layout.nodes(level))
+        return live & ~opened, live & opened
+
+    def children(self, cand, split):
+        leaf, node = cand[:, 0], cand[:, 1]
+        kids = jnp.stack([jnp.stack([leaf, 2 * node], 1), jnp.stack([leaf, 2 * node + 1], 1)],
+                         axis=1)  # (K, 2, 2)
+        return kids, jnp.stack([split, split], axis=1)
+
+    def far_capacity(self, capacity: WalkCapacity, layout: TreeLayout, level: int) -> int:
+        return layout.nodes(layout.depth) * min(capacity.far_per_node, layout.nodes(level))
+
+    def near_capacity(self, capacity: WalkCapacity, layout: TreeLayout) -> int:
+        return layout.nodes(layout.depth) * min(capacity.near_per_leaf,
+                                                layout.nodes(layout.depth))
+
+    def candidate_capacity(self, capacity: WalkCapacity, layout: TreeLayout, level: int) -> int:
+        return layout.nodes(layout.depth) * min(capacity.candidates_per_node,
+                                                layout.nodes(level))
+
+
+def level_walk(tree: Tree, layout: TreeLayout, rules, capacity: WalkCapacity) -> InteractionLists:
+    """The one level-synchronous walk loop (falcON's interactor: the walk asks its ``rules``).
+
+    At every level l the candidate pairs are classified by ``rules.classify`` into accepted
+    (-> the far list of level l) and split; at the leaf level the split pairs become the near
+    list, above it ``rules.children`` gives the next level's candidates. Every list is
+    compacted into its static capacity (``rules.*_capacity``) and reports what it needed."""
+    cand, cand_valid = rules.start(layout)
+    far, far_valid, ratios = [], [], []
+    near = near_valid = None
+    for level in range(layout.depth + 1):
+        accept, split = rules.classify(tree, layout, level, cand, cand_valid)
+        cap_far = rules.far_capacity(capacity, layout, level)
         buf, val, req = compact(cand, accept, cap_far)
         far.append(buf)
         far_valid.append(val)
         ratios.append((0, req / cap_far))
-        if level == depth:
-            cap_near = n_leaves * min(capacity.near_per_leaf, layout.nodes(level))
+        if level == layout.depth:
+            cap_near = rules.near_capacity(capacity, layout)
             near, near_valid, req = compact(cand, split, cap_near)
             ratios.append((1, req / cap_near))
             break
-        kids = jnp.stack([jnp.stack([leaf, 2 * node], 1), jnp.stack([leaf, 2 * node + 1], 1)],
-                         axis=1)  # (K, 2, 2)
-        kid_ok = jnp.stack([split, split], axis=1)
-        cap_next = n_leaves * min(capacity.candidates_per_node, layout.nodes(level + 1))
+        kids, kid_ok = rules.children(cand, split)
+        cap_next = rules.candidate_capacity(capacity, layout, level + 1)
         cand, cand_valid, req = compact(kids.reshape(-1, 2), kid_ok.reshape(-1), cap_next)
         ratios.append((2, req / cap_next))
     return _lists(far, far_valid, near, near_valid, ratios)
+
+
+def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = WalkCapacity(),
+                r_kern: float = R_KERN) -> InteractionLists:
+    """Build the mutual (symmetric) interaction lists of ``tree`` (:class:`MutualRules`);
+    theta traced, the rest static."""
+    return level_walk(tree, layout, MutualRules(theta, r_kern), capacity)
+
+
+def phantom_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = WalkCapacity(),
+                 r_kern: float = R_KERN, mac: str = "source") -> InteractionLists:
+    """Build PHANTOM's leaf <- node interaction lists of ``tree`` (:class:`PhantomRules`);
+    theta traced, the rest static."""
+    return level_walk(tree, layout, PhantomRules(theta, r_kern, mac), capacity)
