@@ -13,8 +13,8 @@ package and are not imported by it.
 Library code never changes JAX's global configuration; call
 ``jax.config.update("jax_enable_x64", True)`` yourself for float64.
 """
-from . import (direct, expansion, green, integrator, kernels, multiindex, phantom_m2l, scenes,
-               solver, sph, tree, validation, walks)
+from . import (capacity, direct, expansion, green, integrator, kernels, metrics, multiindex,
+               phantom_m2l, scenes, solver, sph, tree, validation, walks)
 from .direct import direct_gravity
 from .solver import gravity, tree_gravity
 from .green import green_derivatives, radial_derivatives
@@ -30,6 +30,8 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "direct",
+    "capacity",
+    "metrics",
     "solver",
     "tree",
     "walks",

@@ -62,7 +62,7 @@ GREEN_KINDS = ("newtonian", "plummer", "spline")
 DERIVATIVE_METHODS = ("closed_form", "taylor", "jacfwd")
 
 # M4 cubic-spline softening potential phi~(q) in units h = 1, as {power of q: coefficient},
-# one dict per branch: q < 1, 1 <= q < 2, q >= 2 (PHANTOM kernel_cubic.f90, reference section 8).
+# one dict per branch: q < 1, 1 <= q < 2, q >= 2 (PHANTOM kernel_cubic.f90; Price & Monaghan 2007, appendix A).
 _SPLINE_POTENTIAL_BRANCHES = (
     {5: 1 / 10, 4: -3 / 10, 2: 2 / 3, 0: -7 / 5},
     {5: -1 / 30, 4: 3 / 10, 3: -1.0, 2: 4 / 3, 0: -8 / 5, -1: 1 / 15},

@@ -42,7 +42,7 @@ def markdown_table(rows, columns) -> str:
             specs.append((c[0], c[1], None))
         else:
             specs.append(tuple(c))
-    head = "| " + " | ".join(h for h, _, _ in specs) + " |"
+    head = "| " + " | ".join(h.replace("|", "\\|") for h, _, _ in specs) + " |"
     sep = "|" + "---|" * len(specs)
     body = ["| " + " | ".join(format_value(r.get(k), f) for _, k, f in specs) + " |"
             for r in rows]
