@@ -23,6 +23,7 @@ import numpy as np
 
 from .drift import (SCENES, RunGroup, displacement, fit_power_law, list_census, net_force,
                     random_walk_prediction, run_group, run_summary, synthetic_kicks)
+from .tables import markdown_table
 
 PAPER_T = 4.0e4  # the paper's run length in u_time (section 6)
 
@@ -60,29 +61,26 @@ def paper_groups(t_end: float = PAPER_T_END) -> dict[str, list[RunGroup]]:
                 theta_scan=theta_scan)
 
 
-def _fmt(x, digits=3):
-    if isinstance(x, str):
-        return x
-    if isinstance(x, (int, np.integer)):
-        return str(x)
-    if not np.isfinite(x):
-        return "nan"
-    return f"{x:.{digits}g}"
-
-
-def markdown_table(rows, columns) -> str:
-    head = "| " + " | ".join(c for c, _ in columns) + " |"
-    sep = "|" + "---|" * len(columns)
-    body = ["| " + " | ".join(_fmt(r[k]) for _, k in columns) + " |" for r in rows]
-    return "\n".join([head, sep] + body)
-
-
+# column specs (header, key, format spec) for fmmjax.lab.tables.markdown_table: measured
+# floats to 3 significant digits, counts and strings as they are
+DIGITS = ".3g"
 RUN_COLUMNS = [("scene", "scene"), ("N", "n"), ("walk", "walk"), ("kernel", "kernel"),
-               ("theta", "theta"), ("seed", "seed"), ("T", "T"), ("steps", "steps"),
-               ("mean dt", "mean_dt"), ("d(T) [km]", "displacement"), ("d/R", "displacement_over_R"),
-               ("F=max f", "F_max"), ("median f", "f_median"), ("eq.37 with F", "eq37"),
-               ("|V_com|(T)", "v_com"), ("coherence", "coherence"),
-               ("group wall s", "wall_s")]
+               ("theta", "theta", DIGITS), ("seed", "seed"), ("T", "T", DIGITS),
+               ("steps", "steps"), ("mean dt", "mean_dt", DIGITS),
+               ("d(T) [km]", "displacement", DIGITS), ("d/R", "displacement_over_R", DIGITS),
+               ("F=max f", "F_max", DIGITS), ("median f", "f_median", DIGITS),
+               ("eq.37 with F", "eq37", DIGITS), ("|V_com|(T)", "v_com", DIGITS),
+               ("coherence", "coherence", DIGITS), ("group wall s", "wall_s", DIGITS)]
+THETA_SCAN_COLUMNS = [("theta", "theta", DIGITS), ("steps", "steps"),
+                      ("d(T) [km]", "displacement", DIGITS), ("F=max f", "F_max", DIGITS),
+                      ("median f", "f_median", DIGITS), ("group wall s", "wall_s", DIGITS)]
+CENSUS_COLUMNS = [("N", "n"), ("theta", "theta", DIGITS), ("far (leaf, node) pairs", "far"),
+                  ("near leaf pairs", "near"),
+                  ("near / all leaf pairs", "near_fraction", DIGITS)]
+WALK_KERNEL_COLUMNS = [("walk", "walk"), ("kernel", "kernel"),
+                       ("d(T) [km]", "displacement", DIGITS), ("F=max f", "F_max", DIGITS),
+                       ("median f", "f_median", DIGITS), ("|V_com|(T)", "v_com", DIGITS),
+                       ("group wall s", "wall_s", DIGITS)]
 
 
 def _common_grid(runs, points=200):
@@ -299,9 +297,7 @@ def paper_report(results: dict, out: Path) -> str:
     scan = [run_summary(r) for r in results["theta_scan"]]
     lines += [f"### The net force against theta (N = {scan[0]['n']}, T = {scan[0]['T']:g}, "
               "phantom walk, stepwise kernel; one vmapped batch)", "",
-              markdown_table(scan, [("theta", "theta"), ("steps", "steps"),
-                                    ("d(T) [km]", "displacement"), ("F=max f", "F_max"),
-                                    ("median f", "f_median"), ("group wall s", "wall_s")]), ""]
+              markdown_table(scan, THETA_SCAN_COLUMNS), ""]
 
     census = []
     for n in (PAPER_N[0], PAPER_N[-1]):
@@ -309,18 +305,12 @@ def paper_report(results: dict, out: Path) -> str:
             census.append(dict(n=n, theta=th, far=far, near=near,
                                near_fraction=near / total))
     lines += ["### How the phantom walk splits the initial star (criteria (4) and (5))", "",
-              markdown_table(census, [("N", "n"), ("theta", "theta"), ("far (leaf, node) pairs",
-                                                                          "far"),
-                                      ("near leaf pairs", "near"),
-                                      ("near / all leaf pairs", "near_fraction")]), ""]
+              markdown_table(census, CENSUS_COLUMNS), ""]
 
     # walk x kernel
     tab = [run_summary(r) for r in results["table"]]
     lines += [f"### Walk x kernel (N = {tab[0]['n']}, theta = 0.5, T = {tab[0]['T']:g})", "",
-              markdown_table(tab, [("walk", "walk"), ("kernel", "kernel"),
-                                   ("d(T) [km]", "displacement"), ("F=max f", "F_max"),
-                                   ("median f", "f_median"), ("|V_com|(T)", "v_com"),
-                                   ("group wall s", "wall_s")]), ""]
+              markdown_table(tab, WALK_KERNEL_COLUMNS), ""]
     return "\n".join(lines)
 
 

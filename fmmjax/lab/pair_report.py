@@ -18,6 +18,7 @@ from ..kernels import stepwise_kernel, symmetric_kernel
 from .pairs import (convergence_in_p, dropped_source_order, fig2_configuration, fig2_eq33,
                     jitted_cell_field, jitted_fig2_leading_term, jitted_fig2_residual,
                     jitted_pair_force_residual, random_cluster_pair)
+from .tables import markdown_table
 
 __all__ = ["all_kernels", "pair_symmetry_rows", "phantom_formula_rows", "fig2_rows",
            "fig2_kernel_rows", "log_slope", "pair_report"]
@@ -123,12 +124,16 @@ def fig2_kernel_rows(kernels, l=0.4, r=FIG2_R, ls=FIG2_LS[1:], rs=FIG2_RS, **con
     return rows
 
 
-def _md_table(rows, columns, formats):
-    head = "| " + " | ".join(columns) + " |"
-    sep = "|" + "|".join("---" for _ in columns) + "|"
-    body = ["| " + " | ".join(f.format(row[c]) if not isinstance(row[c], str) else row[c]
-                              for c, f in zip(columns, formats)) + " |" for row in rows]
-    return "\n".join([head, sep] + body)
+# column specs (header, key, format spec) of the report's tables (fmmjax.lab.tables)
+FIG2_COLUMNS = [("l", "l", "g"), ("r", "r", "g"), ("measured", "measured", ".4e"),
+                ("eq33", "eq33", ".4e"), ("ratio", "ratio", ".5f"), ("f1", "f1", ".3e"),
+                ("f2", "f2", ".3e"), ("f3", "f3", ".1e")]
+FIG2_KERNEL_COLUMNS = ["kernel", "q", ("measured", "measured", ".3e"),
+                       ("leading", "leading", ".3e"), ("ratio", "ratio", ".4f"),
+                       ("slope_l", "slope_l", ".3f"), "expected_l", "n_l",
+                       ("slope_r", "slope_r", ".3f"), "expected_r", "n_r"]
+CONVERGENCE_COLUMNS = ["kernel", ("median", "median", ".3e"), ("p99", "p99", ".3e"),
+                       ("max", "max", ".3e"), ("phi_rel_l2", "phi_rel_l2", ".3e")]
 
 
 def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
@@ -142,10 +147,11 @@ def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
     out.append(f"{n_seeds} random pairs of 12-particle clusters, unequal masses, separation 4-8 "
                "cluster radii; each direction expanded on its own.\n")
     rows = pair_symmetry_rows(kernels, n_seeds) + pair_symmetry_rows(kernels, n_seeds, jnp.float32)
-    out.append(_md_table(rows, ["kernel", "dtype", "median", "max"], ["{}", "{}", "{:.2e}", "{:.2e}"]))
+    out.append(markdown_table(rows, ["kernel", "dtype", ("median", "median", ".2e"),
+                                     ("max", "max", ".2e")]))
 
     out.append("\n## PHANTOM's formulas against the kernels\n")
-    out.append(_md_table(phantom_formula_rows(), ["check", "rel_diff"], ["{}", "{:.2e}"]))
+    out.append(markdown_table(phantom_formula_rows(), ["check", ("rel_diff", "rel_diff", ".2e")]))
 
     for k in (stepwise_kernel(), symmetric_kernel(3)):
         out.append(f"\n## Section 4, Fig. 2: net force of eq. (32), {_label(k)}, r = {FIG2_R}\n")
@@ -154,8 +160,7 @@ def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
         rows = fig2_rows(k)
         for row in rows:
             row["ratio"] = row["measured"] / row["eq33"]
-        out.append(_md_table(rows, ["l", "r", "measured", "eq33", "ratio", "f1", "f2", "f3"],
-                             ["{:g}", "{:g}", "{:.4e}", "{:.4e}", "{:.5f}", "{:.3e}", "{:.3e}", "{:.1e}"]))
+        out.append(markdown_table(rows, FIG2_COLUMNS))
         out.append(f"\nslope in l: {log_slope([r['l'] for r in rows], [r['measured'] for r in rows]):.3f} "
                    "(eq. 33: 3)")
 
@@ -163,11 +168,7 @@ def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
     out.append("l = 0.4, r = 10; 'leading' = the first source multipole of order q that the kernel "
                "drops, acting on alpha's monopole (pairs.fig2_leading_term); slopes fitted over "
                f"l in {FIG2_LS[1:]} and r in {FIG2_RS}.\n")
-    out.append(_md_table(fig2_kernel_rows(kernels),
-                         ["kernel", "q", "measured", "leading", "ratio", "slope_l", "expected_l",
-                          "n_l", "slope_r", "expected_r", "n_r"],
-                         ["{}", "{}", "{:.3e}", "{:.3e}", "{:.4f}", "{:.3f}", "{}", "{}", "{:.3f}",
-                          "{}", "{}"]))
+    out.append(markdown_table(fig2_kernel_rows(kernels), FIG2_KERNEL_COLUMNS))
     out.append("\n(n_l, n_r: points used in each fit; points within 1000x of float64 round-off "
                "of the pair force are left out.)")
 
@@ -177,8 +178,7 @@ def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
     for row in rows:
         row["kernel"] = row["kernel"] if row["order"] is None else f"symmetric p={row['order']}"
     out.append("64 + 64 particles in unit balls, centres 6 apart ((s_A + s_B)/r = 1/3).\n")
-    out.append(_md_table(rows, ["kernel", "median", "p99", "max", "phi_rel_l2"],
-                         ["{}", "{:.3e}", "{:.3e}", "{:.3e}", "{:.3e}"]))
+    out.append(markdown_table(rows, CONVERGENCE_COLUMNS))
     sym = [r for r in rows if r["order"] is not None]
     rate = np.exp(np.polyfit([r["order"] for r in sym], np.log([r["max"] for r in sym]), 1)[0])
     out.append(f"\ngeometric rate of the max error per order: {rate:.3f}")
@@ -187,8 +187,7 @@ def pair_report(max_order: int = 8, n_seeds: int = 16) -> str:
                               reference=(pa, pb, mb))
     for row in rows32:
         row["kernel"] = row["kernel"] if row["order"] is None else f"symmetric p={row['order']}"
-    out.append(_md_table(rows32, ["kernel", "median", "p99", "max", "phi_rel_l2"],
-                         ["{}", "{:.3e}", "{:.3e}", "{:.3e}", "{:.3e}"]))
+    out.append(markdown_table(rows32, CONVERGENCE_COLUMNS))
     out.append(f"\n(report took {time.perf_counter() - t0:.1f} s)")
     return "\n".join(out)
 

@@ -1,12 +1,14 @@
-"""The stability suite (issue 6) as tests: every fast case of :mod:`fmmjax.stability` is its own
-test (its expected behaviour is stated in the case), plus one cheap dynamical case. The slow
-cases (order 10, stiff SPH runs) run with ``python -m fmmjax stability --slow``."""
+"""The stability suite as tests: every fast case registered in :mod:`fmmjax.lab.stability` is
+its own test (its expected behaviour is stated in the case), plus one cheap dynamical case. The
+slow cases (order 10, stiff SPH runs) run with ``python -m fmmjax stability --slow``."""
 
 import numpy as np
 import pytest
 
 import fmmjax
+from fmmjax import metrics
 from fmmjax.lab import stability
+from fmmjax.lab.stability.bad_input import expect_error
 from fmmjax.validation import check_particles
 
 FAST = [c for c in stability.CASES if not c.slow]
@@ -20,8 +22,9 @@ def test_case(case):
     assert passed, f"expected: {case.expected}; observed: {observed}"
 
 
-def test_case_list_covers_the_issue():
+def test_case_list_covers_every_category_and_edge():
     names = {c.name for c in stability.CASES}
+    assert len(names) == len(stability.CASES)
     assert {c.category for c in stability.CASES} == set(stability.CATEGORIES)
     assert CHEAP_DYNAMICS in {c.name for c in FAST}
     assert sum(c.category == "dynamics" and not c.slow for c in stability.CASES) == 1
@@ -32,18 +35,33 @@ def test_case_list_covers_the_issue():
     assert all(c.expected for c in stability.CASES)
 
 
+def test_registry_rejects_a_repeated_name_or_an_unknown_category():
+    before = list(stability.CASES)
+
+    def check():
+        return True, ""
+
+    with pytest.raises(ValueError, match="registered already"):
+        stability.case("theta = 1", category=stability.PARAMETERS, expected="anything")(check)
+    with pytest.raises(ValueError, match="category"):
+        stability.case("a new case", category="nonsense", expected="anything")
+    with pytest.raises(ValueError, match="expected"):
+        stability.case("a new case", category=stability.GEOMETRY, expected="")
+    assert stability.CASES == before
+
+
 def test_a_wrong_expectation_fails():
     """The machinery can fail: a check that measures a violated bound reports False, and an
     error that is not raised, or is raised with another message, is a failure."""
-    ok, _ = stability._expect_error(lambda: None, ValueError, "positions")
+    ok, _ = expect_error(lambda: None, ValueError, "positions")
     assert not ok
-    ok, obs = stability._expect_error(
+    ok, obs = expect_error(
         lambda: check_particles(np.zeros((2, 3)), np.ones(2), theta=2.0), ValueError, "masses")
     assert not ok and "theta" in obs
-    e = stability.force_errors(np.array([[1.0, 0, 0], [0, 2.0, 0]]),
-                               np.array([[1.0, 0, 0], [0, 1.0, 0]]))
+    e = metrics.relative_force_errors(np.array([[1.0, 0, 0], [0, 2.0, 0]]),
+                                      np.array([[1.0, 0, 0], [0, 1.0, 0]]))
     np.testing.assert_allclose(e, [0.0, 1.0])
-    assert stability.momentum_residual(np.ones(2), np.array([[1.0, 0, 0], [1.0, 0, 0]])) == 1.0
+    assert metrics.momentum_residual(np.ones(2), np.array([[1.0, 0, 0], [1.0, 0, 0]])) == 1.0
 
 
 def test_error_after_a_compile_is_detected():
@@ -54,15 +72,26 @@ def test_error_after_a_compile_is_detected():
         jnp.asarray(np.zeros((3, 5)), jnp.float32) + 1.0  # dispatches a compiled add
         raise ValueError("positions late")
 
-    ok, obs = stability._expect_error(late, ValueError, "positions")
+    ok, obs = expect_error(late, ValueError, "positions")
     assert not ok and "compile" in obs
 
 
 def test_table_format():
     res = stability.run_cases(names={"gravity: NaN position"})
-    table = stability.format_table(res)
-    assert table.splitlines()[0] == "| case | category | expected | observed | pass | s |"
+    table = stability.results_table(res)
+    lines = table.splitlines()
+    assert lines[0] == "| case | category | expected | observed | pass | s |"
+    assert lines[1] == "|---|---|---|---|---|---|"
     assert "| gravity: NaN position | bad-input |" in table and "| yes |" in table
+    assert lines[-1].startswith("1 of 1 cases pass; ")
+
+
+def test_a_failed_case_is_marked_in_the_table():
+    failing = stability.Case("always fails", stability.GEOMETRY, "never met",
+                             lambda: (False, "a | b"))
+    row = stability.results_table([stability.Result(failing, False, "a | b", 0.31)])
+    assert "| always fails | geometry | never met | a \\| b | **NO** | 0.3 |" in row
+    assert row.splitlines()[-1] == "0 of 1 cases pass; 0 s"
 
 
 def test_checked_gravity_outside_jit_raises_on_nan():
