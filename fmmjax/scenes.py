@@ -14,6 +14,10 @@ the solution is sin(xi)/xi with xi_1 = pi (a test). Particles are placed uniform
 isotropically in the unit ball (random points in +-x pairs, so the centre of mass is exactly at
 the origin, as PHANTOM's ``set_sphere_mc``) and stretch-mapped radially so that the enclosed mass
 fraction of the new radius equals that of the uniform ball (Herant 1994), at rest.
+
+Bare samplers (positions (N, 3) and equal masses (N,), numpy float64, no Scene, no JAX) for
+force benchmarks: :func:`plummer_positions` (the positions of :func:`plummer`) and
+:func:`polytrope_n1_positions` (the n = 1 profile by its closed-form enclosed mass).
 """
 from __future__ import annotations
 
@@ -25,7 +29,7 @@ import numpy as np
 from .sph import H_FACT, SPHParams
 
 __all__ = ["Scene", "U_TIME_S", "lane_emden", "polytrope", "neutron_star", "white_dwarf",
-           "plummer", "uniform_ball_pairs"]
+           "plummer", "uniform_ball_pairs", "plummer_positions", "polytrope_n1_positions"]
 
 U_TIME_S = 2.745e-6  # seconds per code time unit for u_dist = 1 km, u_mass = 1 M_sun (eq. 1)
 
@@ -154,14 +158,57 @@ def white_dwarf(n_particles: int, *, stretch: float = 600.0, mass: float = 1.0,
                         meta=dict(star.meta, K=k53, stretch=stretch))
 
 
-def plummer(n_particles: int, *, seed: int = 0, cut: float = 30.0, virial: bool = True) -> Scene:
-    """A gravity-only Plummer sphere (scale radius 1, M = 1), velocities from the isotropic
-    distribution function (Aarseth, Henon & Wielen 1974) when ``virial``; no SPH."""
-    rng = np.random.default_rng(seed)
-    u = rng.uniform(0, 1, n_particles) * (cut**3 / (1 + cut**2) ** 1.5)
+def _plummer_draw(rng, n: int, cut: float):
+    """The one Plummer sampler: radii (n,) and positions (n, 3) (not centred) of a Plummer
+    sphere of unit scale radius truncated at ``cut``, drawn from ``rng`` in this order: u
+    uniform in [0, M(cut)) with M(r) = r^3 / (1 + r^2)^(3/2) the enclosed-mass fraction,
+    r = M^-1(u) = (u^(-2/3) - 1)^(-1/2); then one standard normal 3-vector per particle,
+    normalised (isotropic directions)."""
+    u = rng.uniform(0, 1, n) * (cut**3 / (1 + cut**2) ** 1.5)
     r = 1.0 / np.sqrt(u ** (-2.0 / 3.0) - 1.0)
-    d = rng.normal(size=(n_particles, 3))
-    pos = r[:, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
+    d = rng.normal(size=(n, 3))
+    return r, r[:, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def plummer_positions(n: int, seed: int = 0, *, cut: float = 30.0):
+    """Positions (n, 3) and equal masses (n,) of a Plummer (1911) sphere of unit scale radius
+    and unit total mass, density rho(r) = 3 / (4 pi) (1 + r^2)^(-5/2), truncated at ``cut``
+    scale radii: radii by inverting the enclosed-mass fraction M(r) = r^3 / (1 + r^2)^(3/2)
+    at uniform u in [0, M(cut)), isotropic directions, then all shifted so the centre of mass
+    is at the origin. numpy float64, reproducible from ``seed``; these are the
+    positions of :func:`plummer` (same ``seed`` and ``cut``; with or without velocities)."""
+    _, pos = _plummer_draw(np.random.default_rng(seed), n, cut)
+    return pos - pos.mean(0), np.full(n, 1.0 / n)
+
+
+def polytrope_n1_positions(n: int, seed: int = 0, *, radius: float = 10.0, mass: float = 1.0):
+    """Positions (n, 3) and equal masses (n,) summing to ``mass`` of an n = 1 polytrope of
+    radius ``radius``: rho ~ sin(x) / x, x = pi r / R (the Lane-Emden n = 1 solution; the
+    paper's neutron star, section 6, has R = 10, M = 1 in km and M_sun).
+
+    Uniform random mass fractions u are stretch-mapped to radii by inverting the enclosed-mass
+    fraction q(r) = (sin x - x cos x) / pi numerically (``np.interp`` of x against q^(1/3),
+    close to linear near the centre, on a grid of 20001 points); directions are isotropic and
+    independent (no +-x pairs: the centre of mass is not exactly at the origin). numpy float64,
+    reproducible from ``seed``. Unlike :func:`polytrope` this needs no ODE solve (and no JAX).
+    """
+    rng = np.random.default_rng(seed)
+    x = np.linspace(0.0, np.pi, 20001)
+    q = (np.sin(x) - x * np.cos(x)) / np.pi
+    q = np.maximum.accumulate(np.clip(q, 0.0, 1.0))  # round-off near x = 0 and x = pi
+    u = rng.random(n)
+    r = np.interp(np.cbrt(u), np.cbrt(q), x) * radius / np.pi
+    v = rng.normal(size=(n, 3))
+    return r[:, None] * (v / np.linalg.norm(v, axis=1, keepdims=True)), np.full(n, mass / n)
+
+
+def plummer(n_particles: int, *, seed: int = 0, cut: float = 30.0, virial: bool = True) -> Scene:
+    """A gravity-only Plummer sphere (scale radius 1, M = 1; positions as
+    :func:`plummer_positions`), velocities from the isotropic distribution function (Aarseth,
+    Henon & Wielen 1974) when ``virial``, else at rest; centre of mass and mean velocity at
+    zero; no SPH (h = None)."""
+    rng = np.random.default_rng(seed)
+    r, pos = _plummer_draw(rng, n_particles, cut)  # velocities continue the same stream
     vel = np.zeros_like(pos)
     if virial:
         # rejection sampling of q = v / v_esc from g(q) = q^2 (1 - q^2)^3.5

@@ -12,15 +12,22 @@ member does the work of N_max particles -- and SPH cannot pad with massless part
 their density is zero and h = h_fact (m/rho)^(1/3) undefined, so padding would need masks in
 every SPH sum). The table prints both for a run of ``--steps`` steps.
 
-Each time: median of ``--repeats`` calls of one compiled chunk after a warm-up,
-``block_until_ready``; compile separately.
+Each time (:func:`fmmjax.bench.timing.time_call`): median of ``--repeats`` calls of one compiled
+chunk of ``--chunk`` steps after a warm-up, ``block_until_ready``, divided by the steps per
+chunk; compile (``jax.jit(chunk).lower(...).compile()`` after ``jax.clear_caches()``) separately;
+seconds. Scenes: :func:`fmmjax.scenes.neutron_star` (section 6, eq. 45), seeds 0..B-1, float64.
 """
 from __future__ import annotations
 
 import argparse
-import time
+import sys
 
-import numpy as np
+from ..lab.tables import markdown_table
+from .timing import machine_line, time_call
+
+TABLE1 = [("B", "b"), ("batch s/step", "batch", ".4f"), ("B single runs s/step", "singles", ".4f"),
+          ("batch / singles", "ratio", ".2f"), ("compile s", "compile_s", ".1f")]
+TABLE2 = [("N", "n"), ("compile s", "compile_s", ".1f"), ("s/step", "per_step", ".4f")]
 
 
 def _chunk_timing(scenes, walk, kernel, theta, steps, repeats):
@@ -44,16 +51,8 @@ def _chunk_timing(scenes, walk, kernel, theta, steps, repeats):
     damping = jnp.zeros((b,))
     t_end = jnp.asarray(1e9)
     jax.clear_caches()  # a true compile, not a hit of the program simulate_batch just ran
-    t0 = time.perf_counter()
-    lowered = jax.jit(chunk).lower(state, m, th, params, damping, t_end).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(lowered(state, m, th, params, damping, t_end))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(lowered(state, m, th, params, damping, t_end))
-        times.append(time.perf_counter() - t0)
-    return compile_s, float(np.median(times)) / steps
+    t = time_call(chunk, state, m, th, params, damping, t_end, repeats=repeats)
+    return t.compile_s, t.run_s / steps
 
 
 def main(argv=None) -> int:
@@ -75,10 +74,8 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     from .. import scenes
 
-    print(f"\nTable 1: vmapped batch at N = {args.n} ({args.walk}, {args.kernel}, theta "
-          f"{args.theta}), seconds per step")
-    print("| B | batch s/step | B single runs s/step | batch / singles | compile s |")
-    print("|---|---|---|---|---|")
+    machine = machine_line()
+    table1 = []
     single = None
     for b in args.batch:
         stars = [scenes.neutron_star(args.n, seed=s) for s in range(b)]
@@ -86,16 +83,23 @@ def main(argv=None) -> int:
         if b == 1:
             single = t
         ref = b * single if single is not None else float("nan")
-        print(f"| {b} | {t:.4f} | {ref:.4f} | {t / ref:.2f} | {c:.1f} |", flush=True)
+        table1.append(dict(b=b, batch=t, singles=ref, ratio=t / ref, compile_s=c))
+        print(f"  table 1, B = {b}: {t:.4f} s/step, compile {c:.1f} s", file=sys.stderr,
+              flush=True)
+    print(f"\nTable 1: vmapped batch at N = {args.n} ({args.walk}, {args.kernel}, theta "
+          f"{args.theta}), seconds per step\n\n{machine}\n")
+    print(markdown_table(table1, TABLE1), flush=True)
 
-    print(f"\nTable 2: one program per N, {args.walk} {args.kernel} theta {args.theta}")
-    print("| N | compile s | s/step |\n|---|---|---|")
     rows = []
     for n in args.ns:
         c, t = _chunk_timing([scenes.neutron_star(n)], args.walk, args.kernel, args.theta,
                              args.chunk, args.repeats)
         rows.append((n, c, t))
-        print(f"| {n} | {c:.1f} | {t:.4f} |", flush=True)
+        print(f"  table 2, N = {n}: {t:.4f} s/step, compile {c:.1f} s", file=sys.stderr,
+              flush=True)
+    print(f"\nTable 2: one program per N, {args.walk} {args.kernel} theta {args.theta}\n\n"
+          f"{machine}\n")
+    print(markdown_table([dict(n=n, compile_s=c, per_step=t) for n, c, t in rows], TABLE2))
     loop = sum(c + args.steps * t for _, c, t in rows)
     n_max = max(rows)
     padded = n_max[1] + args.steps * len(rows) * n_max[2]

@@ -1,41 +1,38 @@
 """``python -m fmmjax bench derivatives``: cost of all Cartesian derivatives of G per order.
 
-For each implementation of :func:`fmmjax.green.green_derivatives` and each static order, a
-jitted ``vmap`` over ``n`` random separations is compiled (timed separately) and then run
-``repeats`` times after a warm-up; the table gives the median time per separation. Ratios within
-one run are what to compare (the machine is shared).
+For each implementation of :func:`fmmjax.green.green_derivatives` (``DERIVATIVE_METHODS``), each
+Green's function (Newtonian G = -1/r, and the spline-softened one with eps = 1) and each static
+order k, a jitted ``vmap`` over ``n`` random separations r (n, 3) (normal about (3, 0, 0), seed 0)
+computing every d^m G(r) with |m| <= k (``num_components(k)`` per separation) is timed by
+:func:`fmmjax.bench.timing.time_call`: compile (``.lower().compile()``) apart, then the median of
+``repeats`` calls after a warm-up, with ``block_until_ready``. The table gives nanoseconds per
+separation and compile seconds, under the machine line. Ratios within one run are what to
+compare (the machine is shared).
 """
 from __future__ import annotations
 
 import csv
-import platform
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..green import DERIVATIVE_METHODS, green_derivatives
+from ..lab.tables import markdown_table
 from ..multiindex import num_components
+from .timing import machine_line, time_call
 
 __all__ = ["time_derivatives", "derivative_benchmark"]
 
 
 def time_derivatives(method: str, order: int, r, green: str = "newtonian", eps=None,
                      repeats: int = 7):
-    """(compile seconds, median run seconds) for all derivatives up to ``order`` at rows of r."""
+    """(compile seconds, median run seconds) of all derivatives up to ``order`` at the rows of
+    r (n, 3), one jitted vmapped call (:func:`fmmjax.bench.timing.time_call`)."""
     fn = jax.jit(jax.vmap(lambda x: green_derivatives(x, order, eps=eps, green=green,
                                                       method=method)))
-    t0 = time.perf_counter()
-    compiled = fn.lower(r).compile()
-    t_compile = time.perf_counter() - t0
-    compiled(r).block_until_ready()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        compiled(r).block_until_ready()
-        times.append(time.perf_counter() - t0)
-    return t_compile, float(np.median(times))
+    t = time_call(fn, r, repeats=repeats)
+    return t.compile_s, t.run_s
 
 
 JACFWD_MAX_ORDER = 6  # nested jacfwd holds 3^k components per separation: 8 GB at k = 8
@@ -43,10 +40,10 @@ JACFWD_MAX_ORDER = 6  # nested jacfwd holds 3^k components per separation: 8 GB 
 
 def derivative_benchmark(max_order: int = 8, n: int = 20000, repeats: int = 7,
                          greens=(("newtonian", None), ("spline", 1.0)), csv_path=None) -> str:
-    """Markdown table: ns per separation and compile time, per method, order and softening.
-
-    ``jacfwd`` is timed up to order JACFWD_MAX_ORDER only.
-    """
+    """The machine line and a markdown table, one row per Green's function (``greens``: pairs
+    (green, eps)) and order 1..max_order: nanoseconds per separation and compile seconds of each
+    method; also a CSV of the measurements at ``csv_path``. ``jacfwd`` is timed up to order
+    JACFWD_MAX_ORDER only ("-" beyond)."""
     rng = np.random.default_rng(0)
     r = jnp.asarray(rng.normal(size=(n, 3)) + np.array([3.0, 0.0, 0.0]))
     rows = []
@@ -65,21 +62,20 @@ def derivative_benchmark(max_order: int = 8, n: int = 20000, repeats: int = 7,
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-    lines = [f"# Cost of d^n G for |n| <= order ({n} separations per call, float64, "
-             f"median of {repeats})\n",
-             f"JAX {jax.__version__} on {jax.devices()[0].device_kind}, {platform.processor() or platform.machine()}, "
-             f"{jax.device_count()} device(s)\n",
-             "| green | order | components | " + " | ".join(f"{m} ns/eval" for m in DERIVATIVE_METHODS)
-             + " | " + " | ".join(f"{m} compile s" for m in DERIVATIVE_METHODS) + " |",
-             "|---|---|---|" + "---|" * (2 * len(DERIVATIVE_METHODS))]
+    columns = [("green", "green"), ("order", "order"), ("components", "components")]
+    columns += [(f"{m} ns/eval", f"{m} ns", ".0f") for m in DERIVATIVE_METHODS]
+    columns += [(f"{m} compile s", f"{m} compile", ".2f") for m in DERIVATIVE_METHODS]
+    table = []
     for green, _ in greens:
         for order in range(1, max_order + 1):
-            sel = {row["method"]: row for row in rows if row["green"] == green and row["order"] == order}
-            cost = [f"{sel[m]['ns_per_eval']:.0f}" if m in sel else "-" for m in DERIVATIVE_METHODS]
-            comp = [f"{sel[m]['compile_s']:.2f}" if m in sel else "-" for m in DERIVATIVE_METHODS]
-            lines.append(f"| {green} | {order} | {num_components(order)} | " + " | ".join(cost)
-                         + " | " + " | ".join(comp) + " |")
-    return "\n".join(lines)
+            cell = dict(green=green, order=order, components=num_components(order))
+            for row in rows:
+                if row["green"] == green and row["order"] == order:
+                    cell[f"{row['method']} ns"] = row["ns_per_eval"]
+                    cell[f"{row['method']} compile"] = row["compile_s"]
+            table.append(cell)
+    return (f"# Cost of d^n G for |n| <= order ({n} separations per call, median of "
+            f"{repeats})\n\n{machine_line()}\n\n" + markdown_table(table, columns))
 
 
 def main(argv=None) -> int:
@@ -88,7 +84,8 @@ def main(argv=None) -> int:
     import argparse
 
     parser = argparse.ArgumentParser(prog="python -m fmmjax bench derivatives",
-                                     description=__doc__)
+                                     description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--max-order", type=int, default=8)
     parser.add_argument("--n", type=int, default=20000, help="separations per call")
     parser.add_argument("--repeats", type=int, default=7)

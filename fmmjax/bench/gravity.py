@@ -1,6 +1,8 @@
 """``python -m fmmjax bench gravity``: accuracy, cost and memory of self-gravity solvers.
 
-For each particle number N and distribution (:func:`plummer_sphere`, :func:`polytrope_n1`), every
+For each particle number N and distribution (``plummer``: :func:`fmmjax.scenes.plummer_positions`,
+a Plummer (1911) sphere of unit scale radius and mass cut at 30 scale radii; ``polytrope``:
+:func:`fmmjax.scenes.polytrope_n1_positions`, the n = 1 polytrope of R = 10, M = 1), every
 method below computes the Newtonian (unsoftened) accelerations a_i and potentials Phi_i of all
 N particles with G = 1 (Phi_i = -sum_(j != i) m_j / r_ij, a_i = -grad_i Phi_i), in float64:
 
@@ -15,18 +17,21 @@ N particles with G = 1 (Phi_i = -sum_(j != i) m_j / r_ij, a_i = -grad_i Phi_i), 
   rungs (p, theta) of the ladder that ``jaxfmm.plan`` descends. jaxFMM solves the Laplace problem
   u_i = sum_j q_j / (4 pi r_ij), E = -grad u; with q = m, Phi = -4 pi u and a = -4 pi E.
 
-Per row: per-particle relative force error e_i = |a_i - a_i^exact| / |a_i^exact| (median, 99th
-percentile, max), RMS-normalised error sqrt(<|da|^2>) / sqrt(<|a|^2>), potential error
-||Phi - Phi^exact|| / ||Phi^exact||, momentum residual |sum m_i a_i| / sum m_i |a_i|, run time
-(median of ``repeats`` calls after a warm-up; JAX results waited for with ``block_until_ready``),
-compile time (first call minus the median run; for numba the first call's extra time), and peak
-resident memory (``ru_maxrss`` of a fresh process that runs only this row; the process loads the
-particles and the reference from ``.npz`` files). A run time is always the cost of obtaining both
-a and Phi at new positions, tree building included.
+Per row (:func:`fmmjax.metrics.force_error_stats`): per-particle relative force error
+e_i = |a_i - a_i^exact| / |a_i^exact| (median, 99th percentile, max), RMS-normalised error
+sqrt(<|da|^2>) / sqrt(<|a|^2>), potential error ||Phi - Phi^exact|| / ||Phi^exact||, momentum
+residual |sum m_i a_i| / sum m_i |a_i| (the net force of Potashov 2024, eq. 35, normalised); run
+time in seconds (:func:`fmmjax.bench.timing.time_call` with ``compile="first"``: median of
+``repeats`` calls after a warm-up; JAX results waited for with ``block_until_ready``), compile
+time (first call minus the median run; for numba the first call's extra time), and peak resident
+memory in MiB (``ru_maxrss`` of a fresh process that runs only this row and imports only what its
+method needs; the process loads the particles and the reference from ``.npz`` files). A run time
+is always the cost of obtaining both a and Phi at new positions, tree building included.
 
 Outputs in ``--out``: ``gravity.csv`` (all rows), ``gravity.md`` (the tables), ``gravity.png``
 (99th-percentile force error against run time, one panel per (N, distribution)) and ``logs/``
-(one log per row). Ratios within one run are what to compare on a shared machine.
+(one log per row); every table starts with :func:`fmmjax.bench.timing.machine_line`. Ratios
+within one run are what to compare on a shared machine.
 """
 from __future__ import annotations
 
@@ -36,7 +41,6 @@ import hashlib
 import json
 import math
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -46,17 +50,20 @@ from importlib import util as importlib_util
 
 import numpy as np
 
-__all__ = ["plummer_sphere", "polytrope_n1", "DISTRIBUTIONS", "force_errors", "gravity_benchmark",
-           "main"]
+# numpy-only modules: a row's process without JAX (pytreegrav, jaxFMM) imports exactly these
+from .. import metrics
+from ..lab.tables import markdown_table
+from . import timing
+
+__all__ = ["DISTRIBUTIONS", "sample", "gravity_benchmark", "main"]
 
 FMMJAX_THETAS = (0.3, 0.5, 0.7)
 TREE_THETAS = (0.3, 0.5, 0.7, 1.0)
 SYMMETRIC_ORDERS = (2, 3, 4, 5, 6)
-# rungs (p, theta) of jaxfmm.plan's float64 frontier ladder (jaxfmm/tune.py, AutoEvaluator):
-# measured from ~1e-2 (p = 3) to ~1e-6 (p = 7) RMS force error on a Plummer sphere
+# rungs (p, theta) of jaxFMM's float64 frontier ladder (the one jaxfmm.plan and its
+# AutoEvaluator descend): ~1e-2 (p = 3) to ~1e-6 (p = 7) RMS force error on a Plummer sphere
 JAXFMM_RUNGS = ((3, 0.85), (4, 0.85), (5, 0.7), (6, 0.7), (7, 0.55), (8, 0.4))
 JAXFMM_N_MAX = 128  # plan()'s leaf size
-PLUMMER_CUT = 30.0  # Plummer radii cut at 30 scale radii
 
 QUICK = dict(n=[1000, 2000], thetas=[0.5], tree_thetas=[0.5], repeats=2,
              jaxfmm_rungs=[(3, 0.85), (5, 0.7)], jaxfmm_nmax=32)
@@ -66,74 +73,17 @@ METHOD_GROUPS = ("direct", "phantom", "mutual", "pytreegrav", "jaxfmm")
 
 # --- distributions ------------------------------------------------------------------------------
 
-def _isotropic(rng, n):
-    v = rng.normal(size=(n, 3))
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
+# name -> sampler in fmmjax.scenes, (n, seed) -> positions (n, 3), masses (n,); looked up when
+# called, as fmmjax.scenes imports JAX and a row's process may not
+DISTRIBUTIONS = {"plummer": "plummer_positions", "polytrope": "polytrope_n1_positions"}
 
 
-def plummer_sphere(n: int, seed: int = 0, cut: float = PLUMMER_CUT):
-    """Plummer sphere of unit scale radius and unit mass, truncated at ``cut`` scale radii.
+def sample(dist: str, n: int, seed: int = 0):
+    """Positions (n, 3) and masses (n,) (numpy float64) of distribution ``dist`` (a key of
+    :data:`DISTRIBUTIONS`) from :mod:`fmmjax.scenes`."""
+    from .. import scenes
 
-    Radii are drawn by the inverse of the enclosed-mass fraction M(r) = r^3 / (1 + r^2)^(3/2),
-    r = (u^(-2/3) - 1)^(-1/2), with u uniform in (0, M(cut)], so no radius exceeds ``cut``;
-    directions are isotropic. Returns positions (n, 3) and equal masses (n,) summing to 1,
-    both float64 (numpy), reproducible from ``seed``.
-    """
-    rng = np.random.default_rng(seed)
-    u_max = cut**3 / (1.0 + cut**2) ** 1.5
-    u = u_max * (1.0 - rng.random(n))  # (0, u_max]: u = 0 would put a particle at infinity
-    r = 1.0 / np.sqrt(u ** (-2.0 / 3.0) - 1.0)
-    return r[:, None] * _isotropic(rng, n), np.full(n, 1.0 / n)
-
-
-def polytrope_n1(n: int, seed: int = 0, radius: float = 10.0, mass: float = 1.0):
-    """n = 1 polytrope of radius ``radius`` and mass ``mass``: density rho ~ sin(xi) / xi,
-    xi = pi r / R (the Lane-Emden n = 1 solution).
-
-    Uniform random mass fractions u are stretch-mapped to radii by inverting the enclosed-mass
-    fraction q(r) = (sin x - x cos x) / pi, x = pi r / R, numerically (``np.interp`` of x against
-    q^(1/3), which is close to linear near the centre, on a grid of 20001 points); directions are
-    isotropic. Returns positions (n, 3) and equal masses (n,) summing to ``mass``, float64.
-    """
-    rng = np.random.default_rng(seed)
-    x = np.linspace(0.0, np.pi, 20001)
-    q = (np.sin(x) - x * np.cos(x)) / np.pi
-    q = np.maximum.accumulate(np.clip(q, 0.0, 1.0))  # round-off near x = 0 and x = pi
-    u = rng.random(n)
-    r = np.interp(np.cbrt(u), np.cbrt(q), x) * radius / np.pi
-    return r[:, None] * _isotropic(rng, n), np.full(n, mass / n)
-
-
-DISTRIBUTIONS = {"plummer": plummer_sphere, "polytrope": polytrope_n1}
-
-
-# --- error measures -----------------------------------------------------------------------------
-
-def force_errors(acc, phi, masses, acc_exact, phi_exact) -> dict:
-    """Error measures of accelerations (N, 3) and potentials (N,) against the exact ones.
-
-    ``med_err``, ``p99_err``, ``max_err``: statistics of e_i = |a_i - a_i^exact| / |a_i^exact|;
-    ``rms_err`` = sqrt(<|a - a^exact|^2>) / sqrt(<|a^exact|^2>); ``pot_err`` =
-    ||Phi - Phi^exact||_2 / ||Phi^exact||_2 (NaN without potentials); ``momentum`` =
-    |sum m_i a_i| / sum m_i |a_i| (of ``acc`` itself, no reference needed).
-    """
-    acc = np.asarray(acc, np.float64)
-    masses = np.asarray(masses, np.float64)
-    out = dict(momentum=float(np.linalg.norm(masses @ acc)
-                              / np.sum(masses * np.linalg.norm(acc, axis=1))))
-    if acc_exact is None:
-        return dict(out, med_err=math.nan, p99_err=math.nan, max_err=math.nan, rms_err=math.nan,
-                    pot_err=math.nan)
-    da = acc - acc_exact
-    e = np.linalg.norm(da, axis=1) / np.linalg.norm(acc_exact, axis=1)
-    out.update(med_err=float(np.median(e)), p99_err=float(np.percentile(e, 99)),
-               max_err=float(np.max(e)),
-               rms_err=float(np.sqrt(np.mean(np.sum(da**2, axis=1))
-                                     / np.mean(np.sum(acc_exact**2, axis=1)))))
-    out["pot_err"] = (math.nan if phi is None else
-                      float(np.linalg.norm(np.asarray(phi, np.float64) - phi_exact)
-                            / np.linalg.norm(phi_exact)))
-    return out
+    return getattr(scenes, DISTRIBUTIONS[dist])(n, seed)
 
 
 # --- one row, run in a fresh process --------------------------------------------------------
@@ -149,11 +99,6 @@ def _jax_x64():
     return jax
 
 
-def _device_info(jax):
-    d = jax.devices()[0]
-    return f"{d.platform}: {getattr(d, 'device_kind', d)} x{jax.device_count()}"
-
-
 def _device_peak_mib(jax):
     try:
         stats = jax.devices()[0].memory_stats()
@@ -162,23 +107,9 @@ def _device_peak_mib(jax):
         return None
 
 
-def _timed(call, repeats, block, warmups=1):
-    """(first call seconds, result of the first call, median seconds of ``repeats`` calls after
-    ``warmups`` calls (the first one timed), per-call extras). ``call`` returns (result, extra)."""
-    t0 = time.perf_counter()
-    res, _ = call()
-    block(res)
-    first = time.perf_counter() - t0
-    for _ in range(warmups - 1):
-        block(call()[0])
-    times, extras = [], []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        r, extra = call()
-        block(r)
-        times.append(time.perf_counter() - t0)
-        extras.append(extra)
-    return first, res, (float(np.median(times)) if times else math.nan), extras
+def _timing_fields(t):
+    """The row's timing columns from a :class:`fmmjax.bench.timing.Timing` (seconds)."""
+    return dict(first_s=t.first_s, run_s=t.run_s, compile_s=t.compile_s)
 
 
 def _run_direct(spec, pos, m):
@@ -189,12 +120,11 @@ def _run_direct(spec, pos, m):
 
     P, M = jnp.asarray(pos), jnp.asarray(m)
     base = _rss_mib()
-    first, (acc, phi), run, _ = _timed(lambda: (fmmjax.direct_gravity(P, M), None),
-                                       spec["repeats"], jax.block_until_ready)
-    acc, phi = np.asarray(acc, np.float64), np.asarray(phi, np.float64)
-    return dict(acc=acc, phi=phi, first_s=first, run_s=run, base_MiB=base,
-                device=_device_info(jax), device_peak_MiB=_device_peak_mib(jax),
-                note="the reference (errors 0 by construction); block 256")
+    t = timing.time_call(fmmjax.direct_gravity, P, M, compile="first", repeats=spec["repeats"])
+    acc, phi = (np.asarray(a, np.float64) for a in t.output)
+    return dict(acc=acc, phi=phi, base_MiB=base, device=timing.device_description(),
+                device_peak_MiB=_device_peak_mib(jax),
+                note="the reference (errors 0 by construction); block 256", **_timing_fields(t))
 
 
 def _run_fmmjax(spec, pos, m):
@@ -210,11 +140,11 @@ def _run_fmmjax(spec, pos, m):
         kw["order"] = spec["order"]
     # the first call is the user's first call (default list capacities, overflow retries and
     # their compiles included); the second, untimed, runs at the capacity gravity() settled on
-    first, (acc, phi), run, _ = _timed(lambda: (fmmjax.gravity(P, M, **kw), None),
-                                       spec["repeats"], jax.block_until_ready, warmups=2)
-    return dict(acc=np.asarray(acc, np.float64), phi=np.asarray(phi, np.float64),
-                first_s=first, run_s=run, base_MiB=base, device=_device_info(jax),
-                device_peak_MiB=_device_peak_mib(jax), note="")
+    t = timing.time_call(lambda: fmmjax.gravity(P, M, **kw), compile="first", warmups=2,
+                         repeats=spec["repeats"])
+    acc, phi = (np.asarray(a, np.float64) for a in t.output)
+    return dict(acc=acc, phi=phi, base_MiB=base, device=timing.device_description(),
+                device_peak_MiB=_device_peak_mib(jax), note="", **_timing_fields(t))
 
 
 def _run_pytreegrav(spec, pos, m):
@@ -227,13 +157,13 @@ def _run_pytreegrav(spec, pos, m):
         field = pytreegrav.Field(pos, m, softening=soft, G=1.0, theta=spec["theta"],
                                  quadrupole=False, parallel=True)
         out = field.evaluate(potential=True, accel=True)
-        return (out["accel"], out["potential"]), None
+        return out["accel"], out["potential"]
 
-    first, (acc, phi), run, _ = _timed(call, spec["repeats"], lambda r: None)
-    return dict(acc=np.asarray(acc, np.float64), phi=np.asarray(phi, np.float64),
-                first_s=first, run_s=run, base_MiB=base, device="cpu (numba)",
+    t = timing.time_call(call, compile="first", repeats=spec["repeats"], block=timing.no_wait)
+    acc, phi = (np.asarray(a, np.float64) for a in t.output)
+    return dict(acc=acc, phi=phi, base_MiB=base, device="cpu (numba)",
                 note=f"pytreegrav {metadata.version('pytreegrav')}, Field.evaluate, monopole, "
-                     "group_size 8, fastmath")
+                     "group_size 8, fastmath", **_timing_fields(t))
 
 
 def _run_jaxfmm(spec, pos, m):
@@ -244,7 +174,7 @@ def _run_jaxfmm(spec, pos, m):
     P, Q = jnp.asarray(pos), jnp.asarray(m)
     base = _rss_mib()
     p, theta, n_max = spec["order"], spec["theta"], spec["n_max"]
-    levels = []
+    levels, parts = [], []  # per call: tree levels; (setup, field, potential) seconds
 
     def call():
         t0 = time.perf_counter()
@@ -257,26 +187,31 @@ def _run_jaxfmm(spec, pos, m):
         u = jf.compile_evaluator(hier, field=False)(Q)
         jax.block_until_ready(u)
         t3 = time.perf_counter()
+        parts.append((t1 - t0, t2 - t1, t3 - t2))
         # gravity with G = 1 and q = m: Phi = -4 pi u, a = -grad Phi = -4 pi E
-        return (-4.0 * jnp.pi * field, -4.0 * jnp.pi * u), (t1 - t0, t2 - t1, t3 - t2)
+        return -4.0 * jnp.pi * field, -4.0 * jnp.pi * u
 
-    first, (acc, phi), run, parts = _timed(call, spec["repeats"], jax.block_until_ready,
-                                           warmups=2)
-    med = np.median(np.array(parts), axis=0) if parts else [math.nan] * 3
+    t = timing.time_call(call, compile="first", warmups=2, repeats=spec["repeats"])
+    timed = parts[len(parts) - len(t.times):]  # the parts of the timed calls
+    med = np.median(np.array(timed), axis=0) if timed else [math.nan] * 3
     note = (f"jaxfmm {metadata.version('jaxfmm')}; N_max {n_max}, s auto, {levels[0]} levels"
             + (" (direct-only hierarchy)" if levels[0] == 1 else "")
             + f"; setup {med[0]:.3g} s + field {med[1]:.3g} s + potential {med[2]:.3g} s")
-    return dict(acc=np.asarray(acc, np.float64), phi=np.asarray(phi, np.float64),
-                first_s=first, run_s=run, acc_s=float(med[0] + med[1]), base_MiB=base,
-                device=_device_info(jax), device_peak_MiB=_device_peak_mib(jax), note=note)
+    acc, phi = (np.asarray(a, np.float64) for a in t.output)
+    return dict(acc=acc, phi=phi, acc_s=float(med[0] + med[1]), base_MiB=base,
+                device=timing.device_description(), device_peak_MiB=_device_peak_mib(jax),
+                note=note, **_timing_fields(t))
 
 
 _RUNNERS = {"direct": _run_direct, "fmmjax": _run_fmmjax, "pytreegrav": _run_pytreegrav,
             "jaxfmm": _run_jaxfmm}
+# rows whose process does not import the fmmjax package (whose __init__ loads all of fmmjax)
+_BARE_METHODS = ("pytreegrav", "jaxfmm")
 
 
 def _worker(spec_path: str) -> int:
-    """Hidden ``--one SPEC.json``: run one row in this (fresh) process, write its result JSON."""
+    """Run one row in this (fresh) process: read the row's spec JSON, run it, write its result
+    JSON (errors by :func:`fmmjax.metrics.force_error_stats`, times in s, memory in MiB)."""
     with open(spec_path) as fh:
         spec = json.load(fh)
     scene = np.load(spec["scene"])
@@ -301,22 +236,37 @@ def _worker(spec_path: str) -> int:
                 np.savez(spec["exact"], acc=acc, phi=phi, pos_sha1=spec["pos_sha1"])
             exact_acc, exact_phi = acc, phi
         result.update(out)
-        result.update(force_errors(acc, phi, m, exact_acc, exact_phi))
+        result.update(metrics.force_error_stats(acc, phi, m, exact_acc, exact_phi))
         if exact_acc is None:
             result["note"] = (result.get("note") or "") + "; no exact reference"
         result.setdefault("acc_s", result["run_s"])
-        result["compile_s"] = result["first_s"] - result["run_s"]
     result["peak_MiB"] = _rss_mib()
+    result["jax_imported"] = "jax" in sys.modules  # False for the pytreegrav rows
     with open(spec["result"], "w") as fh:
         json.dump(result, fh)
     return 0
 
 
-# child entry: load this file as a standalone module, so a row's process imports only what its
-# method needs (pytreegrav's peak memory then holds no JAX, and JAX rows no numba)
-_CHILD = ("import importlib.util as u, sys; s = u.spec_from_file_location('_fmmjax_bench_gravity',"
-          " sys.argv[1]); mod = u.module_from_spec(s); s.loader.exec_module(mod); "
-          "sys.exit(mod._worker(sys.argv[3]))")
+# A row's process imports only what its method needs: pytreegrav's peak memory then holds no
+# JAX, and neither pytreegrav's nor jaxFMM's holds fmmjax's solver. The fmmjax package's
+# __init__ imports the whole library (and JAX), so for those rows the parent packages fmmjax and
+# fmmjax.bench are entered as bare namespace modules over the same source tree; only this
+# module, fmmjax.bench.timing, fmmjax.metrics and fmmjax.lab.tables (stdlib and numpy) are
+# then loaded. argv: source root (the folder holding the fmmjax package), "bare" or "package",
+# the row's spec JSON.
+_CHILD = """\
+import sys, types
+root, bare, spec = sys.argv[1], sys.argv[2] == "bare", sys.argv[3]
+sys.path.insert(0, root)
+if bare:
+    for name in ("fmmjax", "fmmjax.bench"):
+        mod = types.ModuleType(name)
+        mod.__path__ = [root + "/" + name.replace(".", "/")]
+        sys.modules[name] = mod
+from fmmjax.bench import gravity
+sys.exit(gravity._worker(spec))
+"""
+_SOURCE_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _run_row(spec, out_dir, tag, timeout):
@@ -328,11 +278,12 @@ def _run_row(spec, out_dir, tag, timeout):
     with open(spec_path, "w") as fh:
         json.dump(spec, fh)
     log_path = os.path.join(out_dir, "logs", tag + ".log")
+    mode = "bare" if spec["method"] in _BARE_METHODS else "package"
     with open(log_path, "w") as log:
         try:
-            proc = subprocess.run([sys.executable, "-c", _CHILD, os.path.abspath(__file__),
-                                   "--one", spec_path], stdout=log, stderr=subprocess.STDOUT,
-                                  timeout=timeout, check=False)
+            proc = subprocess.run([sys.executable, "-c", _CHILD, _SOURCE_ROOT, mode,
+                                   os.path.abspath(spec_path)], stdout=log,
+                                  stderr=subprocess.STDOUT, timeout=timeout, check=False)
             rc = proc.returncode
         except subprocess.TimeoutExpired:
             return dict(status="timeout", note=f"over {timeout} s")
@@ -398,70 +349,46 @@ def _kernel_label(row):
     return row["kernel"]
 
 
-def _cpu_model():
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _version(pkg):
-    try:
-        return metadata.version(pkg)
-    except metadata.PackageNotFoundError:
-        return "not installed"
-
-
-def _machine_line(device):
-    cores = os.cpu_count()
-    try:
-        cores = f"{len(os.sched_getaffinity(0))} of {cores}"
-    except AttributeError:
-        pass
-    return (f"{_cpu_model()}, {cores} cores; JAX {_version('jax')} on {device}; "
-            f"pytreegrav {_version('pytreegrav')}, numba {_version('numba')}, "
-            f"jaxfmm {_version('jaxfmm')}; Python {platform.python_version()}")
-
-
-def _fmt(x, spec=".2e"):
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "-"
-    return format(x, spec)
-
-
 COLUMNS = ["n", "dist", "method", "walk", "kernel", "order", "theta", "status", "med_err",
            "p99_err", "max_err", "rms_err", "pot_err", "momentum", "run_s", "acc_s", "compile_s",
            "first_s", "peak_MiB", "base_MiB", "device_peak_MiB", "repeats", "device", "note",
            "family"]
 
+TABLE_COLUMNS = [("method", "method"), ("walk", "walk"), ("kernel/order", "kernel_order"),
+                 ("θ", "theta", "g"), ("median e", "med_err", ".2e"), ("p99 e", "p99_err", ".2e"),
+                 ("max e", "max_err", ".2e"), ("RMS err", "rms_err", ".2e"),
+                 ("Φ rel-L2", "pot_err", ".2e"), ("momentum", "momentum", ".2e"),
+                 ("run s", "run_s", ".3g"), ("compile s", "compile_s", ".3g"),
+                 ("peak MiB", "peak"), ("notes", "notes")]
+
+
+def _number(x):
+    """x, or None (a "-" cell) for a missing or NaN value."""
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
+
 
 def _table(rows, n, dist, header):
-    lines = [header, "",
-             ("| method | walk | kernel/order | θ | median e | p99 e | max e | RMS err | Φ rel-L2 "
-              "| momentum | run s | compile s | peak MiB | notes |"),
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    """``header`` and the markdown table (TABLE_COLUMNS) of the rows of one (N, distribution);
+    a row that did not run shows its status in the notes and "-" for every measure."""
+    cells = []
     for r in rows:
         if r["n"] != n or r["dist"] != dist:
             continue
-        note = r.get("note") or ""
-        if r["status"] != "ok":
-            note = r["status"] + (": " + note if note else "")
         ok = r["status"] == "ok"
-        cells = [r["method"], r["walk"], _kernel_label(r), _fmt(r.get("theta"), "g")]
-        cells += [_fmt(r.get(k)) if ok else "-" for k in
-                  ("med_err", "p99_err", "max_err", "rms_err", "pot_err", "momentum")]
-        cells += [_fmt(r.get("run_s"), ".3g") if ok else "-",
-                  _fmt(r.get("compile_s"), ".3g") if ok else "-",
-                  (_fmt(r.get("peak_MiB"), ".0f") + (f" (dev {r['device_peak_MiB']:.0f})"
-                                                      if r.get("device_peak_MiB") else ""))
-                  if ok and r.get("peak_MiB") else "-",
-                  note.replace("|", "/")]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        note = r.get("note") or ""
+        if not ok:
+            note = r["status"] + (": " + note if note else "")
+        cell = dict(method=r["method"], walk=r["walk"], kernel_order=_kernel_label(r),
+                    theta=_number(r.get("theta")), notes=note)
+        if ok:
+            cell.update({k: _number(r.get(k)) for k in ("med_err", "p99_err", "max_err",
+                                                        "rms_err", "pot_err", "momentum",
+                                                        "run_s", "compile_s")})
+            if r.get("peak_MiB"):
+                cell["peak"] = (f"{r['peak_MiB']:.0f}" + (f" (dev {r['device_peak_MiB']:.0f})"
+                                                          if r.get("device_peak_MiB") else ""))
+        cells.append(cell)
+    return header + "\n\n" + markdown_table(cells, TABLE_COLUMNS)
 
 
 FAMILY_STYLE = {"fmmjax mutual symmetric": ("C0", "o"), "fmmjax mutual stepwise": ("C1", "s"),
@@ -524,7 +451,7 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
     plan = []
     for n in ns:
         for dist in dists:
-            pos, m = DISTRIBUTIONS[dist](n, seed)
+            pos, m = sample(dist, n, seed)
             scene = os.path.join(out_dir, f"scene_{dist}_N{n}_seed{seed}.npz")
             np.savez(scene, pos=pos, m=m)
             exact = os.path.join(out_dir, f"exact_{dist}_N{n}_seed{seed}.npz")
@@ -573,7 +500,8 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
     device = next((r["device"] for r in results
                    if r.get("device") and r["method"] in ("direct", "fmmjax", "jaxfmm")),
                   "device unknown")
-    machine = _machine_line(device)
+    machine = timing.machine_line(dtype="float64", device=device,
+                                  packages=("pytreegrav", "numba", "jaxfmm"))
     combos = [(n, d) for n in ns for d in dists]
     tables = []
     for n, dist in combos:

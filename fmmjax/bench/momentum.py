@@ -1,11 +1,15 @@
 """``python -m fmmjax bench momentum``: the momentum residual of one force evaluation against
 theta and N, for PHANTOM's leaf <- node walk (both opening criteria) and the mutual walk.
 
-Residual |sum m_i a_i| / sum m_i |a_i| (``shared/reference/metrics.md``) on the n = 1 polytrope
-of section 6 (R = 10, M = 1, equal masses, stretch-mapped, seeded), Newtonian (h = None), with
-the stepwise kernel (PHANTOM's) and the symmetric p = 3 kernel. The p99 relative force error
-against direct summation is printed beside it, so the residual can be read against the
-accuracy that bought it.
+Residual |sum_i m_i a_i| / sum_i m_i |a_i| (:func:`fmmjax.metrics.momentum_residual`: the net
+force of Potashov 2024, eq. 35, normalised) of the accelerations a (N, 3) of
+:func:`fmmjax.gravity` on the n = 1 polytrope of section 6
+(:func:`fmmjax.scenes.polytrope_n1_positions`: R = 10, M = 1, equal masses, stretch-mapped,
+seeded), Newtonian (h = None, G = 1), float64, with the stepwise kernel (PHANTOM's) and the
+symmetric p = 3 kernel. The 99th percentile of the relative force error
+|a_i - a_i^exact| / |a_i^exact| against direct summation
+(:func:`fmmjax.metrics.relative_force_errors`) is printed beside it, so the residual can be
+read against the accuracy that bought it.
 """
 from __future__ import annotations
 
@@ -13,19 +17,28 @@ import argparse
 
 import numpy as np
 
+from ..lab.tables import markdown_table
+from ..metrics import error_summary, momentum_residual, relative_force_errors
+from .timing import machine_line
+
 CONFIGS = (("phantom", "source"), ("phantom", "pair"), ("mutual", "source"))
+MAC_NAMES = {("phantom", "source"): "(4) theta r < s_b", ("phantom", "pair"): "theta r < s_a + s_b",
+             ("mutual", "source"): "theta r > s_a + s_b"}
+COLUMNS = [("N", "n"), ("walk", "walk"), ("MAC", "mac_name"), ("kernel", "kernel"),
+           ("theta", "theta"), ("momentum residual", "momentum", ".2e"),
+           ("p99 force error", "p99_err", ".2e")]
 
 
 def residual_table(ns, thetas, kernels=("stepwise", "symmetric"), seed=0):
-    """Rows (N, walk, mac, kernel, theta, momentum residual, p99 force error)."""
+    """Rows (dicts: n, walk, mac, mac_name, kernel, theta, momentum, p99_err), one per N, walk
+    and opening criterion (:data:`CONFIGS`), kernel and theta."""
     import jax.numpy as jnp
 
-    from .. import direct_gravity, gravity
-    from .gravity import polytrope_n1
+    from .. import direct_gravity, gravity, scenes
 
     rows = []
     for n in ns:
-        pos, m = polytrope_n1(n, seed)
+        pos, m = scenes.polytrope_n1_positions(n, seed)
         pos, m = jnp.asarray(pos), jnp.asarray(m)
         ref = np.asarray(direct_gravity(pos, m)[0])
         for walk, mac in CONFIGS:
@@ -33,31 +46,27 @@ def residual_table(ns, thetas, kernels=("stepwise", "symmetric"), seed=0):
                 for theta in thetas:
                     acc = np.asarray(gravity(pos, m, theta=theta, walk=walk, mac=mac,
                                              kernel=kernel, order=3)[0])
-                    mv = np.asarray(m)
-                    res = np.linalg.norm(mv @ acc) / np.sum(mv * np.linalg.norm(acc, axis=1))
-                    err = np.linalg.norm(acc - ref, axis=1) / np.linalg.norm(ref, axis=1)
-                    rows.append((n, walk, mac, kernel, theta, res, np.percentile(err, 99)))
+                    p99 = error_summary(relative_force_errors(acc, ref))["p99"]
+                    rows.append(dict(n=n, walk=walk, mac=mac, mac_name=MAC_NAMES[walk, mac],
+                                     kernel=kernel, theta=theta,
+                                     momentum=momentum_residual(m, acc), p99_err=p99))
     return rows
 
 
 def main(argv=None):
+    """``python -m fmmjax bench momentum [--n N ...] [--theta T ...]``: one table."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    p = argparse.ArgumentParser(prog="python -m fmmjax bench momentum", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m fmmjax bench momentum", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, nargs="+", default=[1000, 10000, 100000])
     p.add_argument("--theta", type=float, nargs="+", default=[0.3, 0.5, 0.7])
     a = p.parse_args(argv)
     rows = residual_table(a.n, a.theta)
-    print(f"n = 1 polytrope, Newtonian, float64; JAX {jax.__version__} on "
-          f"{jax.devices()[0].platform}")
-    print("| N | walk | MAC | kernel | theta | momentum residual | p99 force error |")
-    print("|---|---|---|---|---|---|---|")
-    for n, walk, mac, kernel, theta, res, p99 in rows:
-        mac_name = {"source": "(4) theta r < s_b", "pair": "theta r < s_a + s_b"}[mac]
-        if walk == "mutual":
-            mac_name = "theta r > s_a + s_b"
-        print(f"| {n} | {walk} | {mac_name} | {kernel} | {theta} | {res:.2e} | {p99:.2e} |")
+    print(f"n = 1 polytrope, Newtonian\n\n{machine_line()}\n")
+    print(markdown_table(rows, COLUMNS))
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,47 +1,41 @@
 """``python -m fmmjax bench stages``: where the time of one ``fmmjax.gravity`` call goes.
 
-Each stage of :func:`fmmjax.gravity.tree_gravity` (tree build, walk, M2L, L2P, P2P) is jitted on
-its own with the capacities that the full call learned, run after a warm-up, and timed as the
-median of ``repeats`` calls with ``block_until_ready``; compile time is reported separately.
-Stage times add up to slightly more than the fused call (each stage re-materialises its inputs).
+Each stage of :func:`fmmjax.solver.tree_gravity` (tree build with moments, walk, M2L, L2P, P2P)
+is jitted on its own with the list capacities that the full call learned and timed by
+:func:`fmmjax.bench.timing.time_call`: compile (``jax.jit(...).lower(...).compile()``) apart, run
+time the median of ``repeats`` calls after a warm-up, each waited for with
+``block_until_ready``; seconds. Stage times add up to slightly more than the fused call (each
+stage re-materialises its inputs). Distributions: ``plummer``
+(:func:`fmmjax.scenes.plummer_positions`), ``polytrope``
+(:func:`fmmjax.scenes.polytrope_n1_positions`), ``cube`` (uniform in [-1, 1]^3), equal masses
+summing to 1, seed 0; Newtonian (h = None), float64.
 """
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
+from ..lab.tables import markdown_table
+from .timing import machine_line, time_call
 
-def time_jitted(fn, args, repeats):
-    """(output, median run seconds of ``repeats`` calls after a warm-up, compile seconds) of
-    ``jax.jit(fn)(*args)``, each call waited for with ``block_until_ready``."""
-    import jax
-
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = compiled(*args)
-        jax.block_until_ready(out)
-        times.append(time.perf_counter() - t0)
-    return out, float(np.median(times)), compile_s
+STAGE_COLUMNS = [("stage", "stage"), ("run (s)", "run_s", ".4f"),
+                 ("compile (s)", "compile_s", ".1f")]
 
 
 def print_stage_table(title: str, rows) -> None:
-    """Print ``title`` and rows (stage, run s, compile s) as a markdown table."""
-    print(f"\n{title}")
-    print("| stage | run (s) | compile (s) |\n|---|---|---|")
-    for name, t, c in rows:
-        print(f"| {name} | {t:.4f} | {c:.1f} |")
+    """Print ``title``, the machine line and rows (stage, run s, compile s) as a markdown
+    table."""
+    print(f"\n{title}\n\n{machine_line()}\n")
+    print(markdown_table([dict(stage=n, run_s=t, compile_s=c) for n, t, c in rows],
+                         STAGE_COLUMNS))
 
 
 def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="symmetric",
                 order=3, leaf_size=10, mac="source", repeats=5):
-    """Rows (stage, run s, compile s) for one configuration, plus the full call."""
+    """Rows (stage, run s, compile s) of each stage of one ``fmmjax.gravity`` configuration
+    (positions (N, 3), masses (N,), h (N,) or None), plus the fused call; and a dict of the
+    walk's far pairs, near leaf pairs and list capacity."""
     import jax.numpy as jnp
 
     from .. import solver as grav
@@ -57,39 +51,52 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
                                       grav.DEFAULT_CAPACITY[walk])
     layout = tree_layout(positions.shape[0], leaf_size)
     rows = []
-    tree, t, c = time_jitted(lambda x, m: build_tree(x, m, h, leaf_size=leaf_size,
-                                                      multipole_order=k.multipole_order),
-                              (positions, masses), repeats)
-    rows.append(("tree build (+ moments)", t, c))
-    lists, t, c = time_jitted(lambda tr, th: grav.interaction_lists(tr, layout, th, walk, cap,
-                                                                     mac), (tree, theta), repeats)
-    rows.append((f"{walk} walk", t, c))
+
+    def timed(name, fn, *args):
+        """Time jax.jit(fn)(*args), append (name, run s, compile s); return the output."""
+        t = time_call(fn, *args, repeats=repeats)
+        rows.append((name, t.run_s, t.compile_s))
+        return t.output
+
+    tree = timed("tree build (+ moments)", lambda x, m: build_tree(
+        x, m, h, leaf_size=leaf_size, multipole_order=k.multipole_order), positions, masses)
+    lists = timed(f"{walk} walk", lambda tr, th: grav.interaction_lists(
+        tr, layout, th, walk, cap, mac), tree, theta)
     slots = grav.slot_arrays(positions, masses, h, tree, layout)
-    local, t, c = time_jitted(lambda tr, li: grav.far_field_locals(tr, layout, li, k, walk),
-                               (tree, lists), repeats)
-    rows.append(("M2L (far pairs)", t, c))
-    _, t, c = time_jitted(lambda lo, tr, sl: grav.evaluate_locals(lo, tr, layout, sl, k, walk),
-                           (local, tree, slots), repeats)
-    rows.append(("L2P", t, c))
-    _, t, c = time_jitted(lambda sl, li: grav.near_field(sl, layout, li, walk), (slots, lists),
-                           repeats)
-    rows.append(("P2P (near pairs)", t, c))
-    _, t, c = time_jitted(lambda x, m, th: grav.tree_gravity(
+    local = timed("M2L (far pairs)", lambda tr, li: grav.far_field_locals(
+        tr, layout, li, k, walk), tree, lists)
+    timed("L2P", lambda lo, tr, sl: grav.evaluate_locals(lo, tr, layout, sl, k, walk),
+          local, tree, slots)
+    timed("P2P (near pairs)", lambda sl, li: grav.near_field(sl, layout, li, walk), slots, lists)
+    timed("full call", lambda x, m, th: grav.tree_gravity(
         x, m, h, th, walk=walk, kernel=k, leaf_size=leaf_size, capacity=cap, mac=mac)[:2],
-        (positions, masses, theta), repeats)
-    rows.append(("full call", t, c))
+        positions, masses, theta)
     n_far = int(sum(int(v.sum()) for v in lists.far_valid))
     n_near = int(lists.near_valid.sum())
     return rows, {"far pairs": n_far, "near leaf pairs": n_near, "capacity": cap}
 
 
+def sample(dist: str, n: int, seed: int = 0):
+    """Positions (n, 3) and masses (n,) of ``dist`` (plummer, polytrope or cube)."""
+    from .. import scenes
+
+    if dist == "plummer":
+        return scenes.plummer_positions(n, seed)
+    if dist == "polytrope":
+        return scenes.polytrope_n1_positions(n, seed)
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-1, 1, (n, 3)), np.full(n, 1.0 / n)
+
+
 def main(argv=None):
+    """``python -m fmmjax bench stages [--n N ...] [--dist D] [--walk W] [--kernel K]
+    [--order P] [--theta T] [--repeats R]``: one table per N."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from .gravity import plummer_sphere, polytrope_n1
 
-    p = argparse.ArgumentParser(prog="python -m fmmjax bench stages", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m fmmjax bench stages", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, nargs="+", default=[10000, 100000])
     p.add_argument("--dist", choices=["plummer", "polytrope", "cube"], default="plummer")
     p.add_argument("--walk", default="mutual")
@@ -99,18 +106,12 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=5)
     a = p.parse_args(argv)
     for n in a.n:
-        if a.dist == "plummer":
-            pos, m = plummer_sphere(n, 0)
-        elif a.dist == "polytrope":
-            pos, m = polytrope_n1(n, 0)
-        else:
-            rng = np.random.default_rng(0)
-            pos, m = rng.uniform(-1, 1, (n, 3)), np.full(n, 1.0 / n)
+        pos, m = sample(a.dist, n, 0)
         rows, info = stage_times(pos, m, theta=a.theta, walk=a.walk, kernel=a.kernel,
                                  order=a.order, repeats=a.repeats)
         print_stage_table(f"{a.dist} N = {n}, {a.walk} walk, {a.kernel} p = {a.order}, "
-                          f"theta = {a.theta}; {info}; JAX {jax.__version__} on "
-                          f"{jax.devices()[0].platform}", rows)
+                          f"theta = {a.theta}; {info}", rows)
+    return 0
 
 
 if __name__ == "__main__":

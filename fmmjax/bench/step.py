@@ -3,20 +3,24 @@
 For each N: the density + h solve (tree build with the search radii, neighbour walk, Newton
 iterations), the hydro forces (tree build with h, walk, pressure + viscosity), self-gravity
 (``tree_gravity``: tree with moments, walk, M2L, L2P, P2P), and one full leapfrog step inside
-``run_chunk`` (all of them plus the kick-drift-kick and the diagnostics), each jitted alone,
-median of ``repeats`` calls after a warm-up with ``block_until_ready``; compile time separate;
-peak resident memory of the process at the end (``ru_maxrss``).
+``run_chunk`` (all of them plus the kick-drift-kick and the diagnostics), each jitted alone and
+timed by :func:`fmmjax.bench.timing.time_call`: median of ``repeats`` calls after a warm-up with
+``block_until_ready``, compile time separate, seconds; peak resident memory of the process so
+far (``ru_maxrss``, MiB) in each table's title. The star: :func:`fmmjax.scenes.neutron_star`
+(the paper's section 6, eq. 45: n = 1 polytrope, gamma = 2, R = 10 km, M = 1 M_sun), float64.
 """
 from __future__ import annotations
 
 import argparse
 import resource
 
-from .stages import print_stage_table, time_jitted
+from .stages import print_stage_table
+from .timing import time_call
 
 
 def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repeats=3):
-    """Rows (stage, run s, compile s) for the neutron star of N particles."""
+    """Rows (stage, run s, compile s) of one SPH step of the neutron star of ``n`` particles,
+    the lists sized first as :func:`fmmjax.simulate` would."""
     import jax
     import jax.numpy as jnp
 
@@ -39,27 +43,30 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
         cfg = cfg.grown(bad.on_host())
     h = state.h
     rows = []
-    dens, t, c = time_jitted(lambda x, m, h: sph.density_on_tree(
+
+    def timed(name, fn, *args):
+        """Time jax.jit(fn)(*args), append (name, run s, compile s); return the output."""
+        t = time_call(fn, *args, repeats=repeats)
+        rows.append((name, t.run_s, t.compile_s))
+        return t.output
+
+    dens = timed("density + h (tree, walk, Newton)", lambda x, m, h: sph.density_on_tree(
         x, m, h, cfg.search_factor, params.h_fact, leaf_size=cfg.leaf_size,
-        capacity=cfg.neighbour_capacity), (x, m, h), repeats)
-    rows.append(("density + h (tree, walk, Newton)", t, c))
+        capacity=cfg.neighbour_capacity), x, m, h)
     rho, h_new, omega = dens[0], dens[1], dens[2]
-    _, t, c = time_jitted(lambda x, v, m, r, hh, o: sph.hydro_on_tree(
+    timed("hydro forces (tree, walk, pairs)", lambda x, v, m, r, hh, o: sph.hydro_on_tree(
         x, v, m, r, hh, o, params, leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity),
-        (x, v, m, rho, h_new, omega), repeats)
-    rows.append(("hydro forces (tree, walk, pairs)", t, c))
-    _, t, c = time_jitted(lambda x, m, hh, th: tree_gravity(
-        x, m, hh, th, walk=cfg.walk, kernel=cfg.kernel, leaf_size=cfg.leaf_size,
-        capacity=cfg.gravity_capacity, mac=cfg.mac), (x, m, h_new, th), repeats)
-    rows.append((f"gravity ({walk}, {kernel} p={order}, theta={theta})", t, c))
-    _, t, c = time_jitted(lambda st: integrator.run_chunk(st, m, th, params, jnp.asarray(0.0),
-                                                     jnp.asarray(1e30), cfg=cfg, steps=1),
-                     (state,), repeats)
-    rows.append(("one full leapfrog step (run_chunk)", t, c))
+        x, v, m, rho, h_new, omega)
+    timed(f"gravity ({walk}, {kernel} p={order}, theta={theta})", lambda x, m, hh, th:
+          tree_gravity(x, m, hh, th, walk=cfg.walk, kernel=cfg.kernel, leaf_size=cfg.leaf_size,
+                       capacity=cfg.gravity_capacity, mac=cfg.mac), x, m, h_new, th)
+    timed("one full leapfrog step (run_chunk)", lambda st: integrator.run_chunk(
+        st, m, th, params, jnp.asarray(0.0), jnp.asarray(1e30), cfg=cfg, steps=1), state)
     return rows
 
 
 def main(argv=None):
+    """``python -m fmmjax bench step [--n N ...] [--walk W] [--repeats R]``: one table per N."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -71,8 +78,8 @@ def main(argv=None):
     for n in a.n:
         rows = step_table(n, walk=a.walk, repeats=a.repeats)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        print_stage_table(f"neutron star N = {n}, float64, JAX {jax.__version__} "
-                          f"{jax.devices()[0].platform}; peak RSS so far {rss:.0f} MiB", rows)
+        print_stage_table(f"neutron star N = {n}; peak RSS so far {rss:.0f} MiB", rows)
+    return 0
 
 
 if __name__ == "__main__":

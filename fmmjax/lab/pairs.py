@@ -12,8 +12,9 @@
   with q the lowest non-vanishing source order the kernel drops at the receiver centre
   (q = 3 for the stepwise kernel, q = max(p, 2) for the symmetric kernel of order p; the dipole
   about a centre of mass vanishes).
-* :func:`convergence_in_p` -- force error of the symmetric kernel against direct summation for
-  one well-separated pair, p = 1..8.
+* :func:`convergence_in_p` -- force and potential error of each kernel (the symmetric one at
+  p = 1..8) against direct summation for one well-separated pair (measures of
+  :mod:`fmmjax.metrics`).
 
 All take and return plain arrays; the configuration builders are jit-able in l and r.
 """
@@ -29,6 +30,7 @@ from ..direct import direct_field_at
 from ..expansion import centre_of_mass, p2m
 from ..green import green_derivatives
 from ..kernels import Kernel, cell_field, cell_force
+from ..metrics import error_summary, potential_rel_l2, relative_force_errors
 from ..multiindex import tables
 
 __all__ = [
@@ -191,11 +193,16 @@ def fig2_leading_term(kernel: Kernel, config):
 
 
 def convergence_in_p(kernels, pos_a, m_a, pos_b, m_b, reference=None):
-    """Per-particle relative force error at A's particles against direct summation.
+    """Force and potential error of each kernel at A's particles (pos_a (n_a, 3)) due to the
+    cell B (pos_b (n_b, 3), m_b (n_b,)), against direct summation (G = 1, no softening).
 
     ``reference`` = (pos_a, pos_b, m_b) in higher precision for the exact sum (default: the
-    inputs themselves). Returns a list of dicts (kernel name, order, median, p99, max error,
-    potential rel-L2), errors computed in float64.
+    inputs themselves). Returns a list of dicts, one per kernel: ``kernel`` (name), ``order``
+    (the symmetric kernel's p, else None), ``median``, ``p99``, ``max`` of the per-particle
+    relative force error e_i = |a_i - a_i^exact| / |a_i^exact|
+    (:func:`fmmjax.metrics.relative_force_errors`, :func:`fmmjax.metrics.error_summary`) and
+    ``phi_rel_l2`` = ||Phi - Phi^exact||_2 / ||Phi^exact||_2
+    (:func:`fmmjax.metrics.potential_rel_l2`), all computed in float64 (numpy).
     """
     ref_a, ref_b, ref_mb = reference or (pos_a, pos_b, m_b)
     exact_acc, exact_phi = jax.jit(direct_field_at, static_argnums=(1, 4))(ref_a, None, ref_b,
@@ -203,13 +210,10 @@ def convergence_in_p(kernels, pos_a, m_a, pos_b, m_b, reference=None):
     rows = []
     for k in kernels:
         acc, phi = jitted_cell_field(k)(pos_a, m_a, pos_b, m_b)
-        acc, phi = acc.astype(exact_acc.dtype), phi.astype(exact_phi.dtype)
-        e = jnp.linalg.norm(acc - exact_acc, axis=1) / jnp.linalg.norm(exact_acc, axis=1)
+        s = error_summary(relative_force_errors(acc, exact_acc))
         rows.append(dict(kernel=k.name, order=k.local_order if k.name == "symmetric" else None,
-                         median=float(jnp.median(e)), p99=float(jnp.percentile(e, 99)),
-                         max=float(jnp.max(e)),
-                         phi_rel_l2=float(jnp.linalg.norm(phi - exact_phi)
-                                          / jnp.linalg.norm(exact_phi))))
+                         median=s["median"], p99=s["p99"], max=s["max"],
+                         phi_rel_l2=potential_rel_l2(phi, exact_phi)))
     return rows
 
 

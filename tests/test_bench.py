@@ -1,0 +1,170 @@
+"""The benchmark room's shared parts: the one timer and machine line (fmmjax.bench.timing), the
+samplers in fmmjax.scenes, the measures of fmmjax.metrics on hand-made cases with known answers,
+the gravity benchmark's child process without JAX, and one benchmark's main at tiny size."""
+import math
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fmmjax import metrics, scenes
+from fmmjax.bench import derivatives, gravity, timing
+from fmmjax.lab.tables import markdown_table
+
+
+# --- the timer ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("mode", ["lower", "first"])
+def test_timer_reports_finite_positive_compile_and_run(mode):
+    x = jnp.linspace(0.0, 1.0, 257)
+    fn = (lambda a: jnp.sum(jnp.sin(a) ** 2)) if mode == "lower" else jax.jit(
+        lambda a: jnp.cumsum(jnp.cos(a) * 3.0))
+    t = timing.time_call(fn, x, repeats=3, warmups=1, compile=mode)
+    assert len(t.times) == 3 and all(s > 0 for s in t.times)
+    assert math.isfinite(t.run_s) and t.run_s > 0
+    assert t.run_s == float(np.median(t.times))
+    assert math.isfinite(t.compile_s) and t.compile_s > 0
+    assert math.isfinite(t.first_s) and t.first_s > 0
+    expected = fn(x)
+    np.testing.assert_allclose(np.asarray(t.output), np.asarray(expected), rtol=1e-15)
+
+
+def test_timer_counts_calls_and_times_non_jax_code():
+    calls = []
+
+    def fn(v):
+        calls.append(v)
+        return v * 2
+
+    t = timing.time_call(fn, 21, repeats=4, warmups=2, compile="first", block=timing.no_wait)
+    assert len(calls) == 2 + 4 and t.output == 42 and len(t.times) == 4
+    assert t.compile_s == pytest.approx(t.first_s - t.run_s)
+    reference_only = timing.time_call(fn, 1, repeats=0, compile="first", block=timing.no_wait)
+    assert math.isnan(reference_only.run_s) and reference_only.first_s > 0
+    with pytest.raises(ValueError, match="compile"):
+        timing.time_call(fn, 1, compile="jit")
+
+
+def test_machine_line_names_jax_dtype_and_cpu():
+    line = timing.machine_line()
+    assert f"JAX {jax.__version__} " in line
+    assert "float64" in line  # tests run in float64 (conftest)
+    assert jax.devices()[0].platform in line and timing.cpu_model() in line
+    given = timing.machine_line(dtype="float32", device="gpu: H100 x1", packages=("numpy",))
+    assert "gpu: H100 x1" in given and "float32" in given and f"numpy {np.__version__}" in given
+
+
+# --- samplers -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sampler, total", [(scenes.plummer_positions, 1.0),
+                                            (scenes.polytrope_n1_positions, 1.0)])
+def test_samplers_shapes_mass_and_seeds(sampler, total):
+    pos, m = sampler(301, seed=4)
+    assert pos.shape == (301, 3) and m.shape == (301,)
+    assert pos.dtype == np.float64 and m.dtype == np.float64
+    assert np.all(np.isfinite(pos)) and np.allclose(m, m[0])
+    assert m.sum() == pytest.approx(total, rel=1e-14)
+    again, _ = sampler(301, seed=4)
+    other, _ = sampler(301, seed=5)
+    np.testing.assert_array_equal(pos, again)
+    assert not np.allclose(pos, other)
+
+
+def test_samplers_follow_their_profiles():
+    pos, _ = scenes.polytrope_n1_positions(400, seed=1, radius=10.0, mass=2.0)
+    r = np.linalg.norm(pos, axis=1)
+    assert r.max() <= 10.0
+    # n = 1 polytrope: the half-mass radius solves sin x - x cos x = pi / 2, x = pi r / R
+    assert np.median(r) == pytest.approx(10.0 * 1.9057 / np.pi, rel=0.1)
+    pos, _ = scenes.plummer_positions(400, seed=1, cut=30.0)
+    np.testing.assert_allclose(pos.mean(0), 0.0, atol=1e-14)
+    r = np.linalg.norm(pos, axis=1)
+    assert np.median(r) == pytest.approx(1.0 / np.sqrt(2.0 ** (2.0 / 3.0) - 1.0), rel=0.15)
+
+
+def test_plummer_scene_uses_the_one_plummer_sampler():
+    pos, m = scenes.plummer_positions(250, seed=3)
+    for virial in (True, False):
+        scene = scenes.plummer(250, seed=3, virial=virial)
+        np.testing.assert_array_equal(scene.positions, pos)
+        np.testing.assert_array_equal(scene.masses, m)
+    np.testing.assert_array_equal(gravity.sample("plummer", 250, 3)[0], pos)
+
+
+# --- metrics on hand-made examples -------------------------------------------------------------
+
+def test_relative_errors_and_summary_known_answers():
+    exact = np.array([[1.0, 0, 0], [0, 2.0, 0], [0, 0, -4.0], [3.0, 4.0, 0]])
+    acc = exact.copy()
+    acc[0, 0] = 1.01  # 1 %
+    acc[1, 0] = 0.1  # 0.1 / 2 = 5 %
+    acc[3] *= 0.5  # 50 %
+    e = metrics.relative_force_errors(acc, exact)
+    np.testing.assert_allclose(e, [0.01, 0.05, 0.0, 0.5], rtol=1e-13)
+    s = metrics.error_summary(e)
+    assert s["median"] == pytest.approx(0.03) and s["max"] == pytest.approx(0.5)
+    assert s["p99"] == pytest.approx(0.05 + 0.97 * 0.45)  # linear between 0.05 and 0.5
+
+
+def test_residuals_and_potential_error_known_answers():
+    m = np.array([1.0, 2.0])
+    balanced = np.array([[2.0, 0, 0], [-1.0, 0, 0]])  # sum m a = 0
+    assert metrics.momentum_residual(m, balanced) == 0.0
+    pushed = np.array([[1.0, 0, 0], [1.0, 0, 0]])  # |sum m a| = 3 = sum m |a|
+    assert metrics.momentum_residual(m, pushed) == pytest.approx(1.0)
+    assert metrics.momentum_residual(m, np.zeros((2, 3))) == 0.0
+    x = np.array([[1.0, 0, 0], [0, 1.0, 0]])
+    radial = -x  # central forces: no torque
+    assert metrics.torque_residual(x, m, radial) == 0.0
+    tangential = np.array([[0, 1.0, 0], [-1.0, 0, 0]])  # both turn about +z
+    assert metrics.torque_residual(x, m, tangential) == pytest.approx(1.0)
+    phi_exact = np.array([3.0, 4.0])
+    assert metrics.potential_rel_l2(phi_exact * 1.01, phi_exact) == pytest.approx(0.01)
+    stats = metrics.force_error_stats(pushed * 1.01, phi_exact * 0.99, m, pushed, phi_exact)
+    assert stats["med_err"] == pytest.approx(0.01) and stats["rms_err"] == pytest.approx(0.01)
+    assert stats["pot_err"] == pytest.approx(0.01) and stats["momentum"] == pytest.approx(1.0)
+    alone = metrics.force_error_stats(pushed, None, m, None, None)
+    assert math.isnan(alone["p99_err"]) and alone["momentum"] == pytest.approx(1.0)
+
+
+def test_gravity_table_uses_the_table_writer():
+    row = dict(n=10, dist="plummer", method="fmmjax", walk="mutual", kernel="symmetric",
+               order=3, theta=0.5, status="ok", med_err=1e-4, p99_err=2e-4, max_err=3e-4,
+               rms_err=1.5e-4, pot_err=math.nan, momentum=1e-17, run_s=0.01, compile_s=1.0,
+               peak_MiB=300.0, note="a|b")
+    text = gravity._table([row, dict(row, status="error", note="boom")], 10, "plummer", "## t")
+    lines = text.splitlines()
+    assert lines[0] == "## t" and lines[2].startswith("| method | walk | kernel/order | θ |")
+    assert "| symmetric p=3 | 0.5 | 1.00e-04 | 2.00e-04 |" in lines[4]
+    assert "| - | 1.00e-17 |" in lines[4] and "a\\|b" in lines[4]  # NaN as "-", "|" escaped
+    assert lines[5].endswith("| - | - | - | error: boom |")
+    assert markdown_table([dict(a=1)], ["a", "b"]).splitlines()[-1] == "| 1 | - |"
+
+
+# --- the gravity benchmark's row process and one benchmark main ---------------------------------
+
+def test_gravity_child_without_jax_loads_no_jax():
+    """A pytreegrav row's process loads fmmjax.bench.gravity (and timing, metrics, tables) from
+    the same tree without the package __init__, hence without JAX."""
+    probe = gravity._CHILD.replace(
+        "sys.exit(gravity._worker(spec))",
+        "print(sorted(k for k in sys.modules if k == 'jax' or k.startswith('fmmjax')))")
+    assert probe != gravity._CHILD
+    out = subprocess.run([sys.executable, "-c", probe, gravity._SOURCE_ROOT, "bare", "unused"],
+                         capture_output=True, text=True, timeout=120, check=True).stdout
+    loaded = eval(out.strip().splitlines()[-1])
+    assert "jax" not in loaded and "fmmjax.solver" not in loaded
+    assert "fmmjax.bench.gravity" in loaded and "fmmjax.metrics" in loaded
+
+
+def test_derivatives_main_at_tiny_size(capsys):
+    assert derivatives.main(["--max-order", "1", "--n", "16", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    assert f"JAX {jax.__version__}" in out
+    table = [ln for ln in out.splitlines() if ln.startswith("| ")]
+    assert table[0].startswith("| green | order | components | closed_form ns/eval")
+    assert len(table) == 1 + 2  # header, one order for each of the two Green's functions
+    assert all(not c.strip() == "-" for c in table[1].split("|")[1:-1])
