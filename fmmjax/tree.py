@@ -94,47 +94,71 @@ class Tree(NamedTuple):
     moments: tuple
 
 
-def _split_level(perm, valid, positions, level, layout):
-    """One level of median splits for all 2^level nodes at once."""
-    nodes, slots = layout.nodes(level), layout.slots(level)
-    x = positions[perm].reshape(nodes, slots, 3)
-    v = valid.reshape(nodes, slots)
+def _split_level(perm, valid, positions, level, layout: TreeLayout):
+    """One level of median splits for all 2^level nodes at once, on the flat slot arrays.
+
+    ``level`` may be traced: every array has the level-invariant shape (n_pad,) or
+    (2^depth,) (node ids beyond 2^level are unused), so one traced body serves every level
+    of a ``lax.scan``. Each node (a contiguous run of n_pad >> level slots) is split along its
+    longest extent: its real particles sorted by that coordinate (stable), the first
+    ceil(count / 2) to the left child, and its padding slots shared so that each child keeps
+    half the slots. Returns (perm, valid, split axis per node (2^depth,))."""
+    n_pad, max_nodes = layout.n_pad, layout.nodes(layout.depth)
+    slots = jnp.right_shift(n_pad, level)          # slots per node at this level
+    slot = jnp.arange(n_pad)
+    node = slot // slots                           # sorted: nodes are contiguous
+    x = positions[perm]
     big = jnp.asarray(jnp.inf, x.dtype)
-    lo = jnp.min(jnp.where(v[..., None], x, big), axis=1)
-    hi = jnp.max(jnp.where(v[..., None], x, -big), axis=1)
-    axis = jnp.argmax(jnp.where(jnp.any(v, axis=1)[:, None], hi - lo, 0.0), axis=1)
-    key = jnp.take_along_axis(x, axis[:, None, None], axis=2)[..., 0]
-    key = jnp.where(v, key, big)
-    order = jnp.argsort(key, axis=1, stable=True)  # real particles first, by coordinate
-    count = jnp.sum(v, axis=1)
-    n_left = (count + 1) // 2
+    kw = dict(segment_ids=node, num_segments=max_nodes, indices_are_sorted=True)
+    lo = jax.ops.segment_min(jnp.where(valid[:, None], x, big), **kw)
+    hi = jax.ops.segment_max(jnp.where(valid[:, None], x, -big), **kw)
+    count = jax.ops.segment_sum(valid.astype(jnp.int32), **kw)
+    axis = jnp.argmax(jnp.where((count > 0)[:, None], hi - lo, 0.0), axis=1)
+    key = jnp.where(valid, jnp.take_along_axis(x, axis[node][:, None], axis=1)[:, 0], big)
+    order = jnp.lexsort((key, node))  # per node: real particles first, by coordinate (stable)
+    # destination of the j-th slot of a node after the sort: left child = its real particles,
+    # then its padding; right child likewise
+    j = slot - node * slots
+    c, n_left = count[node], (count[node] + 1) // 2
     half = slots // 2
-    j = jnp.arange(slots)[None, :]
-    is_real = j < count[:, None]
-    # left child: its real particles, then its padding; right child likewise
-    child = jnp.where(is_real, j >= n_left[:, None], (j - count[:, None]) >= (half - n_left[:, None]))
-    within = jnp.where(is_real, j, slots + j - count[:, None])
-    regroup = jnp.argsort(child * (2 * slots) + within, axis=1)
-    final = jnp.take_along_axis(order, regroup, axis=1)
-    perm_nodes = perm.reshape(nodes, slots)
-    new_perm = jnp.take_along_axis(perm_nodes, final, axis=1).reshape(-1)
-    new_valid = jnp.take_along_axis(v, final, axis=1).reshape(-1)
+    pad_rank = j - c
+    pos = jnp.where(j < c,
+                    jnp.where(j < n_left, j, half + j - n_left),
+                    jnp.where(pad_rank < half - n_left, n_left + pad_rank,
+                              half + (c - n_left) + pad_rank - (half - n_left)))
+    dest = node * slots + pos
+    new_perm = jnp.zeros_like(perm).at[dest].set(perm[order], unique_indices=True)
+    new_valid = jnp.zeros_like(valid).at[dest].set(valid[order], unique_indices=True)
     return new_perm, new_valid, axis
 
 
-def _node_properties(x, m, h, v):
-    """count, mass, centre of mass, size, h_max of nodes given slot arrays (nodes, slots, ...)."""
-    count = jnp.sum(v, axis=1)
+def _level_properties(x, m, h, v, level, layout: TreeLayout):
+    """count, mass, centre of mass, h_max of the nodes of ``level`` (traced), from the slot
+    arrays (n_pad, ...), each padded to 2^depth nodes (those past 2^level unused)."""
+    max_nodes = layout.nodes(layout.depth)
+    node = jnp.arange(layout.n_pad) // jnp.right_shift(layout.n_pad, level)
+    kw = dict(segment_ids=node, num_segments=max_nodes, indices_are_sorted=True)
+    count = jax.ops.segment_sum(v.astype(jnp.int32), **kw)
     mw = jnp.where(v, m, 0.0)
-    mass = jnp.sum(mw, axis=1)
+    mass = jax.ops.segment_sum(mw, **kw)
     safe_mass = jnp.where(mass > 0, mass, 1.0)
-    mean = jnp.sum(jnp.where(v[..., None], x, 0.0), axis=1) / jnp.maximum(count, 1)[:, None]
-    com = jnp.where((mass > 0)[:, None], jnp.einsum("ns,nsk->nk", mw, x) / safe_mass[:, None],
-                    mean)
-    d2 = jnp.sum((x - com[:, None, :]) ** 2, axis=-1)
-    size = jnp.sqrt(jnp.max(jnp.where(v, d2, 0.0), axis=1))
-    hmax = jnp.max(jnp.where(v, h, 0.0), axis=1)
-    return count, mass, com, size, hmax
+    mean = (jax.ops.segment_sum(jnp.where(v[:, None], x, 0.0), **kw)
+            / jnp.maximum(count, 1)[:, None])
+    com = jnp.where((mass > 0)[:, None], jax.ops.segment_sum(mw[:, None] * x, **kw)
+                    / safe_mass[:, None], mean)
+    hmax = jax.ops.segment_max(jnp.where(v, h, 0.0), **kw)
+    return count, mass, com, hmax
+
+
+def _level_size(x, v, com, level, layout: TreeLayout):
+    """The size max |x - com| over the real particles of each node of ``level``, from the
+    materialised centres ``com`` (2^depth, 3) (computed in the same pass as com, XLA fused a
+    recomputed com and left 1e-16 for coincident particles)."""
+    node = jnp.arange(layout.n_pad) // jnp.right_shift(layout.n_pad, level)
+    d2 = jnp.sum((x - com[node]) ** 2, axis=-1)
+    return jnp.sqrt(jax.ops.segment_max(jnp.where(v, d2, 0.0), node,
+                                        num_segments=layout.nodes(layout.depth),
+                                        indices_are_sorted=True))
 
 
 def to_slots(values, tree: Tree, fill=0.0):
@@ -193,17 +217,27 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     h_pad = jnp.concatenate([h_arr, jnp.zeros((pad,), dtype)])
     perm = jnp.arange(layout.n_pad)
     valid = perm < n
-    axes = []
-    for level in range(layout.depth):
-        perm, valid, axis = _split_level(perm, valid, pos_pad, level, layout)
-        axes.append(axis)
+
+    # every level with one traced body (level-invariant shapes): compile time does not grow
+    # with the depth (the unrolled levels took 3.3 s of compile at N = 2000, 8 levels)
+    def split(carry, level):
+        perm, valid, axis = _split_level(*carry, pos_pad, level, layout)
+        return (perm, valid), axis
+
+    (perm, valid), axes = jax.lax.scan(split, (perm, valid), jnp.arange(layout.depth))
     x_s, m_s, h_s = pos_pad[perm], m_pad[perm], h_pad[perm]
-    props = []
-    for level in range(layout.depth + 1):
-        shape = (layout.nodes(level), layout.slots(level))
-        props.append(_node_properties(x_s.reshape(shape + (3,)), m_s.reshape(shape),
-                                      h_s.reshape(shape), valid.reshape(shape)))
-    count, mass, com, size, hmax = (tuple(p[i] for p in props) for i in range(5))
+
+    def properties(_, level):
+        return None, _level_properties(x_s, m_s, h_s, valid, level, layout)
+
+    levels = jnp.arange(layout.depth + 1)
+    _, (count, mass, com, hmax) = jax.lax.scan(properties, None, levels)
+    _, size = jax.lax.scan(lambda _, lc: (None, _level_size(x_s, valid, lc[1], lc[0], layout)),
+                           None, (levels, com))
+    count, mass, com, size, hmax = (tuple(p[lv, :layout.nodes(lv)]
+                                          for lv in range(layout.depth + 1))
+                                    for p in (count, mass, com, size, hmax))
+    axes = tuple(axes[lv, :layout.nodes(lv)] for lv in range(layout.depth))
     moments = ()
     if multipole_order is not None:
         moments = _level_moments(x_s, jnp.where(valid, m_s, 0.0), com, layout, multipole_order)

@@ -1,15 +1,28 @@
 """Tests run in float64 (library code never sets this; the caller does). Float32 paths are
 exercised explicitly with float32 inputs.
 
+Compiled programs are kept in JAX's persistent compilation cache (``.jax_cache/`` at the
+repository root, or $JAX_COMPILATION_CACHE_DIR): the two xdist workers, the notebook kernels and
+the subprocess tests compile many of the same programs, and a module's programs are dropped
+from memory when it ends (below). JAX keys every entry by the program, the compile options and
+the JAX/jaxlib versions, so an entry is only ever reused for the identical program.
+
 Every compiled XLA executable maps memory regions; a suite that compiles hundreds of programs
 reaches the kernel's vm.max_map_count (65530 here) and segfaults. Each test module therefore
 drops the compiled programs it made when it ends (measured: ~2500 maps per 20 s of tests).
 """
 import functools
 import gc
+import os
+from pathlib import Path
 
-import jax
-import pytest
+# before jax is imported, so that child processes (notebook kernels, subprocess tests) inherit it
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      str(Path(__file__).resolve().parent.parent / ".jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

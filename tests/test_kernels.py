@@ -109,6 +109,7 @@ def test_phantom_head_m2l_is_symmetric_p3_in_acceleration():
     assert abs(float(octupole)) > 1e-6 * abs(float(local[0]))
 
 
+@pytest.mark.slow
 def test_convergence_in_p_is_geometric():
     pa, ma, pb, mb = random_cluster_pair(jax.random.PRNGKey(7), 64, 64, separation=6.0)
     rows = convergence_in_p([symmetric_kernel(p) for p in range(1, 9)], pa, ma, pb, mb)

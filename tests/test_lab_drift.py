@@ -93,6 +93,7 @@ SHARDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_batch_split_over_two_devices_equals_one_device():
     """jax.sharding on 2 forced host devices (3 members: padded to 4) == unsharded."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")

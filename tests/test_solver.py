@@ -65,7 +65,9 @@ def test_theta_zero_is_direct_summation(n, softened):
 @pytest.mark.parametrize("dist", [uniform_cube, plummer, polytrope_n1],
                          ids=["cube", "plummer", "polytrope"])
 def test_mutual_momentum_at_round_off(kernel, dist):
-    pos, m = dist(10000)
+    """N = 2000: the same compiled programs as test_every_walk_kernel_combination (N = 2000
+    shows the round-off as well as 1e4: the residual is a sum of pairwise cancellations)."""
+    pos, m = dist(2000)
     acc, _ = gravity(pos, m, theta=0.5, kernel=kernel, order=3, capacity=ROOMY)
     assert momentum_residual(m, acc) < 1e-14
 
@@ -84,7 +86,7 @@ def test_errors_fall_with_theta_and_order():
 
 
 def test_overflow_is_detected_and_redone():
-    pos, m = uniform_cube(600, seed=9)
+    pos, m = uniform_cube(200, seed=9)
     tiny = WalkCapacity(6, 6, 6)
     *_, needed, overflow = tree_gravity(jnp.asarray(pos), jnp.asarray(m), None, 0.5,
                                         walk="mutual", kernel=get_kernel("symmetric", 3),

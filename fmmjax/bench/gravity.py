@@ -471,12 +471,10 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
                            exact=os.path.abspath(exact), pos_sha1=sha,
                            write_exact=row["method"] == "direct" and not cached)
                 plan.append(row)
-    try:
-        from tqdm import tqdm  # optional
-        progress = tqdm(plan, desc="bench gravity", unit="row")
-        say = progress.write
-    except ImportError:
-        progress, say = plan, print
+    from tqdm import tqdm  # a dependency of the package
+
+    progress = tqdm(plan, desc="bench gravity", unit="row")
+    say = progress.write
     results = []
     for i, row in enumerate(progress):
         tag = _row_tag(row["dist"], row["n"], row)

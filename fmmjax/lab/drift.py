@@ -138,7 +138,7 @@ def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):
     """How the walk splits the initial scene's interactions: for each theta, (far pairs, near
     leaf pairs, all leaf pairs) of ``walk`` on the scene's tree with its h (criteria (4) and
     (5)). With the phantom walk a far pair is (leaf, node); near pairs are (leaf, leaf)."""
-    from .. import solver as gravity_mod
+    from .. import solver
     from ..tree import build_tree, tree_layout
     from ..walks import WalkCapacity
 
@@ -146,14 +146,22 @@ def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):
     m = jnp.asarray(scene.masses, x.dtype)
     h = jnp.asarray(scene.h, x.dtype)
     layout = tree_layout(scene.n, leaf_size)
-    tree = build_tree(x, m, h, leaf_size=leaf_size)
     n_leaves = 1 << layout.depth
     capacity = WalkCapacity(n_leaves, n_leaves, 2 * n_leaves)  # room for everything
+
+    @jax.jit
+    def counts(x, m, h, theta):  # one compiled walk for every theta (theta is traced)
+        tree = build_tree(x, m, h, leaf_size=leaf_size)
+        lists = solver.interaction_lists(tree, layout, theta, walk, capacity)
+        far = sum(jnp.sum(v) for v in lists.far_valid)
+        return far, jnp.sum(lists.near_valid), lists.overflow
+
     rows = []
     for th in thetas:
-        lists = gravity_mod.interaction_lists(tree, layout, th, walk, capacity)
-        far = sum(int(v.sum()) for v in lists.far_valid)
-        rows.append((float(th), far, int(lists.near_valid.sum()), n_leaves * n_leaves))
+        far, near, overflow = counts(x, m, h, jnp.asarray(th, x.dtype))
+        if bool(overflow):  # cannot happen with room for every pair; never count a cut list
+            raise RuntimeError("list_census: interaction lists overflowed")
+        rows.append((float(th), int(far), int(near), n_leaves * n_leaves))
     return rows
 
 
