@@ -118,13 +118,13 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig) -> Der
     if cfg.hydro:
         dens = sph.density_on_tree(x, m, h, cfg.search_factor, params.h_fact,
                                    leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity)
-        rho, h = dens.rho, dens.h
-        hydro = sph.hydro_on_tree(x, v, m, rho, h, dens.omega, params, leaf_size=cfg.leaf_size,
-                                  capacity=cfg.neighbour_capacity)
+        rho, h = dens.density.rho, dens.density.h
+        hydro = sph.hydro_on_tree(x, v, m, rho, h, dens.density.omega, params,
+                                  leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity)
         acc = acc + hydro.acc
         vsig = hydro.vsig
         nb_bad = dens.overflow | hydro.overflow
-        h_bad = ~(dens.converged & dens.list_ok)
+        h_bad = ~(dens.density.converged & dens.density.list_ok)
     acc_g = jnp.zeros((n, 3), dtype)
     phi = jnp.zeros((n,), dtype)
     g_bad = jnp.zeros((), bool)

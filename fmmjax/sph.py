@@ -133,8 +133,8 @@ def _density_sums(h, x, m, slot_valid, pairs, pair_valid, leaf_slots):
 
 
 class DensityResult(NamedTuple):
-    """Per slot: rho, h, omega (grad-h term), converged flag; list_ok: every h <= h_search;
-    iterations used; the neighbour list (pairs, valid)."""
+    """rho, h, omega (grad-h term) per slot (per particle once mapped back), converged flag;
+    list_ok: every h <= h_search; iterations used."""
 
     rho: jax.Array
     h: jax.Array
@@ -234,17 +234,12 @@ def hydro_pair_accelerations(x, v, m, slot_valid, rho, h, omega, pairs, pair_val
 
 
 class TreeDensity(NamedTuple):
-    """What :func:`density_on_tree` returns, per particle (N,) in input order: rho, h, omega;
-    and the state of the search: converged (the h iteration met its tolerance), list_ok (every
-    h <= its search radius), iterations, the neighbour list's needed (3,) and overflow. Unless
-    converged & list_ok & ~overflow, the result is incomplete and must be redone."""
+    """What :func:`density_on_tree` returns: the :class:`DensityResult` in particle order
+    (rho, h, omega (N,), converged, list_ok, iterations), and the neighbour list's needed (3,)
+    and overflow. Unless converged & list_ok & ~overflow, the result is incomplete and must be
+    redone."""
 
-    rho: jax.Array
-    h: jax.Array
-    omega: jax.Array
-    converged: jax.Array
-    list_ok: jax.Array
-    iterations: jax.Array
+    density: DensityResult
     needed: jax.Array
     overflow: jax.Array
 
@@ -266,9 +261,9 @@ def density_on_tree(positions, masses, h_guess, search_factor, h_fact, *, leaf_s
     res = solve_density(x, m, tree.valid, to_slots(h_guess, tree, 1.0),
                         to_slots(h_search, tree, 1.0), pairs, pair_valid, layout.leaf_slots,
                         h_fact=h_fact)
-    return TreeDensity(from_slots(res.rho, tree, n), from_slots(res.h, tree, n),
-                       from_slots(res.omega, tree, n), res.converged, res.list_ok,
-                       res.iterations, needed, overflow)
+    in_order = res._replace(rho=from_slots(res.rho, tree, n), h=from_slots(res.h, tree, n),
+                            omega=from_slots(res.omega, tree, n))
+    return TreeDensity(in_order, needed, overflow)
 
 
 def density(positions, masses, h_guess, *, h_fact: float = H_FACT, search_factor: float = 1.3,
@@ -287,7 +282,7 @@ def density(positions, masses, h_guess, *, h_fact: float = H_FACT, search_factor
     h_guess = jnp.broadcast_to(jnp.asarray(h_guess, positions.dtype), masses.shape)
     capacity = capacity or DEFAULT_NEIGHBOUR_CAPACITY
     for _ in range(8):
-        rho, h, omega, converged, list_ok, iters, needed, overflow = density_on_tree(
+        (rho, h, omega, converged, list_ok, iters), needed, overflow = density_on_tree(
             positions, masses, h_guess, search_factor, h_fact, leaf_size=leaf_size,
             capacity=capacity)
         if bool(overflow):

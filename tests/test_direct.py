@@ -77,6 +77,7 @@ def test_direct_gravity_rejects_bad_input(args, match):
         direct_gravity(*args)
 
 
+@pytest.mark.slow
 def test_gravity_gradient_in_masses_only():
     """Value checks skip traced arrays: grad with respect to the masses alone works."""
     from fmmjax import gravity

@@ -28,7 +28,9 @@ def per_order_error(a, b, order):
                      / np.max(np.abs(b[..., deg == k]))) for k in range(order + 1))
 
 
-@pytest.mark.parametrize("green,eps", GREENS)
+@pytest.mark.parametrize("green,eps", [pytest.param(*g, marks=pytest.mark.slow)
+                                       if g in (("newtonian", None), ("spline", 1.0)) else g
+                                       for g in GREENS])
 def test_methods_agree(green, eps):
     eps_arr = None if eps is None else jnp.asarray(eps)
     r = jnp.asarray(R_SAMPLES)

@@ -37,6 +37,7 @@ def mutual_run():
     return star, fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False)
 
 
+@pytest.mark.slow
 def test_diagnostics_have_the_promised_fields(mutual_run):
     _, (state, diag) = mutual_run
     assert set(DIAGNOSTIC_NAMES) <= set(diag)
@@ -47,6 +48,7 @@ def test_diagnostics_have_the_promised_fields(mutual_run):
     np.testing.assert_allclose(np.cumsum(diag["dt"][1:]), diag["t"][1:], rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_mutual_walk_keeps_momentum_and_centre_of_mass(mutual_run):
     star, (state, diag) = mutual_run
     v = np.asarray(state.v)
@@ -60,6 +62,7 @@ def test_mutual_walk_keeps_momentum_and_centre_of_mass(mutual_run):
     assert np.linalg.norm(diag["com"][-1] - diag["com"][0]) < 1e-14
 
 
+@pytest.mark.slow
 def test_phantom_walk_moves_the_centre_of_mass(mutual_run):
     star, (_, diag_mutual) = mutual_run
     _, diag = fmmjax.simulate(star, T_SHORT, walk="phantom", kernel="stepwise", theta=0.5,
@@ -73,6 +76,7 @@ def test_phantom_walk_moves_the_centre_of_mass(mutual_run):
                              1e-18)
 
 
+@pytest.mark.slow
 def test_checkpoint_resume_gives_the_same_run(mutual_run, tmp_path):
     star, (state, diag) = mutual_run
     path = tmp_path / "run.npz"
@@ -85,6 +89,7 @@ def test_checkpoint_resume_gives_the_same_run(mutual_run, tmp_path):
     np.testing.assert_array_equal(np.asarray(state2.x), np.asarray(state.x))
 
 
+@pytest.mark.slow
 def test_gravity_only_plummer_conserves_energy():
     pl = scenes.plummer(300, seed=3).replace(h=np.full(300, 0.05))
     _, diag = fmmjax.simulate(pl, 2.0, theta=0.3, order=4, steps_per_chunk=32, progress=False)
@@ -102,6 +107,7 @@ def test_bad_arguments():
         fmmjax.simulate(scenes.plummer(50), 1.0)
 
 
+@pytest.mark.slow
 def test_relaxation_damps_and_keeps_the_centre_of_mass(mutual_run):
     star, (_, diag_free) = mutual_run
     relaxed, diag = fmmjax.integrator.relax(star, T_SHORT, damping=0.2, steps_per_chunk=8,

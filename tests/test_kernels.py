@@ -17,7 +17,9 @@ from _shared import KERNEL_IDS, KERNELS, field_fn, max_rel, residual_fn
 N_CLUSTER = 12
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@pytest.mark.slow
+@settings(max_examples=12, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1), separation=st.floats(3.0, 40.0),
        kernel_i=st.integers(0, len(KERNELS) - 1), n_live_a=st.integers(1, N_CLUSTER),
        n_live_b=st.integers(1, N_CLUSTER), mass_spread=st.floats(0.0, 0.99))

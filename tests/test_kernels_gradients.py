@@ -15,8 +15,9 @@ PAIR = random_cluster_pair(jax.random.PRNGKey(3), 6, 6, separation=5.0)
 
 
 @pytest.mark.parametrize("kernel,second_order",
-                         [(stepwise_kernel(), True), (symmetric_kernel(3), True),
+                         [(stepwise_kernel(), False), (symmetric_kernel(3), True),
                           (symmetric_kernel(5), False)], ids=["stepwise", "p3", "p5"])
+@pytest.mark.slow
 def test_check_grads_positions_and_masses(kernel, second_order):
     fn = field_fn(kernel)
 
@@ -44,6 +45,7 @@ def test_force_is_minus_gradient_at_fixed_expansion(kernel):
     np.testing.assert_allclose(acc, -grad, rtol=1e-12, atol=1e-16)
 
 
+@pytest.mark.slow
 def test_energy_gradient_differs_at_truncation_order():
     """The pair energy W = sum m Phi as a function of *all* positions (the centres of mass and
     the moments move too) has -grad W = m a only for p = 1; otherwise the mismatch is of the

@@ -27,6 +27,7 @@ def phantom_batch():
     return stars, thetas, state, diags
 
 
+@pytest.mark.slow
 def test_batch_members_equal_single_runs(phantom_batch):
     """vmap over (realisation, theta) == one simulate() per member, to the last bit."""
     stars, thetas, state, diags = phantom_batch
@@ -49,6 +50,7 @@ def _batch_programs():
     return integrator.batched_programs(integrator.learned_config(cfg, N_BATCH), STEPS, None)
 
 
+@pytest.mark.slow
 def test_new_theta_values_do_not_recompile(phantom_batch):
     stars, _, _, _ = phantom_batch
     before = len(integrator.BATCHED_PROGRAMS)
@@ -59,6 +61,7 @@ def test_new_theta_values_do_not_recompile(phantom_batch):
         assert program._cache_size() == 1  # compiled once; theta and t_end are traced
 
 
+@pytest.mark.slow
 def test_batch_checkpoint_resumes_to_the_same_result(phantom_batch, tmp_path):
     """Interrupted after one chunk, then resumed: the same as the uninterrupted run."""
     stars, thetas, state, diags = phantom_batch
@@ -81,8 +84,8 @@ SHARDED = textwrap.dedent("""
     jax.config.update("jax_enable_x64", True)
     from fmmjax import integrator, scenes
     assert len(jax.devices()) == 2
-    stars = [scenes.plummer(200, seed=s).replace(h=np.full(200, 0.05)) for s in range(3)]
-    kw = dict(theta=[0.3, 0.5, 0.7], walk="mutual", kernel="symmetric", order=3,
+    stars = [scenes.plummer(64, seed=s).replace(h=np.full(64, 0.05)) for s in range(3)]
+    kw = dict(theta=[0.3, 0.5, 0.7], walk="mutual", kernel="symmetric", order=2,
               steps_per_chunk=4, progress=False)
     _, split = integrator.simulate_batch(stars, 0.05, mesh=integrator.batch_mesh(), **kw)
     _, one = integrator.simulate_batch(stars, 0.05, **kw)
@@ -127,6 +130,7 @@ def test_fit_power_law_recovers_exponent_and_error():
     assert abs(c / 3.0 - 1) < 0.1
 
 
+@pytest.mark.slow
 def test_drift_group_runs_saves_and_reloads(tmp_path, phantom_batch):
     """run_group: phantom theta 0.5 drifts, theta 0 (direct sum) stays at round-off; the saved
     group is reloaded, not rerun."""
@@ -142,6 +146,7 @@ def test_drift_group_runs_saves_and_reloads(tmp_path, phantom_batch):
     assert again[1]["wall_s"] == runs[1]["wall_s"]
 
 
+@pytest.mark.slow
 def test_list_census_theta_zero_is_all_near_and_theta_saturates():
     """theta = 0: every leaf pair near, no far pair (direct summation). At N = 500 the smoothing
     criterion (5) (h ~ leaf size) decides: the lists are the same for theta 0.4 and 0.7

@@ -48,7 +48,7 @@ def test_measured_over_eq33_tends_to_one(kernel):
     assert abs(log_slope(rs, f_r) + 5.0) < 0.1
 
 
-@pytest.mark.parametrize("order", [1, 2, 3, 4, 5, 6])
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 5, pytest.param(6, marks=pytest.mark.slow)])
 def test_symmetric_residual_follows_first_dropped_multipole(order):
     """Residual of order l^q / r^(q+2), q = max(p, 2): it falls with p but does not vanish."""
     kernel = symmetric_kernel(order)

@@ -15,7 +15,13 @@ FAST = [c for c in stability.CASES if not c.slow]
 CHEAP_DYNAMICS = "cheap stiff star (N = 200)"
 
 
-@pytest.mark.parametrize("case", FAST, ids=[c.name for c in FAST])
+# fast cases that still compile whole SPH runs or deep trees (20-30 s each here): in the full
+# suite, not in the everyday tier -m "not slow"
+HEAVY = {CHEAP_DYNAMICS, "one point x1000", "N = 1025 (2^10 + 1)", "line", "leaf size 1 (N = 100)"}
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c.name in HEAVY
+                                  else c for c in FAST], ids=[c.name for c in FAST])
 def test_case(case):
     passed, observed = case.check()
     print(f"{case.name}: expected {case.expected}; observed {observed}")

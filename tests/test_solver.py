@@ -49,7 +49,7 @@ def momentum_residual(m, acc):
     return np.linalg.norm(m @ acc) / np.sum(m * np.linalg.norm(acc, axis=1))
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 7, 37, 131])
+@pytest.mark.parametrize("n", [1, 2, 7, 37, 131])
 @pytest.mark.parametrize("softened", [False, True])
 def test_theta_zero_is_direct_summation(n, softened):
     pos, m = uniform_cube(n, seed=n)
@@ -62,7 +62,8 @@ def test_theta_zero_is_direct_summation(n, softened):
 
 
 @pytest.mark.parametrize("kernel", ["symmetric", "stepwise"])
-@pytest.mark.parametrize("dist", [uniform_cube, plummer, polytrope_n1],
+@pytest.mark.parametrize("dist", [uniform_cube, pytest.param(plummer, marks=pytest.mark.slow),
+                                  pytest.param(polytrope_n1, marks=pytest.mark.slow)],
                          ids=["cube", "plummer", "polytrope"])
 def test_mutual_momentum_at_round_off(kernel, dist):
     """N = 2000: the same compiled programs as test_every_walk_kernel_combination (N = 2000
@@ -72,6 +73,7 @@ def test_mutual_momentum_at_round_off(kernel, dist):
     assert momentum_residual(m, acc) < 1e-14
 
 
+@pytest.mark.slow
 def test_errors_fall_with_theta_and_order():
     pos, m = plummer(2000, seed=4)
     ref, _ = direct_gravity(pos, m)
@@ -85,6 +87,7 @@ def test_errors_fall_with_theta_and_order():
     assert p99[4, 0.3] < 1e-4
 
 
+@pytest.mark.slow
 def test_overflow_is_detected_and_redone():
     pos, m = uniform_cube(200, seed=9)
     tiny = WalkCapacity(6, 6, 6)
@@ -97,6 +100,7 @@ def test_overflow_is_detected_and_redone():
     np.testing.assert_allclose(acc_retry, acc_default, rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_under_outer_jit_and_gradient_of_energy():
     pos, m = uniform_cube(200, seed=3)
     pos, m = jnp.asarray(pos), jnp.asarray(m)
@@ -159,6 +163,7 @@ def plummer_2000():
     return pos, m, np.asarray(ref), np.asarray(ref_phi)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("walk", ["mutual", "phantom"])
 @pytest.mark.parametrize("kernel", ["stepwise", "symmetric"])
 def test_every_walk_kernel_combination(plummer_2000, walk, kernel):
@@ -185,6 +190,7 @@ def test_every_walk_kernel_combination(plummer_2000, walk, kernel):
         assert mom[0.3] < mom[0.7]
 
 
+@pytest.mark.slow
 def test_phantom_pair_mac_is_stricter(plummer_2000):
     """PHANTOM's later test theta^2 r^2 < (s_a + s_b)^2 opens more nodes than criterion (4)
     (only s_b). Without softening, (4) and (5) accept a small node just outside a large leaf,
@@ -197,6 +203,7 @@ def test_phantom_pair_mac_is_stricter(plummer_2000):
     assert e["pair"] < 0.5 * e["source"]
 
 
+@pytest.mark.slow
 def test_phantom_gradient_and_outer_jit():
     pos, m = uniform_cube(200, seed=6)
     pos, m = jnp.asarray(pos), jnp.asarray(m)

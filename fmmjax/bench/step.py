@@ -53,7 +53,7 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
     dens = timed("density + h (tree, walk, Newton)", lambda x, m, h: sph.density_on_tree(
         x, m, h, cfg.search_factor, params.h_fact, leaf_size=cfg.leaf_size,
         capacity=cfg.neighbour_capacity), x, m, h)
-    rho, h_new, omega = dens[0], dens[1], dens[2]
+    rho, h_new, omega = dens.density.rho, dens.density.h, dens.density.omega
     timed("hydro forces (tree, walk, pairs)", lambda x, v, m, r, hh, o: sph.hydro_on_tree(
         x, v, m, r, hh, o, params, leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity),
         x, v, m, rho, h_new, omega)

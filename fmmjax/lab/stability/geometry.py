@@ -22,6 +22,17 @@ FLAT_EXPECT = ("finite; p99 |da| / mean|a| < 0.2 (mutual), < 0.5 (phantom); mutu
                f"< {MOMENTUM_MUTUAL:g}")
 
 
+
+def _exactly_zero_for_both_walks(pos, m, h, describe):
+    """(passed, observed): both walks give a = 0 and phi = 0 exactly; ``describe(acc, phi)``
+    words the observation."""
+    ok, parts = True, []
+    for walk in ("mutual", "phantom"):
+        acc, phi = solve(pos, m, h, walk)
+        ok &= bool(np.all(acc == 0) and np.all(phi == 0))
+        parts.append(f"{walk}: {describe(acc, phi)}")
+    return ok, "; ".join(parts)
+
 @case("one point x1000", category=GEOMETRY,
       expected="all a exactly 0, phi = direct to 1e-12 (both walks)")
 def coincident_points():
@@ -93,13 +104,8 @@ def large_offset():
 def single_particle():
     """One particle: no pair, so acceleration and potential are exactly 0."""
     pos, m, h = standard_configuration(1, seed=5)
-    ok, parts = True, []
-    for walk in ("mutual", "phantom"):
-        acc, phi = solve(pos, m, h, walk)
-        good = bool(np.all(acc == 0) and np.all(phi == 0))
-        ok &= good
-        parts.append(f"{walk}: a {acc.ravel().tolist()}, phi {phi.tolist()}")
-    return ok, "; ".join(parts)
+    return _exactly_zero_for_both_walks(
+        pos, m, h, lambda acc, phi: f"a {acc.ravel().tolist()}, phi {phi.tolist()}")
 
 
 def few_particles(n):
@@ -148,10 +154,6 @@ def all_zero_mass():
     """Every mass 0 (so every cell's centre of mass is 0 / 0): a and phi must be exactly 0."""
     pos, _, h = standard_configuration()
     m = np.zeros(N_STD)
-    ok, parts = True, []
-    for walk in ("mutual", "phantom"):
-        acc, phi = solve(pos, m, h, walk)
-        good = bool(np.all(acc == 0) and np.all(phi == 0))
-        ok &= good
-        parts.append(f"{walk}: max |a| {np.abs(acc).max():.1e}, max |phi| {np.abs(phi).max():.1e}")
-    return ok, "; ".join(parts)
+    return _exactly_zero_for_both_walks(
+        pos, m, h, lambda acc, phi: f"max |a| {np.abs(acc).max():.1e}, "
+                                    f"max |phi| {np.abs(phi).max():.1e}")
