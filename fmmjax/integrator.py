@@ -284,6 +284,9 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
         return [jax.tree.map(lambda a: a[i], tree) for i in range(n_members)] if batched \
             else [tree]
 
+    def real(st):  # the state without the batch's padding copies
+        return jax.tree.map(lambda a: a[:n_members], st) if batched else st
+
     cfg = learned_config(start_cfg, n)
     if checkpoint is not None and os.path.exists(checkpoint):
         saved = np.load(checkpoint, allow_pickle=False)
@@ -297,7 +300,7 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
                  for d in members(_to_numpy(diag0))]
 
     def t_min(st):
-        return float(np.min(np.asarray(st.t)[:n_members] if batched else st.t))
+        return float(np.min(np.asarray(real(st).t)))
 
     bar = None
     if progress:
@@ -309,7 +312,6 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
                                              "lists kept overflowing")
         if cfg != start_cfg:
             LEARNED_RUN_CONFIGS.remember((n, start_cfg), cfg)
-        real = (lambda st: jax.tree.map(lambda a: a[:n_members], st)) if batched else (lambda st: st)
         _check_progress(real(state), real(new_state), t_end, label)
         for i, d in enumerate(members(_to_numpy(chunk_diag))):
             keep = d["dt"] > 0
