@@ -177,9 +177,9 @@ class PhantomRules:
     children_per_pair = 2
 
     def __init__(self, theta, r_kern: float = R_KERN, mac: str = "source"):
-        # mac is validated by the callers (fmmjax.validation.check_options); an unknown name
-        # fails here as a KeyError rather than choosing a criterion
-        self.theta, self.r_kern, self.mac = theta, r_kern, {"source": "source", "pair": "pair"}[mac]
+        if mac not in MACS:  # phantom_walk is public: never fall through to a criterion
+            raise ValueError(f"mac must be one of {MACS}, got {mac!r}")
+        self.theta, self.r_kern, self.mac = theta, r_kern, mac
 
     def start(self, layout: TreeLayout):
         n_leaves = layout.nodes(layout.depth)
