@@ -29,18 +29,20 @@ import numpy as np
 
 from .capacity import CapacityCache
 from .direct import pair_interaction_r2
+from . import expansion
 from .kernels import Kernel, get_kernel
-from .tree import (DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, from_slots, to_slots,
-                   tree_layout)
+from .multiindex import sum_of_products
+from .tree import DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, to_slots, tree_layout
 from .validation import check_options, check_particles
-from .walks import InteractionLists, WalkCapacity, mutual_walk, phantom_walk
+from .walks import WalkCapacity, dual_walk, phantom_walk
 
 __all__ = ["gravity", "checked_gravity", "tree_gravity", "GravityResult", "DEFAULT_CAPACITY",
-           "LEARNED_CAPACITIES", "Slots", "slot_arrays", "interaction_lists", "far_field_locals",
-           "evaluate_locals", "near_field", "near_chunk"]
+           "LEARNED_CAPACITIES", "Slots", "slot_arrays", "to_particle_order", "walk_tree",
+           "interaction_lists", "far_field_locals", "evaluate_locals", "near_field", "near_chunk"]
 
-# starting capacities; sized from N = 1e4 cube/Plummer/polytrope needs at theta = 0.5
-DEFAULT_CAPACITY = {"mutual": WalkCapacity(64, 96, 128), "phantom": WalkCapacity(96, 96, 160)}
+# starting capacities; sized from N = 1e4 cube/Plummer/polytrope needs at theta = 0.5 (the
+# mutual walk's per near-field leaf: Plummer N = 2e4 needed 255 far, 77 near, 95 candidates)
+DEFAULT_CAPACITY = {"mutual": WalkCapacity(256, 80, 96), "phantom": WalkCapacity(96, 96, 160)}
 # capacities grown after an overflow, remembered per (walk, N, leaf size, kernel, mac) so that
 # repeated calls (a time loop, a theta scan) do not overflow and recompute every time
 LEARNED_CAPACITIES = CapacityCache("gravity list capacities per (walk, N, leaf_size, kernel, mac)")
@@ -62,15 +64,26 @@ def _chunked(arrays, chunk: int):
     return tuple(out)
 
 
-def _far_locals(kernel: Kernel, com, moments, receiver, source, valid, mutual: bool, chunk: int):
-    """Local coefficients (n_nodes, num_locals) of every node from the far pairs.
+def _far_locals(kernel: Kernel, com, moments, receiver, source, valid, mutual: bool, chunk: int,
+                local=None, cell_body: bool = False):
+    """Local coefficients (n_nodes, num_locals) of every node from the far pairs, added to
+    ``local`` (zeros when None).
 
     receiver, source, valid: (C,) global node indices (level offsets added) and validity. With
     ``mutual`` each pair is one mutual M2L (both nodes receive, eq. 20); otherwise the receiver
-    only gets the one-sided M2L about its own centre. The pairs are processed ``chunk`` at a time
-    in a ``lax.scan`` so memory is O(chunk * num_derivatives), not O(C * num_derivatives)."""
+    only gets the one-sided M2L about its own centre. ``cell_body``: mutual pairs whose source
+    is a single particle (its moments a monopole, its local expansion needed at its own position
+    only): the cell's local from the particle's mass (P2L, source order 0) and the particle's
+    orders |k| <= 1 from the cell's moments (M2P), the terms of the full mutual M2L that are not
+    zero, so Newton's third law holds as for any pair (measured 2x cheaper at p = 5). The pairs
+    are processed ``chunk`` at a time in a ``lax.scan`` so memory is O(chunk * num_derivatives),
+    not O(C * num_derivatives)."""
     dtype = com.dtype
     unit = jnp.array([1.0, 0.0, 0.0], dtype)
+    n_locals = kernel.num_locals()
+    if cell_body:
+        cell_side = kernel.restricted(kernel.local_order - 1, 0)    # P2L from a point mass
+        body_side = kernel.restricted(0, kernel.multipole_order)    # M2P: orders |k| <= 1
 
     def pairs(local, xs):
         a, b, v = xs
@@ -78,17 +91,26 @@ def _far_locals(kernel: Kernel, com, moments, receiver, source, valid, mutual: b
         sep = jnp.where(v[:, None], com[a] - com[b], unit)
         derivs = jax.vmap(kernel.derivatives)(sep)
         w = v[:, None].astype(dtype)
+        if cell_body:
+            la = jax.vmap(lambda d, mb: expansion.m2l(d, mb, cell_side.plan, 0))(
+                derivs, moments[b][:, :1])
+            lb = jax.vmap(lambda d, ma: sum_of_products(body_side.plan[1], ma, d))(
+                derivs, moments[a])
+            lb = jnp.concatenate([lb, jnp.zeros((lb.shape[0], n_locals - lb.shape[1]), dtype)],
+                                 axis=1)
+            return local.at[a].add(la * w).at[b].add(lb * w), None
         if mutual:
             la, lb = jax.vmap(kernel.m2l_mutual)(derivs, moments[a], moments[b])
             return local.at[a].add(la * w).at[b].add(lb * w), None
         la = jax.vmap(kernel.m2l)(derivs, moments[b])
         return local.at[a].add(la * w), None
 
-    def body(local, xs):  # lists are compacted: chunks past the requested count are skipped
+    def body(local, xs):  # lists are compacted: chunks without a valid pair are skipped
         return jax.lax.cond(jnp.any(xs[2]), pairs, lambda c, _: (c, None), local, xs)
 
-    init = jnp.zeros((com.shape[0], kernel.num_locals()), dtype)
-    local, _ = jax.lax.scan(body, init, _chunked((receiver, source, valid), chunk))
+    if local is None:
+        local = jnp.zeros((com.shape[0], n_locals), dtype)
+    local, _ = jax.lax.scan(body, local, _chunked((receiver, source, valid), chunk))
     return local
 
 
@@ -145,6 +167,75 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
     return acc, pot
 
 
+def _near_field_nodes(x, m, h, near, near_valid, start, count, block: int, chunk: int,
+                      block_b: int | None = None, out=None):
+    """Accelerations (N, 3) and potentials (N,) from near pairs of nodes of the full-depth
+    tree (:func:`fmmjax.walks.dual_walk`), applied as +-F (Newton's third law to round-off).
+
+    x (N, 3), m (N,), h (N,) or None: the particles in the tree's order, where node g holds
+    entries [start[g], start[g] + count[g]), at most ``block`` of them (``block_b`` for the
+    second node of a pair: 1 for the node-body pairs). A pair (a, b) is one (block x block_b)
+    tile of the symmetrised softened interaction (eq. 18) G_ij (and phi_ij),
+    computed once and applied both ways, a self pair (a == b) once. The sums over a tile are
+    matrix products in coordinates relative to the tile's first particle,
+
+        a_i = -(y_i sum_j G_ij m_j - sum_j G_ij m_j y_j),   y = x - x_first,
+
+    4x faster here than four separate reductions (which XLA's CPU backend fuses into four
+    loops, each recomputing G); the relative round-off is eps |y| / |y_i - y_j| (the tile is a
+    few leaf sizes across). One scatter of (ax, ay, az, phi) rows per side."""
+    n = x.shape[0]
+    dtype = x.dtype
+    block_b = block if block_b is None else block_b
+    diag = jnp.eye(block, block_b, dtype=bool)[None]
+    lane, lane_b = jnp.arange(block), jnp.arange(block_b)
+
+    def pairs(out, xs):
+        pair, pv = xs
+        a, b = pair[:, 0], pair[:, 1]
+        idx_a = jnp.minimum(start[a][:, None] + lane[None, :], n - 1)
+        idx_b = jnp.minimum(start[b][:, None] + lane_b[None, :], n - 1)
+        ok_a = (lane[None, :] < count[a][:, None]) & pv[:, None]
+        ok_b = (lane_b[None, :] < count[b][:, None]) & pv[:, None]
+        origin = x[idx_a[:, 0]][:, None, :]
+        ya, yb = x[idx_a] - origin, x[idx_b] - origin
+        same = a == b
+        wa = jnp.where(ok_a & ~same[:, None], m[idx_a], 0.0)  # a self pair: one side only
+        wb = jnp.where(ok_b, m[idx_b], 0.0)
+        dxs = [ya[:, :, None, k] - yb[:, None, :, k] for k in range(3)]
+        r2 = dxs[0] * dxs[0] + dxs[1] * dxs[1] + dxs[2] * dxs[2]
+        if h is None:
+            g, phi = pair_interaction_r2(r2)
+        else:
+            g, phi = pair_interaction_r2(r2, h[idx_a][:, :, None], h[idx_b][:, None, :])
+        keep = ~(same[:, None, None] & diag)
+        g = jnp.where(keep, g, 0.0)
+        phi = jnp.where(keep, phi, 0.0)
+        # receivers a: sum_j G_ij [m_j y_j, m_j] and sum_j phi_ij m_j
+        rhs_b = jnp.concatenate([wb[:, :, None] * yb, wb[:, :, None]], axis=2)
+        ta = jnp.einsum("pij,pjc->pic", g, rhs_b)
+        pa = jnp.einsum("pij,pj->pi", phi, wb)
+        acc_a = ta[:, :, :3] - ya * ta[:, :, 3:]
+        # receivers b: sum_i G_ij [m_i y_i, m_i] and sum_i phi_ij m_i
+        rhs_a = jnp.concatenate([wa[:, :, None] * ya, wa[:, :, None]], axis=2)
+        tb = jnp.einsum("pij,pic->pjc", g, rhs_a)
+        pb = jnp.einsum("pij,pi->pj", phi, wa)
+        acc_b = tb[:, :, :3] - yb * tb[:, :, 3:]
+        rows_a = jnp.where(ok_a[:, :, None], jnp.concatenate([acc_a, pa[:, :, None]], 2), 0.0)
+        rows_b = jnp.where(ok_b[:, :, None], jnp.concatenate([acc_b, pb[:, :, None]], 2), 0.0)
+        idx = jnp.concatenate([idx_a.reshape(-1), idx_b.reshape(-1)])
+        rows = jnp.concatenate([rows_a.reshape(-1, 4), rows_b.reshape(-1, 4)])
+        return out.at[idx].add(rows), None
+
+    def body(out, xs):  # lists are compacted: chunks past the requested count are skipped
+        return jax.lax.cond(jnp.any(xs[1]), pairs, lambda c, _: (c, None), out, xs)
+
+    if out is None:
+        out = jnp.zeros((n, 4), dtype)
+    out, _ = jax.lax.scan(body, out, _chunked((near, near_valid), chunk))
+    return out
+
+
 FAR_CHUNK = 8192   # far pairs per scan step
 NEAR_CHUNK = 1024  # near leaf pairs per scan step (x S^2 particle pairs)
 NEAR_CHUNK_INTERACTIONS = 1024 * 16 * 16  # particle pairs per near scan step, at most
@@ -158,57 +249,101 @@ def near_chunk(leaf_slots: int) -> int:
 
 
 class Slots(NamedTuple):
-    """Particles in tree-slot order (n_pad,): positions (n_pad, 3), masses, softening lengths
-    (None when Newtonian; padding slots get h = 1 and mass 0) and the leaf of each slot."""
+    """The particles in the order of the walk's tree, with what the near field needs.
+
+    Phantom walk (tree of ``leaf_size`` leaves): every slot (n_pad,), padding included
+    (padding slots get mass 0 and h = 1). Mutual walk (full-depth tree): the N real particles
+    in slot order, so that every node's particles are contiguous.
+    x (L, 3), m (L,), h (L,) or None (Newtonian), valid (L,); slot (L,) the slot of the tree
+    each entry occupies; order (L,) the particle index of each entry (>= N for padding);
+    start (n_nodes,), count (n_nodes,): node g (heap index, node k of level l = 2^l - 1 + k)
+    holds entries [start[g], start[g] + count[g]) (mutual walk; None for the phantom walk)."""
 
     x: jax.Array
     m: jax.Array
     h: jax.Array | None
     valid: jax.Array
-    leaf: jax.Array
+    slot: jax.Array
+    order: jax.Array
+    start: jax.Array | None = None
+    count: jax.Array | None = None
 
 
-def slot_arrays(positions, masses, h, tree: Tree, layout: TreeLayout) -> Slots:
-    """Gather the particles into the tree's slot order (padding slots inert)."""
-    h_slots = None
-    if h is not None:
-        h_slots = to_slots(jnp.broadcast_to(h, masses.shape).astype(positions.dtype), tree, 1.0)
-    return Slots(to_slots(positions, tree), to_slots(masses, tree), h_slots, tree.valid,
-                 jnp.arange(layout.n_pad) // layout.leaf_slots)
+def slot_arrays(positions, masses, h, tree: Tree, layout: TreeLayout, walk: str = "phantom"
+                ) -> Slots:
+    """Gather the particles into the order of the walk's tree (see :class:`Slots`)."""
+    n = positions.shape[0]
+    hh = None if h is None else jnp.broadcast_to(h, masses.shape).astype(positions.dtype)
+    if walk != "mutual":
+        return Slots(to_slots(positions, tree), to_slots(masses, tree),
+                     None if hh is None else to_slots(hh, tree, 1.0), tree.valid,
+                     jnp.arange(layout.n_pad), tree.perm)
+    # full-depth tree: the real slots in order (a node's real particles are contiguous here,
+    # though not in the slots, where each child keeps its own padding)
+    slot = jnp.nonzero(tree.valid, size=n)[0].astype(jnp.int32)
+    order = tree.perm[slot]
+    before = jnp.concatenate([jnp.zeros((1,), jnp.int32),
+                              jnp.cumsum(tree.valid, dtype=jnp.int32)])
+    start = jnp.concatenate([before[jnp.arange(layout.nodes(lv)) * layout.slots(lv)]
+                             for lv in range(layout.depth + 1)])
+    return Slots(positions[order], masses[order], None if hh is None else hh[order],
+                 jnp.ones((n,), bool), slot, order, start, jnp.concatenate(tree.count))
+
+
+def to_particle_order(values, slots: Slots, n: int):
+    """Values (L, ...) in the order of :class:`Slots` back in particle order (N, ...)."""
+    out = jnp.zeros((slots.order.shape[0],) + values.shape[1:], values.dtype)
+    return out.at[slots.order].set(values, unique_indices=True)[:n]
 
 
 def _level_offsets(layout: TreeLayout):
     return [(1 << level) - 1 for level in range(layout.depth + 1)]
 
 
+def walk_tree(positions, masses, h, *, walk: str, kernel: Kernel, leaf_size: int):
+    """The tree stage: (tree, layout) for ``walk``. Phantom walk: the kd-tree of ``leaf_size``
+    leaves (PHANTOM's). Mutual walk: the full-depth kd-tree (one particle per leaf slot), whose
+    nodes of at most ``leaf_size`` particles are the near field's leaves (the same median
+    splits, so its first levels are the phantom walk's tree)."""
+    layout = tree_layout(positions.shape[0], 1 if walk == "mutual" else leaf_size)
+    tree = build_tree(positions, masses, h, leaf_size=layout.leaf_size,
+                      multipole_order=kernel.multipole_order)
+    return tree, layout
+
+
 def interaction_lists(tree: Tree, layout: TreeLayout, theta, walk: str, capacity: WalkCapacity,
-                      mac: str = "source") -> InteractionLists:
-    """The walk stage: :func:`fmmjax.walks.mutual_walk` or :func:`fmmjax.walks.phantom_walk`."""
+                      mac: str = "source", leaf_size: int = DEFAULT_LEAF_SIZE):
+    """The walk stage: :func:`fmmjax.walks.dual_walk` (walk "mutual", near-field leaves of
+    ``leaf_size`` particles) or :func:`fmmjax.walks.phantom_walk`."""
     if walk == "mutual":
-        return mutual_walk(tree, layout, theta, capacity)
+        return dual_walk(tree, layout, theta, capacity, leaf_size)
     return phantom_walk(tree, layout, theta, capacity, mac=mac)
 
 
-def far_field_locals(tree: Tree, layout: TreeLayout, lists: InteractionLists, kernel: Kernel,
-                     walk: str):
-    """The M2L stage: local coefficients (n_nodes, num_locals) of every node (all levels
-    concatenated, level l at offset 2^l - 1); for the phantom walk only the leaves receive."""
+def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk: str):
+    """The M2L stage: local coefficients (n_nodes, num_locals) of every node (heap order:
+    level l at offset 2^l - 1). Mutual walk: one mutual M2L per far pair, both nodes receive;
+    phantom walk: one-sided M2L, only the leaves receive."""
+    com, moments = jnp.concatenate(tree.com), jnp.concatenate(tree.moments)
+    if walk == "mutual":
+        local = _far_locals(kernel, com, moments, lists.far[:, 0], lists.far[:, 1],
+                            lists.far_valid, True, FAR_CHUNK)
+        return _far_locals(kernel, com, moments, lists.far[:, 0], lists.far[:, 1],
+                           lists.far_body_valid, True, FAR_CHUNK, local, cell_body=True)
     offsets = _level_offsets(layout)
-    mutual = walk == "mutual"
-    recv_offsets = offsets if mutual else [offsets[layout.depth]] * (layout.depth + 1)
-    receiver = jnp.concatenate([f[:, 0] + o for f, o in zip(lists.far, recv_offsets)])
+    receiver = jnp.concatenate([f[:, 0] + offsets[layout.depth] for f in lists.far])
     source = jnp.concatenate([f[:, 1] + o for f, o in zip(lists.far, offsets)])
-    valid = jnp.concatenate(lists.far_valid)
-    return _far_locals(kernel, jnp.concatenate(tree.com), jnp.concatenate(tree.moments),
-                       receiver, source, valid, mutual, FAR_CHUNK)
+    return _far_locals(kernel, com, moments, receiver, source, jnp.concatenate(lists.far_valid),
+                       False, FAR_CHUNK)
 
 
 def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel: Kernel,
                     walk: str):
-    """The L2P stage: far-field accelerations (n_pad, 3) and potentials (n_pad,) per slot.
+    """The L2P stage: far-field accelerations (L, 3) and potentials (L,) in slots' order.
 
-    Mutual walk: the expansion of every ancestor of the slot's leaf (equivalent to an L2L pass),
-    one level per scan step so memory stays O(n_pad num_locals). Phantom walk: the leaf's own."""
+    Mutual walk: the expansion of every ancestor of the particle's slot (equivalent to an L2L
+    pass), one level per scan step so memory stays O(N num_locals). Phantom walk: the leaf's
+    own expansion."""
     offsets = _level_offsets(layout)
     depth = layout.depth
     com_all = jnp.concatenate(tree.com)
@@ -216,24 +351,35 @@ def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel:
     def l2p_from(node):
         return jax.vmap(kernel.l2p)(local[node], slots.x - com_all[node])
 
+    leaf = slots.slot // layout.leaf_slots
     if walk != "mutual":
-        return l2p_from(offsets[depth] + slots.leaf)
-    nodes = jnp.stack([offsets[lv] + (slots.leaf >> (depth - lv)) for lv in range(depth + 1)])
+        return l2p_from(offsets[depth] + leaf)
+    nodes = jnp.stack([offsets[lv] + (leaf >> (depth - lv)) for lv in range(depth + 1)])
 
     def level_step(carry, node):
         acc_l, phi_l = l2p_from(node)
         return (carry[0] + acc_l, carry[1] + phi_l), None
 
     dtype = slots.x.dtype
-    init = (jnp.zeros((layout.n_pad, 3), dtype), jnp.zeros((layout.n_pad,), dtype))
+    n = slots.x.shape[0]
+    init = (jnp.zeros((n, 3), dtype), jnp.zeros((n,), dtype))
     (acc, phi), _ = jax.lax.scan(level_step, init, nodes)
     return acc, phi
 
 
-def near_field(slots: Slots, layout: TreeLayout, lists: InteractionLists, walk: str):
-    """The P2P stage: near-field accelerations (n_pad, 3) and potentials (n_pad,) per slot."""
+def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
+               leaf_size: int = DEFAULT_LEAF_SIZE):
+    """The P2P stage: near-field accelerations (L, 3) and potentials (L,) in slots' order."""
+    if walk == "mutual":
+        block = tree_layout(layout.n, leaf_size).leaf_slots
+        args = (slots.x, slots.m, slots.h, lists.near)
+        out = _near_field_nodes(*args, lists.near_valid, slots.start, slots.count, block,
+                                near_chunk(block))
+        out = _near_field_nodes(*args, lists.near_body_valid, slots.start, slots.count, block,
+                                near_chunk(block) * block, block_b=1, out=out)
+        return out[:, :3], out[:, 3]
     return _near_field(slots.x, slots.m, slots.h, slots.valid, lists.near, lists.near_valid,
-                       layout.leaf_slots, walk == "mutual", near_chunk(layout.leaf_slots))
+                       layout.leaf_slots, False, near_chunk(layout.leaf_slots))
 
 
 class GravityResult(NamedTuple):
@@ -266,24 +412,22 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
         if res.overflow:   # outside jit
             capacity = DEFAULT_CAPACITY["mutual"].grown_to(res.needed)
 
-    The stages, each a function of this module: build_tree -> interaction_lists ->
-    far_field_locals (M2L) -> evaluate_locals (L2P) + near_field (P2P) -> from_slots.
+    The stages, each a function of this module: walk_tree -> interaction_lists ->
+    far_field_locals (M2L) -> evaluate_locals (L2P) + near_field (P2P) -> to_particle_order.
     walk "mutual": mutual M2L per far pair, every ancestor's local expansion evaluated at each
     particle (equivalent to L2L), near pairs applied as +-F. walk "phantom": one-sided M2L into
     each leaf's expansion about its own centre, one L2P, one-sided near field (``mac`` selects
     the opening criterion, see :func:`fmmjax.walks.phantom_walk`).
     """
     n = positions.shape[0]
-    layout = tree_layout(n, leaf_size)
-    tree = build_tree(positions, masses, h, leaf_size=leaf_size,
-                      multipole_order=kernel.multipole_order)
-    lists = interaction_lists(tree, layout, theta, walk, capacity, mac)
-    slots = slot_arrays(positions, masses, h, tree, layout)
+    tree, layout = walk_tree(positions, masses, h, walk=walk, kernel=kernel, leaf_size=leaf_size)
+    lists = interaction_lists(tree, layout, theta, walk, capacity, mac, leaf_size)
+    slots = slot_arrays(positions, masses, h, tree, layout, walk)
     local = far_field_locals(tree, layout, lists, kernel, walk)
     acc_far, phi_far = evaluate_locals(local, tree, layout, slots, kernel, walk)
-    acc_near, phi_near = near_field(slots, layout, lists, walk)
-    acc = from_slots(acc_far + acc_near, tree, n)
-    phi = from_slots(phi_far + phi_near, tree, n)
+    acc_near, phi_near = near_field(slots, layout, lists, walk, leaf_size)
+    acc = to_particle_order(acc_far + acc_near, slots, n)
+    phi = to_particle_order(phi_far + phi_near, slots, n)
     return GravityResult(acc, phi, lists.needed, lists.overflow)
 
 

@@ -38,10 +38,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .tree import Tree, TreeLayout
+from .tree import Tree, TreeLayout, tree_layout
 
-__all__ = ["WalkCapacity", "InteractionLists", "MutualRules", "PhantomRules", "level_walk",
-           "mutual_walk", "phantom_walk", "WALKS", "MACS", "R_KERN", "compact"]
+__all__ = ["WalkCapacity", "InteractionLists", "DualLists", "MutualRules", "PhantomRules",
+           "level_walk", "dual_walk", "mutual_walk", "phantom_walk", "WALKS", "MACS", "R_KERN",
+           "compact", "WALK_CHUNK"]
 
 WALKS = ("mutual", "phantom")  # the two walks: Dehnen's mutual dual walk, PHANTOM's leaf <- node
 R_KERN = 2.0  # support radius of the M4 cubic spline in units of h
@@ -262,3 +263,163 @@ def phantom_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity =
     """Build PHANTOM's leaf <- node interaction lists of ``tree`` (:class:`PhantomRules`);
     theta traced, the rest static."""
     return level_walk(tree, layout, PhantomRules(theta, r_kern, mac), capacity)
+
+
+class DualLists(NamedTuple):
+    """What :func:`dual_walk` returns. Nodes are heap indices of the full-depth tree (node k of
+    level l is 2^l - 1 + k; its children are 2g + 1 and 2g + 2).
+
+    far: (F, 2) mutual far pairs of nodes of any levels. Cell-cell pairs fill it from the front
+    (``far_valid``), cell-body pairs (one node a single particle, always the second entry)
+    from the back (``far_body_valid``). near: (P, 2) pairs of nodes of at most a leaf's
+    particles, summed directly once (a == b: a node's own pairs); node-node pairs from the
+    front (``near_valid``), node-body pairs (the body second) from the back
+    (``near_body_valid``). needed: (3,) requested / capacity of the far, near and candidate
+    lists (> 1 means overflow); overflow: bool; examined: candidate pairs classified."""
+
+    far: jax.Array
+    far_valid: jax.Array
+    far_body_valid: jax.Array
+    near: jax.Array
+    near_valid: jax.Array
+    near_body_valid: jax.Array
+    needed: jax.Array
+    overflow: jax.Array
+    examined: jax.Array
+
+
+def _append(buf, count, items, mask):
+    """Write items[mask] (K, 2) into ``buf`` (C, 2) after its first ``count`` entries, in order;
+    returns (buf, count + how many). What falls past the capacity is dropped, but the count
+    still grows by all of them, so the caller sees the overflow."""
+    pos = count + jnp.cumsum(mask, dtype=jnp.int32) - 1
+    cap = buf.shape[0]
+    target = jnp.where(mask, pos, cap)
+    return buf.at[target].set(items, mode="drop"), count + jnp.sum(mask, dtype=jnp.int32)
+
+
+def _append_back(buf, count, items, mask):
+    """:func:`_append` from the end of ``buf`` backwards (its last ``count`` entries are
+    taken); what would fall before the start is dropped (and counted)."""
+    pos = buf.shape[0] - count - jnp.cumsum(mask, dtype=jnp.int32)
+    target = jnp.where(mask & (pos >= 0), pos, buf.shape[0])
+    return buf.at[target].set(items, mode="drop"), count + jnp.sum(mask, dtype=jnp.int32)
+
+
+WALK_CHUNK = 8192
+
+
+def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, leaf_size: int,
+              r_kern: float = R_KERN, chunk: int = WALK_CHUNK) -> DualLists:
+    """falcON's mutual interactor (Dehnen 2002, sect. 3.2) on a full-depth tree (one particle
+    per leaf slot, ``layout.leaf_size == 1``), as one rolled ``lax.while_loop``.
+
+    Candidates are unordered pairs of nodes of any levels, starting from the root's self pair.
+    A pair of distinct non-empty nodes is accepted as far (one mutual M2L) when
+
+        theta r > s_a + s_b   and   r > s_a + s_b + R_kern max(h_max^a, h_max^b),
+
+    the symmetric MAC and PHANTOM's smoothing-overlap test (5). A pair that fails is summed
+    directly when both nodes hold at most ceil(N / 2^D) particles, the slots of a leaf of the
+    ``leaf_size`` tree (:func:`fmmjax.tree.tree_layout`); otherwise only the larger node (by size s; a single particle is never split) is replaced
+    by its two children, and a self pair by its children's self pairs and their cross pair.
+    So a large sparse leaf that fails against a compact cell is taken apart into its particles,
+    each of which meets the cell through a cell-body (mutual M2L with a monopole) interaction.
+
+    The candidates wait on a stack: each round pops the top ``chunk`` of them and pushes the
+    children of those split, so the walk is depth first (the waiting pairs stay few: a
+    breadth-first queue held 5x more at N = 1e4) and its work is proportional to the pairs
+    examined, not to the capacities.
+    Capacities (static): far pairs ``far_per_node``, near pairs ``near_per_leaf`` and waiting
+    candidates ``candidates_per_node``, each per leaf of the ``leaf_size`` tree (2^D leaves).
+    Measured (Plummer N = 2e4, theta 0.5, leaf size 10): 5.4x fewer direct particle pairs than
+    the same-level walk (:func:`mutual_walk`), 18% fewer far pairs. Every list reports
+    what it requested; a list is never silently truncated (``overflow``)."""
+    leaves = tree_layout(layout.n, leaf_size)  # the near field's leaves
+    n_leaves, block = leaves.nodes(leaves.depth), leaves.leaf_slots
+    cap_far = capacity.far_per_node * n_leaves
+    cap_near = capacity.near_per_leaf * n_leaves
+    cap_cand = max(capacity.candidates_per_node * n_leaves, 8 * chunk)  # the stack
+    sg = jax.lax.stop_gradient
+    com = sg(jnp.concatenate(tree.com))
+    dtype = com.dtype
+    count = jnp.concatenate(tree.count)
+    size = sg(jnp.concatenate(tree.size))
+    hmax = sg(jnp.concatenate(tree.hmax))
+    centre = [com[:, k] for k in range(3)]
+    # per-node flags, precomputed: small enough for the near field, can be split, and has a
+    # non-empty left / right child. Separate arrays, not one table of rows: on this CPU a
+    # 9-column row gather cost 15.6 ns, nine scalar gathers 8.8 ns
+    kids_count = jnp.concatenate([count[1:], jnp.zeros((count.shape[0] + 1,), count.dtype)])
+    small_node, can_split = count <= block, count > 1
+    level = jnp.concatenate([jnp.full((1 << lv,), lv, jnp.int32)
+                             for lv in range(layout.depth + 1)])
+    # nodes below the leaves are far partners only as single particles (bodies): a node of 2-9
+    # particles has them at its edge, the worst place for its local expansion
+    may_accept = (level <= leaves.depth) | (count == 1)
+    below = ~may_accept  # a part of a taken-apart leaf: split on, down to its particles
+    is_body = count == 1
+    left_ok, right_ok = kids_count[0::2] > 0, kids_count[1::2] > 0
+    theta = sg(jnp.asarray(theta, dtype))
+    lane = jnp.arange(chunk, dtype=jnp.int32)
+
+    def body(state):
+        stack, top, far, n_far, n_far_b, near, n_near, n_near_b, most, examined = state
+        low = jnp.maximum(top - chunk, 0)  # pop the top chunk (depth first)
+        live = low + lane < top
+        cand = stack[jnp.minimum(low + lane, cap_cand - 1)]
+        a, b = cand[:, 0], cand[:, 1]
+        same = a == b
+        size_a, size_b = size[a], size[b]
+        d = [c[a] - c[b] for c in centre]
+        r = jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        reach = size_a + size_b
+        separated = ((theta * r > reach)
+                     & (r > reach + r_kern * jnp.maximum(hmax[a], hmax[b])))
+        accept = live & ~same & separated & may_accept[a] & may_accept[b]
+        failed = live & ~accept
+        small = small_node[a] & small_node[b]
+        to_near = failed & small
+        body_a, body_b = is_body[a], is_body[b]
+        with_body = body_a | body_b
+        flipped = jnp.where(body_a[:, None], cand[:, ::-1], cand)  # the body second
+        far, n_far = _append(far, n_far, cand, accept & ~with_body)
+        far, n_far_b = _append_back(far, n_far_b, flipped, accept & with_body)
+        near, n_near = _append(near, n_near, cand, to_near & ~with_body)
+        near, n_near_b = _append_back(near, n_near_b, flipped, to_near & with_body)
+        split = failed & ~small
+        # which node of a pair to split: the larger one that can be split (not one particle)
+        can_a, can_b = can_split[a], can_split[b]
+        split_a = can_a & ((size_a >= size_b) | ~can_b | below[a]) & ~below[b]
+        ca, cb = 2 * a + 1, 2 * b + 1
+        sa = split_a[:, None]
+        one = jnp.where(sa, jnp.stack([ca, b], 1), jnp.stack([a, cb], 1))
+        two = jnp.where(sa, jnp.stack([ca + 1, b], 1), jnp.stack([a, cb + 1], 1))
+        kid1 = jnp.where(same[:, None], jnp.stack([ca, ca], 1), one)
+        kid2 = jnp.where(same[:, None], jnp.stack([ca + 1, ca + 1], 1), two)
+        kids = jnp.concatenate([kid1, kid2, jnp.stack([ca, ca + 1], 1)])
+        # a child pair is kept only when both its nodes hold particles
+        split_node = jnp.where(split_a, a, b)  # a for a self pair (split_a is true there)
+        left, right = left_ok[split_node], right_ok[split_node]
+        kid_ok = jnp.concatenate([split & left, split & right, split & same & left & right])
+        stack, top = _append(stack, low, kids, kid_ok)
+        return (stack, top, far, n_far, n_far_b, near, n_near, n_near_b, jnp.maximum(most, top),
+                examined + jnp.sum(live, dtype=jnp.int32))
+
+    def more(state):  # stop when the stack is empty, or has overrun (flagged below)
+        stack, top, *_, most, _ = state
+        return (top > 0) & (most <= cap_cand)
+
+    zero = jnp.zeros((), jnp.int32)
+    state = (jnp.zeros((cap_cand, 2), jnp.int32), jnp.ones((), jnp.int32),
+             jnp.zeros((cap_far, 2), jnp.int32), zero, zero,
+             jnp.zeros((cap_near, 2), jnp.int32), zero, zero, jnp.ones((), jnp.int32), zero)
+    (_, _, far, n_far, n_far_b, near, n_near, n_near_b, most,
+     examined) = jax.lax.while_loop(more, body, state)
+    # an overrun stack stops the walk: what it did not examine is reported as missing
+    needed = jnp.stack([(n_far + n_far_b) / cap_far, (n_near + n_near_b) / cap_near,
+                        most / cap_cand])
+    far_slot, near_slot = jnp.arange(cap_far), jnp.arange(cap_near)
+    return DualLists(far, far_slot < n_far, far_slot >= cap_far - n_far_b, near,
+                     near_slot < n_near, near_slot >= cap_near - n_near_b, needed,
+                     jnp.any(needed > 1), examined)

@@ -84,7 +84,10 @@ def test_errors_fall_with_theta_and_order():
             p99[order, theta] = np.percentile(rel_errors(acc, ref), 99)
     assert p99[2, 0.3] < p99[2, 0.6] and p99[4, 0.3] < p99[4, 0.6]
     assert p99[4, 0.3] < p99[2, 0.3] and p99[4, 0.6] < p99[2, 0.6]
-    assert p99[4, 0.3] < 1e-4
+    # measured with the dual walk: p = 2: 5.4e-3 / 5.6e-2, p = 4: 3.9e-4 / 1.1e-2 (theta 0.3 /
+    # 0.6); the same-level walk it replaced summed the sparse outer leaves directly (p = 4,
+    # theta 0.3: < 1e-4) at a higher cost (ARCHITECTURE.md, the mutual walk)
+    assert p99[4, 0.3] < 6e-4
 
 
 @pytest.mark.slow
@@ -168,8 +171,9 @@ def plummer_2000():
 @pytest.mark.parametrize("kernel", ["stepwise", "symmetric"])
 def test_every_walk_kernel_combination(plummer_2000, walk, kernel):
     """All four combinations run, converge as theta falls, and only the mutual walk conserves
-    momentum. Measured here (p99 at theta 0.3 / 0.7): 1.5e-4 / 7e-2 for every combination;
-    phantom momentum residual 7e-8 / 1e-4, mutual 2e-17. The phantom walk uses PHANTOM's later
+    momentum. Measured here (p99 at theta 0.3 / 0.7): phantom 1.5e-4 / 7e-2, mutual (the dual
+    walk) 1.4e-3 / 4.3e-2 for both kernels; phantom momentum residual 7e-8 / 1e-4, mutual
+    5e-17. The phantom walk uses PHANTOM's later
     MAC here (criterion (4) alone does not converge in theta without softening, next test)."""
     pos, m, ref, ref_phi = plummer_2000
     cap = ROOMY if walk == "mutual" else PHANTOM_ROOMY
@@ -182,7 +186,7 @@ def test_every_walk_kernel_combination(plummer_2000, walk, kernel):
         mom[theta] = momentum_residual(m, acc)
         assert np.linalg.norm(np.asarray(phi) - ref_phi) / np.linalg.norm(ref_phi) < 2e-3
     assert p99[0.3] < p99[0.7] < 0.5
-    assert p99[0.3] < 1e-3
+    assert p99[0.3] < (2e-3 if walk == "mutual" else 1e-3)
     if walk == "mutual":
         assert max(mom.values()) < 1e-14
     else:  # PHANTOM's leaf <- node walk: Newton's third law fails at the truncation error

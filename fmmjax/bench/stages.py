@@ -40,7 +40,7 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
 
     from .. import solver as grav
     from ..kernels import get_kernel
-    from ..tree import build_tree, tree_layout
+    from ..tree import tree_layout
 
     positions = jnp.asarray(positions)
     masses = jnp.asarray(masses)
@@ -49,7 +49,6 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
                  leaf_size=leaf_size, mac=mac)  # learns the capacities
     cap = grav.LEARNED_CAPACITIES.get((walk, positions.shape[0], leaf_size, k, mac),
                                       grav.DEFAULT_CAPACITY[walk])
-    layout = tree_layout(positions.shape[0], leaf_size)
     rows = []
 
     def timed(name, fn, *args):
@@ -58,20 +57,23 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
         rows.append((name, t.run_s, t.compile_s))
         return t.output
 
-    tree = timed("tree build (+ moments)", lambda x, m: build_tree(
-        x, m, h, leaf_size=leaf_size, multipole_order=k.multipole_order), positions, masses)
+    tree = timed("tree build (+ moments)", lambda x, m: grav.walk_tree(
+        x, m, h, walk=walk, kernel=k, leaf_size=leaf_size)[0], positions, masses)
+    layout = tree_layout(positions.shape[0], 1 if walk == "mutual" else leaf_size)
     lists = timed(f"{walk} walk", lambda tr, th: grav.interaction_lists(
-        tr, layout, th, walk, cap, mac), tree, theta)
-    slots = grav.slot_arrays(positions, masses, h, tree, layout)
+        tr, layout, th, walk, cap, mac, leaf_size), tree, theta)
+    slots = grav.slot_arrays(positions, masses, h, tree, layout, walk)
     local = timed("M2L (far pairs)", lambda tr, li: grav.far_field_locals(
         tr, layout, li, k, walk), tree, lists)
     timed("L2P", lambda lo, tr, sl: grav.evaluate_locals(lo, tr, layout, sl, k, walk),
           local, tree, slots)
-    timed("P2P (near pairs)", lambda sl, li: grav.near_field(sl, layout, li, walk), slots, lists)
+    timed("P2P (near pairs)", lambda sl, li: grav.near_field(sl, layout, li, walk, leaf_size),
+          slots, lists)
     timed("full call", lambda x, m, th: grav.tree_gravity(
         x, m, h, th, walk=walk, kernel=k, leaf_size=leaf_size, capacity=cap, mac=mac)[:2],
         positions, masses, theta)
-    n_far = int(sum(int(v.sum()) for v in lists.far_valid))
+    far_valid = lists.far_valid if walk == "mutual" else jnp.concatenate(lists.far_valid)
+    n_far = int(far_valid.sum())
     n_near = int(lists.near_valid.sum())
     return rows, {"far pairs": n_far, "near leaf pairs": n_near, "capacity": cap}
 

@@ -137,24 +137,29 @@ def run_summary(run: dict) -> dict:
 def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):
     """How the walk splits the initial scene's interactions: for each theta, (far pairs, near
     leaf pairs, all leaf pairs) of ``walk`` on the scene's tree with its h (criteria (4) and
-    (5)). With the phantom walk a far pair is (leaf, node); near pairs are (leaf, leaf)."""
+    (5)). With the phantom walk a far pair is (leaf, node) and near pairs are (leaf, leaf); with
+    the mutual walk (:func:`fmmjax.walks.dual_walk`) both are pairs of nodes of any level."""
     from .. import solver
-    from ..tree import build_tree, tree_layout
+    from ..kernels import get_kernel
+    from ..tree import tree_layout
     from ..walks import WalkCapacity
 
     x = jnp.asarray(scene.positions)
     m = jnp.asarray(scene.masses, x.dtype)
     h = jnp.asarray(scene.h, x.dtype)
-    layout = tree_layout(scene.n, leaf_size)
-    n_leaves = 1 << layout.depth
-    capacity = WalkCapacity(n_leaves, n_leaves, 2 * n_leaves)  # room for everything
+    n_leaves = 1 << tree_layout(scene.n, leaf_size).depth
+    # room for everything (the mutual walk's pairs may also join nodes below the leaves)
+    room = n_leaves if walk == "phantom" else 4 * n_leaves
+    capacity = WalkCapacity(room, room, 2 * room)
+    kernel = get_kernel("symmetric", 1)  # the walk needs no moments; p = 1 builds the fewest
 
     @jax.jit
     def counts(x, m, h, theta):  # one compiled walk for every theta (theta is traced)
-        tree = build_tree(x, m, h, leaf_size=leaf_size)
-        lists = solver.interaction_lists(tree, layout, theta, walk, capacity)
-        far = sum(jnp.sum(v) for v in lists.far_valid)
-        return far, jnp.sum(lists.near_valid), lists.overflow
+        tree, layout = solver.walk_tree(x, m, h, walk=walk, kernel=kernel, leaf_size=leaf_size)
+        lists = solver.interaction_lists(tree, layout, theta, walk, capacity,
+                                         leaf_size=leaf_size)
+        valid = lists.far_valid if walk == "mutual" else jnp.concatenate(lists.far_valid)
+        return jnp.sum(valid), jnp.sum(lists.near_valid), lists.overflow
 
     rows = []
     for th in thetas:
