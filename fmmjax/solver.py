@@ -1,15 +1,17 @@
 """The tree solver behind :func:`fmmjax.gravity`: tree-code self-gravity on the balanced kd-tree, either walk, any kernel.
 
-Pipeline (each stage a separate module): build the tree with the kernel's moments
-(:mod:`fmmjax.tree`) -> interaction lists (:mod:`fmmjax.walks`: ``mutual_walk`` or
-``phantom_walk``) -> far pairs by M2L (:mod:`fmmjax.kernels`) -> L2P -> near leaf pairs summed
-directly with the softened pair interaction (:mod:`fmmjax.direct`).
+Pipeline (each stage a function here): ``walk_tree`` builds the tree with the kernel's moments
+(:mod:`fmmjax.tree`) -> ``interaction_lists`` (:mod:`fmmjax.walks`: ``dual_walk`` or
+``phantom_walk``) -> ``far_field_locals`` (M2L, :mod:`fmmjax.kernels`) -> ``evaluate_locals``
+(L2P) + ``near_field`` (direct sums) -> ``to_particle_order``.
 
-Mutual walk: one mutual M2L per far pair feeds both nodes; the local expansions are evaluated
-from every ancestor level directly (L2P at each particle from the node of each level containing
-it). That is exactly equivalent to passing them down by L2L (an exact re-expansion), needs one
-traced L2P instead of one unrolled L2L per level, and keeps the summed force on any cell the
-cell-level mutual force, so Newton's third law holds to round-off. Near pairs are applied +-F.
+Mutual walk: falcON's interactor on the full-depth tree (:func:`fmmjax.walks.dual_walk`); one
+mutual M2L per cell-cell far pair feeds both nodes, a cell-body pair is a P2L for the cell and an
+M2P for the particle; the local expansions are evaluated from every ancestor directly (L2P at
+each particle from its node of each level). That is exactly equivalent to passing them down by
+L2L (an exact re-expansion), needs one traced L2P instead of one unrolled L2L per level, and
+keeps the summed force on any cell the cell-level mutual force, so Newton's third law holds to
+round-off. Near pairs of nodes are tiles applied as +-F.
 
 Phantom walk: one-sided M2L into each leaf's expansion about its own centre of mass (no L2L),
 one L2P per particle, one-sided near field: PHANTOM's scheme, whose momentum residual is the
@@ -114,14 +116,13 @@ def _far_locals(kernel: Kernel, com, moments, receiver, source, valid, mutual: b
     return local
 
 
-def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, mutual: bool,
-                chunk: int):
-    """Accelerations (n_pad, 3) and potentials (n_pad,) per slot from the near leaf pairs.
+def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, chunk: int):
+    """Accelerations (n_pad, 3) and potentials (n_pad,) per slot from the one-sided near leaf
+    pairs of the phantom walk.
 
-    Each pair (a, b) sums the S x S particle interactions of leaves a and b once with the
-    symmetrised softened kernel (eq. 18). ``mutual``: applied as +-F to both leaves (a self pair
-    a == b already holds both directions); otherwise to leaf a only. A ``lax.scan`` over chunks
-    of pairs keeps memory at O(chunk S^2), never O(pairs S^2)."""
+    Each pair (a, b) sums the S x S particle interactions on leaf a from leaf b with the
+    symmetrised softened kernel (eq. 18). A ``lax.scan`` over chunks of pairs keeps memory at
+    O(chunk S^2), never O(pairs S^2)."""
     s = leaf_slots
     n = x_slots.shape[0]
     dtype = x_slots.dtype
@@ -134,7 +135,6 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
         idx_a = a[:, None] * s + jnp.arange(s)[None, :]
         idx_b = b[:, None] * s + jnp.arange(s)[None, :]
         xa, xb = x_slots[idx_a], x_slots[idx_b]
-        wa = jnp.where(valid[idx_a] & pv[:, None], m_slots[idx_a], 0.0)
         wb = jnp.where(valid[idx_b] & pv[:, None], m_slots[idx_b], 0.0)
         # component-wise (P, S, S) arrays: 1.7x faster on CPU than one (P, S, S, 3) array
         # with einsum contractions (ARCHITECTURE.md)
@@ -152,11 +152,6 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
         gb = wb[:, None, :] * g
         acc = acc.at[idx_a].add(jnp.stack([-jnp.sum(gb * d, axis=2) for d in dxs], axis=-1))
         pot = pot.at[idx_a].add(jnp.sum(wb[:, None, :] * phi, axis=2))
-        if mutual:
-            wa_other = jnp.where(same[:, :, 0], 0.0, wa)  # a self pair holds both directions
-            ga = wa_other[:, :, None] * g
-            acc = acc.at[idx_b].add(jnp.stack([jnp.sum(ga * d, axis=1) for d in dxs], axis=-1))
-            pot = pot.at[idx_b].add(jnp.sum(wa_other[:, :, None] * phi, axis=1))
         return (acc, pot), None
 
     def body(carry, xs):  # lists are compacted: chunks past the requested count are skipped
@@ -379,7 +374,7 @@ def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
                                 near_chunk(block) * block, block_b=1, out=out)
         return out[:, :3], out[:, 3]
     return _near_field(slots.x, slots.m, slots.h, slots.valid, lists.near, lists.near_valid,
-                       layout.leaf_slots, False, near_chunk(layout.leaf_slots))
+                       layout.leaf_slots, near_chunk(layout.leaf_slots))
 
 
 class GravityResult(NamedTuple):

@@ -72,10 +72,34 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
     timed("full call", lambda x, m, th: grav.tree_gravity(
         x, m, h, th, walk=walk, kernel=k, leaf_size=leaf_size, capacity=cap, mac=mac)[:2],
         positions, masses, theta)
-    far_valid = lists.far_valid if walk == "mutual" else jnp.concatenate(lists.far_valid)
-    n_far = int(far_valid.sum())
-    n_near = int(lists.near_valid.sum())
-    return rows, {"far pairs": n_far, "near leaf pairs": n_near, "capacity": cap}
+    info = {"capacity": cap}
+    # the ceiling on this machine: the blocked direct sum, per ordered pair, at up to 4096
+    from ..direct import direct_gravity
+    nd = min(positions.shape[0], 4096)
+    t = time_call(lambda x, m: direct_gravity(x, m), positions[:nd], masses[:nd],
+                  repeats=repeats)
+    info["direct_gravity ns per pair"] = round(t.run_s / nd / nd * 1e9, 1)
+    if walk == "mutual":
+        info.update({"far cell-cell pairs": int(lists.far_valid.sum()),
+                     "far cell-body pairs": int(lists.far_body_valid.sum()),
+                     "near node pairs": int(lists.near_valid.sum()),
+                     "near node-body pairs": int(lists.near_body_valid.sum()),
+                     "direct particle pairs": _direct_pairs(lists, slots.count)})
+        p2p = [r for r in rows if r[0].startswith("P2P")][0][1]
+        info["P2P ns per particle pair"] = round(p2p / info["direct particle pairs"] * 1e9, 1)
+    else:
+        info.update({"far pairs": int(jnp.concatenate(lists.far_valid).sum()),
+                     "near leaf pairs": int(lists.near_valid.sum())})
+    return rows, info
+
+
+def _direct_pairs(lists, count) -> int:
+    """Particle pairs the mutual walk's near field sums (each unordered pair once)."""
+    count = np.asarray(count)
+    pairs = np.concatenate([np.asarray(lists.near)[np.asarray(lists.near_valid)],
+                            np.asarray(lists.near)[np.asarray(lists.near_body_valid)]])
+    ca, cb = count[pairs[:, 0]], count[pairs[:, 1]]
+    return int(np.where(pairs[:, 0] == pairs[:, 1], ca * (ca - 1) // 2, ca * cb).sum())
 
 
 def sample(dist: str, n: int, seed: int = 0):

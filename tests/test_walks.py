@@ -1,0 +1,79 @@
+"""fmmjax.walks.dual_walk, the mutual walk of gravity: every particle pair is met exactly once
+(far or near), pair kinds are what they claim, nothing is dropped without a flag."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fmmjax import scenes
+from fmmjax.tree import build_tree, tree_layout
+from fmmjax.walks import WalkCapacity, dual_walk
+
+
+def _members(tree, layout):
+    """Particle indices of every heap node of the full-depth tree."""
+    perm, valid = np.asarray(tree.perm), np.asarray(tree.valid)
+    out = []
+    for level in range(layout.depth + 1):
+        width = layout.n_pad >> level
+        for k in range(1 << level):
+            slots = np.arange(k * width, (k + 1) * width)
+            out.append(perm[slots][valid[slots]])
+    return out
+
+
+@pytest.mark.parametrize("n, leaf_size, theta", [(300, 10, 0.5), (257, 3, 0.7), (64, 1, 0.4)])
+def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta):
+    x, m = scenes.plummer_positions(n, 3)
+    layout = tree_layout(n, 1)
+    tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1)
+    lists = jax.jit(lambda tr: dual_walk(tr, layout, theta, WalkCapacity(64, 64, 8),
+                                         leaf_size))(tree)
+    assert not bool(lists.overflow)
+    members = _members(tree, layout)
+    count = np.concatenate([np.asarray(c) for c in tree.count])
+    block = tree_layout(n, leaf_size).leaf_slots
+    met = np.zeros((n, n), int)
+    kinds = {}
+    for name, mask in [("far", lists.far_valid), ("far_body", lists.far_body_valid),
+                       ("near", lists.near_valid), ("near_body", lists.near_body_valid)]:
+        pairs = np.asarray(lists.far if name.startswith("far") else lists.near)[np.asarray(mask)]
+        kinds[name] = pairs
+        for a, b in pairs:
+            if a == b:
+                met[np.ix_(members[a], members[a])] += 1
+            else:
+                met[np.ix_(members[a], members[b])] += 1
+                met[np.ix_(members[b], members[a])] += 1
+    np.fill_diagonal(met, 1)
+    assert met.min() == 1 and met.max() == 1
+    # cell-body pairs carry the single particle second; cell-cell pairs have none
+    assert np.all(count[kinds["far_body"][:, 1]] == 1)
+    assert np.all((count[kinds["far"]] > 1).all(axis=1))
+    assert np.all(count[kinds["near_body"][:, 1]] == 1)
+    # near pairs are of nodes no larger than a leaf's slots; far pairs are never self pairs
+    for name in ("near", "near_body"):
+        assert np.all(count[kinds[name]] <= block)
+    assert np.all(kinds["far"][:, 0] != kinds["far"][:, 1])
+    # the flags and the counts agree with the buffers
+    assert int(lists.examined) > 0
+    assert not np.any(np.asarray(lists.far_valid) & np.asarray(lists.far_body_valid))
+
+
+def test_dual_walk_flags_every_overflow():
+    """Too little room in any list is reported (needed > 1), never silently cut."""
+    n = 400
+    x, m = scenes.plummer_positions(n, 3)
+    layout = tree_layout(n, 1)
+    tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1)
+    walk = jax.jit(lambda tr, cap: dual_walk(tr, layout, 0.5, cap, 10), static_argnums=1)
+    roomy = walk(tree, WalkCapacity(64, 64, 8))
+    assert not bool(roomy.overflow)
+    for cap, kind in [(WalkCapacity(1, 64, 8), 0), (WalkCapacity(64, 1, 8), 1)]:
+        lists = walk(tree, cap)
+        assert bool(lists.overflow) and float(lists.needed[kind]) > 1
+    # what the roomy walk needed is what the cut walks asked for
+    cut = walk(tree, WalkCapacity(1, 64, 8))
+    n_far = int(roomy.far_valid.sum() + roomy.far_body_valid.sum())
+    assert round(float(cut.needed[0]) * 1 * (1 << tree_layout(n, 10).depth)) == n_far
