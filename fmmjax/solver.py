@@ -86,6 +86,7 @@ def _far_locals(kernel: Kernel, com, moments, receiver, source, valid, mutual: b
     if cell_body:
         cell_side = kernel.restricted(kernel.local_order - 1, 0)    # P2L from a point mass
         body_side = kernel.restricted(0, kernel.multipole_order)    # M2P: orders |k| <= 1
+        p2l_is_scaled_copy = all((k, 0) in kernel.allowed for k in range(kernel.local_order + 1))
 
     def pairs(local, xs):
         a, b, v = xs
@@ -94,8 +95,11 @@ def _far_locals(kernel: Kernel, com, moments, receiver, source, valid, mutual: b
         derivs = jax.vmap(kernel.derivatives)(sep)
         w = v[:, None].astype(dtype)
         if cell_body:
-            la = jax.vmap(lambda d, mb: expansion.m2l(d, mb, cell_side.plan, 0))(
-                derivs, moments[b][:, :1])
+            if p2l_is_scaled_copy:  # L_k = m d^k G(r) for every local k (eq. 27, m = 0)
+                la = moments[b][:, :1] * derivs[:, :n_locals]
+            else:
+                la = jax.vmap(lambda d, mb: expansion.m2l(d, mb, cell_side.plan, 0))(
+                    derivs, moments[b][:, :1])
             lb = jax.vmap(lambda d, ma: sum_of_products(body_side.plan[1], ma, d))(
                 derivs, moments[a])
             lb = jnp.concatenate([lb, jnp.zeros((lb.shape[0], n_locals - lb.shape[1]), dtype)],
