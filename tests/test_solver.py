@@ -37,7 +37,7 @@ def polytrope_n1(n, radius=10.0, seed=2):
 
 
 # one capacity for the tests that must not overflow, so equal N and kernel share a compile
-ROOMY = WalkCapacity(160, 160, 160)
+ROOMY = WalkCapacity(400, 160, 16)  # Plummer 2000 at theta 0.3 needs ~300 far per leaf
 
 
 def rel_errors(acc, ref):

@@ -10,6 +10,11 @@ from fmmjax import scenes
 from fmmjax.tree import build_tree, tree_layout
 from fmmjax.walks import WalkCapacity, dual_walk
 
+# one jitted walk for every test (theta traced), so equal N, leaf size and capacity share a
+# compiled program
+walk = jax.jit(dual_walk, static_argnums=(1, 3, 4))
+ROOMY = WalkCapacity(64, 64, 8)
+
 
 def _members(tree, layout):
     """Particle indices of every heap node of the full-depth tree."""
@@ -28,8 +33,7 @@ def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta):
     x, m = scenes.plummer_positions(n, 3)
     layout = tree_layout(n, 1)
     tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1)
-    lists = jax.jit(lambda tr: dual_walk(tr, layout, theta, WalkCapacity(64, 64, 8),
-                                         leaf_size))(tree)
+    lists = walk(tree, layout, theta, ROOMY, leaf_size)
     assert not bool(lists.overflow)
     members = _members(tree, layout)
     count = np.concatenate([np.asarray(c) for c in tree.count])
@@ -63,17 +67,17 @@ def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta):
 
 def test_dual_walk_flags_every_overflow():
     """Too little room in any list is reported (needed > 1), never silently cut."""
-    n = 400
+    n = 300  # the first case's N, leaf size and capacity: its compiled walk is reused
     x, m = scenes.plummer_positions(n, 3)
     layout = tree_layout(n, 1)
     tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1)
-    walk = jax.jit(lambda tr, cap: dual_walk(tr, layout, 0.5, cap, 10), static_argnums=1)
-    roomy = walk(tree, WalkCapacity(64, 64, 8))
+    roomy = walk(tree, layout, 0.5, ROOMY, 10)
     assert not bool(roomy.overflow)
     for cap, kind in [(WalkCapacity(1, 64, 8), 0), (WalkCapacity(64, 1, 8), 1)]:
-        lists = walk(tree, cap)
+        lists = walk(tree, layout, 0.5, cap, 10)
         assert bool(lists.overflow) and float(lists.needed[kind]) > 1
-    # what the roomy walk needed is what the cut walks asked for
-    cut = walk(tree, WalkCapacity(1, 64, 8))
-    n_far = int(roomy.far_valid.sum() + roomy.far_body_valid.sum())
-    assert round(float(cut.needed[0]) * 1 * (1 << tree_layout(n, 10).depth)) == n_far
+        # what the roomy walk found is what the cut walk asked for
+        n_leaves = 1 << tree_layout(n, 10).depth
+        found = (roomy.far_valid.sum() + roomy.far_body_valid.sum() if kind == 0
+                 else roomy.near_valid.sum() + roomy.near_body_valid.sum())
+        assert round(float(lists.needed[kind]) * n_leaves) == int(found)
