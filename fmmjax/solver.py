@@ -299,14 +299,15 @@ def _level_offsets(layout: TreeLayout):
     return [(1 << level) - 1 for level in range(layout.depth + 1)]
 
 
-def walk_tree(positions, masses, h, *, walk: str, kernel: Kernel, leaf_size: int):
-    """The tree stage: (tree, layout) for ``walk``. Phantom walk: the kd-tree of ``leaf_size``
-    leaves (PHANTOM's). Mutual walk: the full-depth kd-tree (one particle per leaf slot), whose
-    nodes of at most ``leaf_size`` particles are the near field's leaves (the same median
-    splits, so its first levels are the phantom walk's tree)."""
+def walk_tree(positions, masses, h, *, walk: str, kernel: Kernel | None, leaf_size: int):
+    """The tree stage: (tree, layout) for ``walk``, with the moments ``kernel`` needs (none when
+    it is None: a walk alone needs none). Phantom walk: the kd-tree of ``leaf_size`` leaves
+    (PHANTOM's). Mutual walk: the full-depth kd-tree (one particle per leaf slot), whose nodes
+    of at most ``leaf_size`` particles are the near field's leaves (the same median splits, so
+    its first levels are the phantom walk's tree)."""
     layout = tree_layout(positions.shape[0], 1 if walk == "mutual" else leaf_size)
     tree = build_tree(positions, masses, h, leaf_size=layout.leaf_size,
-                      multipole_order=kernel.multipole_order)
+                      multipole_order=None if kernel is None else kernel.multipole_order)
     return tree, layout
 
 

@@ -321,10 +321,13 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
 
     the symmetric MAC and PHANTOM's smoothing-overlap test (5). A pair that fails is summed
     directly when both nodes hold at most ceil(N / 2^D) particles, the slots of a leaf of the
-    ``leaf_size`` tree (:func:`fmmjax.tree.tree_layout`); otherwise only the larger node (by size s; a single particle is never split) is replaced
-    by its two children, and a self pair by its children's self pairs and their cross pair.
-    So a large sparse leaf that fails against a compact cell is taken apart into its particles,
-    each of which meets the cell through a cell-body (mutual M2L with a monopole) interaction.
+    ``leaf_size`` tree (:func:`fmmjax.tree.tree_layout`); otherwise the larger node (by size s;
+    a single particle is never split) is replaced by its two children, and a self pair by its
+    children's self pairs and their cross pair. Nodes below the leaf level holding 2 or more
+    particles are never far partners and are always the one split (their particles sit at
+    their edge, the worst place for a local expansion), so a leaf that must be split is taken
+    apart into its particles, which meet cells through cell-body pairs (a P2L for the cell, an
+    M2P for the particle: :func:`fmmjax.solver.far_field_locals`).
 
     The candidates wait on a stack: each round pops the top ``chunk`` of them and pushes the
     children of those split, so the walk is depth first (the waiting pairs stay few: a
@@ -332,8 +335,9 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     examined, not to the capacities.
     Capacities (static): far pairs ``far_per_node``, near pairs ``near_per_leaf`` and waiting
     candidates ``candidates_per_node``, each per leaf of the ``leaf_size`` tree (2^D leaves).
-    Measured (Plummer N = 2e4, theta 0.5, leaf size 10): 5.4x fewer direct particle pairs than
-    the same-level walk (:func:`mutual_walk`), 18% fewer far pairs. Every list reports
+    Measured (Plummer N = 2e4, theta 0.5, leaf size 10): 0.19M cell-cell and 1.04M cell-body
+    far pairs, 0.08M node and 0.07M node-body near pairs; p99 force error 1.6e-2 in 0.66 s
+    against the same-level walk's (:func:`mutual_walk`) 2.7e-2 in 1.49 s. Every list reports
     what it requested; a list is never silently truncated (``overflow``)."""
     leaves = tree_layout(layout.n, leaf_size)  # the near field's leaves
     n_leaves, block = leaves.nodes(leaves.depth), leaves.leaf_slots

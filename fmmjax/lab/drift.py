@@ -140,7 +140,6 @@ def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):
     (5)). With the phantom walk a far pair is (leaf, node) and near pairs are (leaf, leaf); with
     the mutual walk (:func:`fmmjax.walks.dual_walk`) both are pairs of nodes of any level."""
     from .. import solver
-    from ..kernels import get_kernel
     from ..tree import tree_layout
     from ..walks import WalkCapacity
 
@@ -151,15 +150,17 @@ def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):
     # room for everything (the mutual walk's pairs may also join nodes below the leaves)
     room = n_leaves if walk == "phantom" else 4 * n_leaves
     capacity = WalkCapacity(room, room, 2 * room)
-    kernel = get_kernel("symmetric", 1)  # the walk needs no moments; p = 1 builds the fewest
 
     @jax.jit
     def counts(x, m, h, theta):  # one compiled walk for every theta (theta is traced)
-        tree, layout = solver.walk_tree(x, m, h, walk=walk, kernel=kernel, leaf_size=leaf_size)
+        tree, layout = solver.walk_tree(x, m, h, walk=walk, kernel=None, leaf_size=leaf_size)
         lists = solver.interaction_lists(tree, layout, theta, walk, capacity,
                                          leaf_size=leaf_size)
-        valid = lists.far_valid if walk == "mutual" else jnp.concatenate(lists.far_valid)
-        return jnp.sum(valid), jnp.sum(lists.near_valid), lists.overflow
+        if walk == "mutual":  # cell-cell and cell-body far pairs, node and node-body near pairs
+            return (jnp.sum(lists.far_valid) + jnp.sum(lists.far_body_valid),
+                    jnp.sum(lists.near_valid) + jnp.sum(lists.near_body_valid), lists.overflow)
+        return (jnp.sum(jnp.concatenate(lists.far_valid)), jnp.sum(lists.near_valid),
+                lists.overflow)
 
     rows = []
     for th in thetas:
