@@ -1,0 +1,17 @@
+"""PHANTOM in and out: dumps (:mod:`fmmjax.io.phantom`, through sarracen) and ``.ev`` files
+(:mod:`fmmjax.io.ev`), so that a PHANTOM star can be run by fmmjax and the runs compared.
+
+- :func:`read_phantom` a dump -> :class:`fmmjax.scenes.Scene`; :func:`write_phantom` particle
+  arrays -> a dump that sarracen (and PHANTOM) read;
+- :func:`read_ev`, :func:`write_ev` PHANTOM's ``.ev`` text files (:data:`EV_COLUMNS`);
+  :func:`ev_table_from_diagnostics` maps :func:`fmmjax.integrator.simulate`'s diagnostics to them;
+- ``python -m fmmjax compare A.ev B.ev ...`` draws them on one figure (:mod:`fmmjax.lab.compare`).
+
+The dump functions need the ``phantom`` extra (``pip install "fmmjax[phantom]"``: sarracen and
+scikit-learn), imported only when they are called.
+"""
+from .ev import EV_COLUMNS, ev_table_from_diagnostics, read_ev, write_ev
+from .phantom import read_phantom, write_phantom
+
+__all__ = ["read_phantom", "write_phantom", "read_ev", "write_ev", "ev_table_from_diagnostics",
+           "EV_COLUMNS"]
