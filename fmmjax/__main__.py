@@ -4,6 +4,7 @@
   drift                 the drift experiments of sections 5-6 (README's main job)
   pairs                 the pair results of sections 3-4 as tables
   stability             the stability suite's report table
+  compare A.ev B.ev ... PHANTOM's and fmmjax's .ev files on one figure (drift, |P|, |L|, dE/E)
   bench NAME            a benchmark table; NAME in gravity, stages, momentum, step, batch,
                         derivatives
 """
@@ -13,7 +14,7 @@ import importlib
 import sys
 
 COMMANDS = {"drift": "fmmjax.lab.drift_report", "pairs": "fmmjax.lab.pair_report",
-            "stability": "fmmjax.lab.stability"}
+            "stability": "fmmjax.lab.stability", "compare": "fmmjax.lab.compare"}
 BENCHMARKS = {name: f"fmmjax.bench.{name}"
               for name in ("gravity", "stages", "momentum", "step", "batch", "derivatives")}
 

@@ -1,6 +1,6 @@
 """fmmjax.io against a real PHANTOM run (tests/data/phantom, see its README): dumps read through
 sarracen into Scenes, written back and read again; .ev files read and written in PHANTOM's
-layout."""
+layout; ``python -m fmmjax compare`` on the real .ev and an fmmjax one."""
 import math
 from pathlib import Path
 
@@ -11,9 +11,11 @@ import sarracen
 
 import fmmjax.io as fio
 from fmmjax import sph
+from fmmjax.__main__ import main as cli_main
 from fmmjax.integrator import DIAGNOSTIC_NAMES
 from fmmjax.io import ev as ev_module
 from fmmjax.io import phantom as phantom_module
+from fmmjax.lab import compare
 
 jax.config.update("jax_enable_x64", True)  # as conftest: the h comparison needs float64
 
@@ -369,3 +371,66 @@ def test_ev_table_from_diagnostics(tmp_path):
         fio.ev_table_from_diagnostics(given, rho=rho)
     with pytest.raises(ValueError, match="rho must be"):
         fio.ev_table_from_diagnostics(bare, masses=m, rho=rho[:, :5])
+
+
+# --- python -m fmmjax compare ---------------------------------------------------------------------
+
+def _fmmjax_like_ev(path, drift=1e-3):
+    """A run whose centre of mass moves by ``drift`` per unit time along x and whose energy
+    loses 1e-4 of itself per unit time."""
+    t = np.linspace(0.0, 40.0, 17)
+    etot = -0.05 * (1 - 1e-4 * t)
+    fio.write_ev(path, dict(time=t, etot=etot, epot=etot, totmom=1e-9 * t, angtot=1e-8 * t,
+                            xcom=0.5 + drift * t, ycom=np.full_like(t, -0.25),
+                            zcom=np.zeros_like(t)))
+    return t, etot
+
+
+def _printed_rows(out):
+    rows = {}
+    for line in out.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 6 and cells[0] not in ("file", "---"):
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
+def test_compare_main_draws_and_tabulates(tmp_path, capsys):
+    t, etot = _fmmjax_like_ev(tmp_path / "fmm.ev")
+    png = tmp_path / "cmp.png"
+    rc = compare.main([str(EVFILE), str(tmp_path / "fmm.ev"), "--out", str(png),
+                       "--labels", "phantom", "fmmjax"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    rows = _printed_rows(out)
+    assert set(rows) == {"phantom", "fmmjax"}
+    real = fio.read_ev(EVFILE)
+    com = np.stack([real[c] for c in ("xcom", "ycom", "zcom")], 1)
+    want = {"phantom": (len(real["time"]), real["time"][-1], np.linalg.norm(com[-1] - com[0]),
+                        real["totmom"].max(),
+                        np.max(np.abs(real["etot"] - real["etot"][0]) / abs(real["etot"][0]))),
+            "fmmjax": (len(t), t[-1], 1e-3 * t[-1], 1e-9 * t[-1], 1e-4 * t[-1])}
+    for label, (n, t_end, disp, mom, de) in want.items():
+        cells = rows[label]
+        assert int(cells[0]) == n and float(cells[1]) == pytest.approx(t_end, rel=1e-3)
+        for cell, value in zip(cells[2:], (disp, mom, de)):
+            assert float(cell) == pytest.approx(value, rel=2e-3), (label, cells)
+
+
+def test_compare_through_the_cli_and_its_errors(tmp_path, capsys, monkeypatch):
+    _fmmjax_like_ev(tmp_path / "a.ev")
+    monkeypatch.chdir(tmp_path)
+    assert cli_main(["compare", "a.ev", str(EVFILE)]) == 0  # default --out compare.png
+    assert (tmp_path / "compare.png").stat().st_size > 0
+    assert "| a.ev |" in capsys.readouterr().out
+    assert compare.main(["missing.ev"]) == 2
+    assert "missing.ev" in capsys.readouterr().err
+    (tmp_path / "few.ev").write_text(ev_module.format_ev_header(["time", "ekin"]) +
+                                     "\n  0.0E+00  1.0E+00\n")
+    assert compare.main(["few.ev"]) == 2
+    assert "etot" in capsys.readouterr().err
+    assert compare.main(["a.ev", "--out", str(tmp_path / "no" / "f.png")]) == 2
+    with pytest.raises(SystemExit) as exit_info:
+        compare.main(["a.ev", "--labels", "one", "two"])
+    assert exit_info.value.code == 2
