@@ -21,8 +21,12 @@ and :func:`simulate_batch` redoes the whole chunk from its saved start with more
 (:meth:`RunConfig.grown`). Nothing is truncated or clamped silently.
 
 Diagnostics per step (:data:`DIAGNOSTIC_NAMES`): t, dt, centre of mass and its velocity, total
-momentum, the net force sum_i m_i a_i (the paper's f), kinetic, thermal (barotropic:
-sum m K rho^(gamma-1) / (gamma - 1)) and potential (1/2 sum m Phi) energy.
+momentum sum m v, angular momentum sum m x cross v (about the origin), the net force
+sum_i m_i a_i (the paper's f) and its gravity part alone (SPH forces cancel pairwise, so the
+two differ by the hydro round-off), kinetic, thermal (barotropic: sum m K rho^(gamma-1) /
+(gamma - 1)) and potential (1/2 sum m Phi) energy, the largest and the mean density (0 for
+scenes without hydro), and the number of SPH neighbour searches the step made (0 when the
+lists kept from the previous step served, :class:`fmmjax.sph.NeighbourCache`).
 """
 from __future__ import annotations
 
@@ -38,6 +42,7 @@ import numpy as np
 from . import sph
 from .capacity import CapacityCache, Problems
 from .kernels import Kernel, get_kernel
+from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity
 from .scenes import Scene
 from .solver import DEFAULT_CAPACITY, tree_gravity
 from .validation import (check_options, check_scene, check_step_factors, check_t_end,
@@ -49,8 +54,9 @@ __all__ = ["RunConfig", "State", "Derivs", "DIAGNOSTIC_NAMES", "derivatives", "i
            "batch_mesh", "batched_programs", "stack_scenes", "LEARNED_RUN_CONFIGS",
            "BATCHED_PROGRAMS"]
 
-DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "net_force", "e_kin",
-                    "e_therm", "e_pot")
+DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "angular_momentum",
+                    "net_force", "net_force_gravity", "e_kin", "e_therm", "e_pot", "rho_max",
+                    "rho_mean", "neighbour_searches")
 C_COUR = 0.3
 C_FORCE = 0.25
 
@@ -66,7 +72,7 @@ class RunConfig:
     leaf_size: int = 10
     mac: str = "source"
     gravity_capacity: WalkCapacity = DEFAULT_CAPACITY["mutual"]
-    neighbour_capacity: WalkCapacity = sph.DEFAULT_NEIGHBOUR_CAPACITY
+    neighbour_capacity: NeighbourCapacity = DEFAULT_NEIGHBOUR_CAPACITY
     search_factor: float = 1.3
     c_cour: float = C_COUR
     c_force: float = C_FORCE
@@ -86,7 +92,10 @@ class RunConfig:
 
 class State(NamedTuple):
     """Particle state after a completed step: time, positions, velocities, smoothing lengths
-    (or softening lengths for gravity-only scenes), accelerations and the next step."""
+    (or softening lengths for gravity-only scenes), accelerations and the next step; for hydro
+    scenes the SPH neighbour lists kept for the next step (:class:`fmmjax.sph.NeighbourCache`;
+    None until a step made them, and replaced by an empty cache when its capacity differs from
+    the run configuration's)."""
 
     t: jax.Array
     x: jax.Array
@@ -94,6 +103,7 @@ class State(NamedTuple):
     h: jax.Array
     acc: jax.Array
     dt: jax.Array
+    neighbours: sph.NeighbourCache | None = None
 
 
 class Derivs(NamedTuple):
@@ -104,10 +114,25 @@ class Derivs(NamedTuple):
     rho: jax.Array
     vsig: jax.Array
     problems: Problems
+    neighbours: sph.NeighbourCache | None = None
+    searches: jax.Array | None = None
 
 
-def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig) -> Derivs:
-    """All accelerations at positions x (N, 3) with velocities v (for the viscosity)."""
+def _usable_cache(cache, n: int, cfg: RunConfig, dtype):
+    """``cache`` if it fits the configuration's capacity and leaf size, else an empty one."""
+    k = cfg.neighbour_capacity.per_particle
+    if cache is not None and cache.index.shape[-1] == k:
+        from .tree import tree_layout
+        if cache.perm.shape[-1] == tree_layout(n, cfg.leaf_size).n_pad:
+            return cache
+    return sph.empty_neighbour_cache(n, cfg.leaf_size, cfg.neighbour_capacity, dtype)
+
+
+def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
+                neighbours: sph.NeighbourCache | None = None) -> Derivs:
+    """All accelerations at positions x (N, 3) with velocities v (for the viscosity).
+    ``neighbours``: the SPH neighbour lists of the previous evaluation (reused while exact,
+    :func:`fmmjax.sph.sph_forces_cached`); the updated lists are returned in the Derivs."""
     dtype = x.dtype
     n = x.shape[0]
     acc = jnp.zeros((n, 3), dtype)
@@ -115,16 +140,18 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig) -> Der
     vsig = jnp.zeros((n,), dtype)
     nb_bad = jnp.zeros((), bool)
     h_bad = jnp.zeros((), bool)
-    if cfg.hydro:
-        dens = sph.density_on_tree(x, m, h, cfg.search_factor, params.h_fact,
-                                   leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity)
-        rho, h = dens.density.rho, dens.density.h
-        hydro = sph.hydro_on_tree(x, v, m, rho, h, dens.density.omega, params,
-                                  leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity)
-        acc = acc + hydro.acc
-        vsig = hydro.vsig
-        nb_bad = dens.overflow | hydro.overflow
-        h_bad = ~(dens.density.converged & dens.density.list_ok)
+    searches = jnp.zeros((), jnp.int32)
+    if cfg.hydro:  # one tree and one neighbour list serve density, h and the hydro forces
+        neighbours = _usable_cache(neighbours, n, cfg, dtype)
+        f, neighbours = sph.sph_forces_cached(x, v, m, h, params, cfg.search_factor, neighbours,
+                                              leaf_size=cfg.leaf_size,
+                                              capacity=cfg.neighbour_capacity)
+        searches = f.searches
+        rho, h = f.rho, f.h
+        acc = acc + f.acc
+        vsig = f.vsig
+        nb_bad = f.overflow
+        h_bad = ~(f.converged & f.list_ok)
     acc_g = jnp.zeros((n, 3), dtype)
     phi = jnp.zeros((n,), dtype)
     g_bad = jnp.zeros((), bool)
@@ -133,7 +160,8 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig) -> Der
                                             leaf_size=cfg.leaf_size,
                                             capacity=cfg.gravity_capacity, mac=cfg.mac)
         acc = acc + acc_g
-    return Derivs(acc, acc_g, phi, h, rho, vsig, Problems(g_bad, nb_bad, h_bad))
+    return Derivs(acc, acc_g, phi, h, rho, vsig, Problems(g_bad, nb_bad, h_bad),
+                  neighbours if cfg.hydro else None, searches)
 
 
 def _next_dt(d: Derivs, cfg: RunConfig):
@@ -148,9 +176,15 @@ def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool):
     mtot = jnp.sum(m)
     e_therm = (jnp.sum(m * params.K * d.rho ** (params.gamma - 1.0)) / (params.gamma - 1.0)
                if hydro else jnp.zeros((), x.dtype))
+    zero = jnp.zeros((), x.dtype)
     return dict(t=t, dt=dt, com=m @ x / mtot, com_velocity=m @ v / mtot, momentum=m @ v,
-                net_force=m @ d.acc, e_kin=0.5 * jnp.sum(m * jnp.sum(v * v, axis=1)),
-                e_therm=e_therm, e_pot=0.5 * jnp.sum(m * d.phi))
+                angular_momentum=jnp.sum(m[:, None] * jnp.cross(x, v), axis=0),
+                net_force=m @ d.acc, net_force_gravity=m @ d.acc_gravity,
+                e_kin=0.5 * jnp.sum(m * jnp.sum(v * v, axis=1)),
+                e_therm=e_therm, e_pot=0.5 * jnp.sum(m * d.phi),
+                rho_max=jnp.max(d.rho) if hydro else zero,
+                rho_mean=jnp.mean(d.rho) if hydro else zero,
+                neighbour_searches=d.searches)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -159,7 +193,7 @@ def initial_state(x, v, m, h, theta, params, cfg: RunConfig):
     d = derivatives(x, v, m, h, theta, params, cfg)
     dt = _next_dt(d, cfg)
     t0 = jnp.zeros((), x.dtype)
-    return State(t0, x, v, d.h, d.acc, dt), _diagnostics(t0, dt, x, v, m, d, params,
+    return State(t0, x, v, d.h, d.acc, dt, d.neighbours), _diagnostics(t0, dt, x, v, m, d, params,
                                                          cfg.hydro), d.problems
 
 
@@ -175,14 +209,17 @@ def run_chunk(state: State, m, theta, params, damping, t_end, *, cfg: RunConfig,
         v_half = st.v + 0.5 * dt * st.acc
         x_new = st.x + dt * v_half
         v_pred = v_half + 0.5 * dt * st.acc
-        d = derivatives(x_new, v_pred, m, st.h, theta, params, cfg)
+        d = derivatives(x_new, v_pred, m, st.h, theta, params, cfg, st.neighbours)
         v_new = (v_half + 0.5 * dt * d.acc) * jnp.exp(-damping * dt)
         active = dt > 0
-        new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg))
+        new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg), d.neighbours)
         new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, st)
         diag = _diagnostics(new.t, dt, new.x, new.v, m, d, params, cfg.hydro)
         return (new, bad.merge(d.problems, where=active)), diag
 
+    if cfg.hydro:  # a cache of another capacity (a redo with more room) is dropped
+        state = state._replace(neighbours=_usable_cache(state.neighbours, state.x.shape[-2],
+                                                        cfg, state.x.dtype))
     (final, bad), diags = jax.lax.scan(step, (state, Problems.none()), None, length=steps)
     return final, diags, bad
 
@@ -242,12 +279,31 @@ def _check_run(scenes, t_end, theta, c_cour, c_force, options) -> None:
     check_options(**options)
 
 
+def _state_arrays(state: State) -> dict:
+    """The State as flat named arrays (the neighbour cache's fields as neighbours_<field>)."""
+    out = {f: np.asarray(getattr(state, f)) for f in State._fields if f != "neighbours"}
+    if state.neighbours is not None:
+        out.update({f"neighbours_{f}": np.asarray(getattr(state.neighbours, f))
+                    for f in sph.NeighbourCache._fields})
+    return out
+
+
+def _state_from_arrays(get, has) -> State:
+    """Inverse of :func:`_state_arrays` (``get(name)`` an array, ``has(name)`` a bool)."""
+    cache = None
+    if has("neighbours_perm"):
+        cache = sph.NeighbourCache(*(jnp.asarray(get(f"neighbours_{f}"))
+                                     for f in sph.NeighbourCache._fields))
+    return State(*(jnp.asarray(get(f)) for f in State._fields if f != "neighbours"),
+                 neighbours=cache)
+
+
 def _save_checkpoint(path, state: State, diags) -> None:
     """Write state and per-member diagnostics to ``path`` atomically (a temporary file, then a
     rename), so an interrupted write never leaves a file that cannot be resumed."""
     path = os.fspath(path)
     tmp = path + ".tmp.npz"  # np.savez keeps a name that ends in .npz as it is
-    np.savez(tmp, **{f"state_{f}": np.asarray(getattr(state, f)) for f in State._fields},
+    np.savez(tmp, **{f"state_{k}": a for k, a in _state_arrays(state).items()},
              **{f"diag_{k}_{i}": d[k] for i, d in enumerate(diags) for k in d})
     os.replace(tmp, path)
 
@@ -290,7 +346,8 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
     cfg = learned_config(start_cfg, n)
     if checkpoint is not None and os.path.exists(checkpoint):
         saved = np.load(checkpoint, allow_pickle=False)
-        state = State(*(jnp.asarray(saved[f"state_{f}"]) for f in State._fields))
+        state = _state_from_arrays(lambda k: saved[f"state_{k}"],
+                                   lambda k: f"state_{k}" in saved.files)
         if check_state is not None:
             state = check_state(state)
         diags = [{k: saved[f"diag_{k}_{i}"] for k in DIAGNOSTIC_NAMES} for i in range(n_members)]

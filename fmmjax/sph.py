@@ -23,10 +23,12 @@ artificial viscosity of PHANTOM with signal speed v_sig = alpha c_s + beta |v_ij
 
 Every pair term is antisymmetric in (i, j), so SPH forces alone conserve momentum to round-off.
 
-Neighbours come from the same kd-tree: the leaf pairs whose particles can lie within 2 h of each
-other are the near list of the mutual walk at theta = 1 built with the search radii h_search
-(test (5) with R_kern = 2). A neighbour list is valid only while every solved h_i <= h_search_i;
-``density`` reports it, and the caller redoes the search with larger radii -- never silently.
+Neighbours come from the kd-tree as per-particle lists (:mod:`fmmjax.neighbours`): every j
+with r_ij < 2 max(hs_i, hs_j) for search radii hs >= h, built once per evaluation and reused
+by every Newton iteration (distances cached) and by the forces; the equation of state and the
+sound speed are evaluated per particle. A list is valid only while every solved h_i <= hs_i;
+the result reports it, and the search is redone with larger radii -- never silently
+(:func:`sph_forces` inside the call, :func:`density` by a retry).
 """
 from __future__ import annotations
 
@@ -36,16 +38,16 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .tree import DEFAULT_LEAF_SIZE, build_tree, from_slots, to_slots, tree_layout
+from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity, NeighbourList, neighbour_lists
+from .tree import DEFAULT_LEAF_SIZE, from_slots, to_slots
 from .validation import check_density_inputs, check_hydro_inputs, check_options
-from .walks import WalkCapacity, mutual_walk
 
-__all__ = ["H_FACT", "SPHParams", "DensityResult", "TreeDensity", "TreeHydro", "kernel_w",
-           "kernel_dw", "neighbour_pairs", "solve_density", "hydro_pair_accelerations",
-           "density_on_tree", "hydro_on_tree", "density", "hydro_accelerations", "sound_speed",
-           "pressure", "DEFAULT_NEIGHBOUR_CAPACITY"]
-
-DEFAULT_NEIGHBOUR_CAPACITY = WalkCapacity(64, 64, 128)  # near leaf pairs per leaf etc.
+__all__ = ["H_FACT", "SPHParams", "DensityResult", "TreeDensity", "TreeHydro", "SPHForces",
+           "kernel_w", "kernel_dw", "neighbour_distances", "solve_density",
+           "hydro_list_accelerations", "density_on_tree", "hydro_on_tree", "sph_forces",
+           "sph_forces_cached", "NeighbourCache", "empty_neighbour_cache",
+           "density", "hydro_accelerations", "sound_speed", "pressure",
+           "DEFAULT_NEIGHBOUR_CAPACITY"]
 
 H_FACT = 1.2
 
@@ -82,54 +84,25 @@ def sound_speed(rho, params: SPHParams):
     return jnp.sqrt(params.gamma * params.K * rho ** (params.gamma - 1.0))
 
 
-def neighbour_pairs(tree, layout, capacity: WalkCapacity):
-    """Leaf pairs (P, 2) (each unordered pair once, a == b for a leaf with itself), validity
-    (P,), and the overflow flag/need of the list: the mutual walk at theta = 1, whose near list
-    holds exactly the leaf pairs that fail r > s_a + s_b + 2 max(h_max^a, h_max^b)."""
-    lists = mutual_walk(tree, layout, 1.0, capacity)
-    return lists.near, lists.near_valid, lists.needed, lists.overflow
-
-
-def _pair_blocks(pairs, valid, x, leaf_slots):
-    """Slot indices (P, S) of both leaves of each pair and the separations (3 x (P, S, S)),
-    dx = x_a[i] - x_b[j], with the radius r (P, S, S)."""
-    s = leaf_slots
-    a, b = pairs[:, 0], pairs[:, 1]
-    idx_a = a[:, None] * s + jnp.arange(s)[None, :]
-    idx_b = b[:, None] * s + jnp.arange(s)[None, :]
-    xa, xb = x[idx_a], x[idx_b]
-    dxs = [xa[:, :, None, k] - xb[:, None, :, k] for k in range(3)]
-    r = jnp.sqrt(dxs[0] ** 2 + dxs[1] ** 2 + dxs[2] ** 2)
-    return idx_a, idx_b, dxs, r
-
-
-def _density_sums(h, x, m, slot_valid, pairs, pair_valid, leaf_slots):
-    """Per slot: rho(h) = sum_j m_j W(r_ij, h_i) and its h-derivative sum_j m_j dW/dh."""
-    idx_a, idx_b, _, r = _pair_blocks(pairs, pair_valid, x, leaf_slots)
-    same = (pairs[:, 0] == pairs[:, 1])[:, None, None]
-    mb = jnp.where(slot_valid[idx_b] & pair_valid[:, None], m[idx_b], 0.0)
-    ma = jnp.where(slot_valid[idx_a] & pair_valid[:, None], m[idx_a], 0.0)
-
-    def side(h_recv, r, m_src):
-        # W and dW/dh = -(3 w + q w') / (pi h^4) for receiver smoothing lengths h_recv
-        q = r / h_recv
-        w, dw = kernel_w(q), kernel_dw(q)
-        rho = m_src * w / (jnp.pi * h_recv**3)
-        drho = -m_src * (3.0 * w + q * dw) / (jnp.pi * h_recv**4)
-        return rho, drho
-
-    ha = h[idx_a][:, :, None]
-    hb = h[idx_b][:, None, :]
-    rho_a, drho_a = side(ha, r, mb[:, None, :])
-    rho_b, drho_b = side(hb, r, ma[:, :, None])
-    # a self pair holds both orders of every particle pair and the i = j term once
-    other = ~same
-    rho_b = jnp.where(other, rho_b, 0.0)
-    drho_b = jnp.where(other, drho_b, 0.0)
-    n = x.shape[0]
-    rho = jnp.zeros((n,), x.dtype).at[idx_a].add(rho_a.sum(2)).at[idx_b].add(rho_b.sum(1))
-    drho = jnp.zeros((n,), x.dtype).at[idx_a].add(drho_a.sum(2)).at[idx_b].add(drho_b.sum(1))
+def _density_sums(h, r, m_neighbours, m_self):
+    """Per slot: rho(h) = sum_j m_j W(r_ij, h_i) (self term m_i W(0, h_i) included) and its
+    h-derivative sum_j m_j dW/dh with dW/dh = -(3 w + q w') / (pi h^4), from the cached
+    neighbour distances r (n_pad, K) and masses (n_pad, K) (0 for unused entries)."""
+    hh = h[:, None]
+    q = r / hh
+    w, dw = kernel_w(q), kernel_dw(q)
+    rho = (m_self + jnp.sum(m_neighbours * w, axis=1)) / (jnp.pi * h**3)
+    drho = -(3.0 * m_self + jnp.sum(m_neighbours * (3.0 * w + q * dw), axis=1)) / (jnp.pi * h**4)
     return rho, drho
+
+
+def neighbour_distances(x, m, lists: NeighbourList):
+    """The distances r (n_pad, K) to each listed neighbour and its mass (n_pad, K), 0 for
+    unused entries: computed once per neighbour list, reused by every Newton iteration."""
+    idx = lists.index
+    d = x[:, None, :] - x[idx]
+    r = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    return jnp.where(lists.valid, r, 0.0), jnp.where(lists.valid, m[idx], 0.0)
 
 
 class DensityResult(NamedTuple):
@@ -144,19 +117,23 @@ class DensityResult(NamedTuple):
     iterations: jax.Array
 
 
-def solve_density(x, m, slot_valid, h_guess, h_search, pairs, pair_valid, leaf_slots,
-                  h_fact=H_FACT, tol=1e-6, max_iter=50):
-    """Newton-Raphson for h_i and rho_i on fixed neighbour pairs (per slot arrays).
+def solve_density(x, m, slot_valid, h_guess, h_search, lists: NeighbourList, h_fact=H_FACT,
+                  tol=1e-6, max_iter=50):
+    """Newton-Raphson for h_i and rho_i (eq. 40) on fixed neighbour lists (per slot arrays).
 
     f(h) = rho_sum(h) - m (h_fact/h)^3, f' = drho_sum/dh + 3 m h_fact^3 / h^4 (the fixed-point step
     h_fact (m/rho_sum)^(1/3) where f' <= 0); a step is limited to a factor in [0.8, 1.2] (PHANTOM's
-    safeguard); the iteration stops early once an h leaves its search radius and stops when |dh| / h < tol for every real
-    particle. Padding slots keep h = 1 and rho = 1."""
+    safeguard); the iteration stops early once an h leaves its search radius and stops when
+    |dh| / h < tol for every real particle. The distances to the listed neighbours are computed
+    once (:func:`neighbour_distances`); an iteration is one elementwise pass over (n_pad, K).
+    Padding slots keep h = 1 and rho = 1."""
     mm = jnp.where(slot_valid, m, 1.0)
+    m_self = jnp.where(slot_valid, m, 0.0)
+    r, m_nb = neighbour_distances(x, m, lists)
 
     def step(state):
         h, _, it, _ = state
-        rho, drho = _density_sums(h, x, m, slot_valid, pairs, pair_valid, leaf_slots)
+        rho, drho = _density_sums(h, r, m_nb, m_self)
         f = rho - mm * (h_fact / h) ** 3
         df = drho + 3.0 * mm * h_fact**3 / h**4
         # Newton where f' > 0 (always so near the root); where f' <= 0 (a guess far too large
@@ -181,7 +158,7 @@ def solve_density(x, m, slot_valid, h_guess, h_search, pairs, pair_valid, leaf_s
     init = (h0, jnp.asarray(jnp.inf, x.dtype), jnp.asarray(0, jnp.int32),
             jnp.zeros((), bool))
     h, change, iterations, _ = jax.lax.while_loop(cond, step, init)
-    rho, drho = _density_sums(h, x, m, slot_valid, pairs, pair_valid, leaf_slots)
+    rho, drho = _density_sums(h, r, m_nb, m_self)
     rho = jnp.where(slot_valid, rho, 1.0)
     # dh/drho = -h / (3 rho) for h = h_fact (m/rho)^(1/3)
     omega = 1.0 + h / (3.0 * rho) * drho
@@ -190,52 +167,51 @@ def solve_density(x, m, slot_valid, h_guess, h_search, pairs, pair_valid, leaf_s
                          iterations)
 
 
-def hydro_pair_accelerations(x, v, m, slot_valid, rho, h, omega, pairs, pair_valid, leaf_slots,
+def _hydro_side(p, q, omega, rho, dw):
+    """One particle's half of a pair's pressure + viscosity coefficient,
+    (P + q) / (Omega rho^2) dW/dr: the same arithmetic for the row's particle and for the
+    neighbour, so a pair's coefficient is bitwise the same in both particles' rows."""
+    return (p + q) / (omega * rho**2) * dw
+
+
+def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: NeighbourList,
                              params: SPHParams):
-    """Pressure + viscosity accelerations (n_slots, 3) and the signal speed max_j v_sig,ij per
-    slot (n_slots,), each leaf pair once and applied +-."""
-    idx_a, idx_b, dxs, r = _pair_blocks(pairs, pair_valid, x, leaf_slots)
-    same = (pairs[:, 0] == pairs[:, 1])[:, None, None]
-    diag = jnp.eye(leaf_slots, dtype=bool)[None]
-    live = (slot_valid[idx_a][:, :, None] & slot_valid[idx_b][:, None, :]
-            & pair_valid[:, None, None] & ~(same & diag) & (r > 0))
+    """Pressure + viscosity accelerations (n_pad, 3) and signal speeds max_j v_sig,ij (n_pad,)
+    per slot, gathered receiver by receiver over the neighbour lists (every pair is evaluated
+    in both particles' rows from bitwise-identical operands, so a_ij m_i = -a_ji m_j up to the
+    rounding of the row sums). The equation of state and the sound speed are evaluated per
+    particle and gathered."""
+    idx, ok = lists.index, lists.valid
+    p_all, c_all = pressure(rho, params), sound_speed(rho, params)
+    dxs = [x[:, None, k] - x[idx, k] for k in range(3)]
+    r = jnp.sqrt(dxs[0] ** 2 + dxs[1] ** 2 + dxs[2] ** 2)
+    live = ok & (r > 0)
     ra = jnp.where(live, r, 1.0)
-    ha, hb = h[idx_a][:, :, None], h[idx_b][:, None, :]
-    rho_a, rho_b = rho[idx_a][:, :, None], rho[idx_b][:, None, :]
-    om_a, om_b = omega[idx_a][:, :, None], omega[idx_b][:, None, :]
-    p_a, p_b = pressure(rho_a, params), pressure(rho_b, params)
-    c_a, c_b = sound_speed(rho_a, params), sound_speed(rho_b, params)
-    va, vb = v[idx_a], v[idx_b]
-    dvs = [va[:, :, None, k] - vb[:, None, :, k] for k in range(3)]
+    dvs = [v[:, None, k] - v[idx, k] for k in range(3)]
     vr = (dvs[0] * dxs[0] + dvs[1] * dxs[1] + dvs[2] * dxs[2]) / ra  # v_ij . r_hat
     approaching = vr < 0
-    vsig_a = params.alpha_av * c_a + params.beta_av * jnp.abs(vr)
-    vsig_b = params.alpha_av * c_b + params.beta_av * jnp.abs(vr)
-    q_a = jnp.where(approaching, -0.5 * rho_a * vsig_a * vr, 0.0)
-    q_b = jnp.where(approaching, -0.5 * rho_b * vsig_b * vr, 0.0)
-    dw_a = kernel_dw(ra / ha) / (jnp.pi * ha**4)
-    dw_b = kernel_dw(ra / hb) / (jnp.pi * hb**4)
-    coeff = ((p_a + q_a) / (om_a * rho_a**2) * dw_a + (p_b + q_b) / (om_b * rho_b**2) * dw_b)
-    coeff = jnp.where(live, coeff / ra, 0.0)  # times r_ij gives the gradient direction
-    mb = m[idx_b][:, None, :]
-    ma = jnp.where(same, 0.0, m[idx_a][:, :, None])  # a self pair holds both directions
-    n = x.shape[0]
-    acc = jnp.zeros((n, 3), x.dtype)
-    acc = acc.at[idx_a].add(jnp.stack([-jnp.sum(mb * coeff * d, axis=2) for d in dxs], -1))
-    acc = acc.at[idx_b].add(jnp.stack([jnp.sum(ma * coeff * d, axis=1) for d in dxs], -1))
-    # signal speed for the Courant condition (39): max over neighbours within 2h, both sides
-    within_a = live & (r < 2.0 * ha)
-    within_b = live & (r < 2.0 * hb)
-    vs_a = jnp.max(jnp.where(within_a, vsig_a, 0.0), axis=2)
-    vs_b = jnp.max(jnp.where(within_b, vsig_b, 0.0), axis=1)
-    vsig = jnp.zeros((n,), x.dtype).at[idx_a].max(vs_a).at[idx_b].max(vs_b)
-    vsig = jnp.maximum(vsig, sound_speed(rho, params))
-    return acc, vsig
+
+    def side(p, c, rho_, om, hh):
+        vsig = params.alpha_av * c + params.beta_av * jnp.abs(vr)
+        q = jnp.where(approaching, -0.5 * rho_ * vsig * vr, 0.0)
+        dw = kernel_dw(ra / hh) / (jnp.pi * hh**4)
+        return _hydro_side(p, q, om, rho_, dw), vsig
+
+    mine, vsig_i = side(p_all[:, None], c_all[:, None], rho[:, None], omega[:, None],
+                        h[:, None])
+    theirs, _ = side(p_all[idx], c_all[idx], rho[idx], omega[idx], h[idx])
+    coeff = jnp.where(live, (mine + theirs) / ra, 0.0)  # times r_ij gives the gradient
+    mj = m[idx]
+    acc = jnp.stack([-jnp.sum(mj * coeff * d, axis=1) for d in dxs], -1)
+    # signal speed for the Courant condition (39): max over the neighbours within 2 h_i
+    vsig = jnp.max(jnp.where(live & (r < 2.0 * h[:, None]), vsig_i, 0.0), axis=1)
+    vsig = jnp.maximum(vsig, c_all)
+    return jnp.where(slot_valid[:, None], acc, 0.0), vsig
 
 
 class TreeDensity(NamedTuple):
     """What :func:`density_on_tree` returns: the :class:`DensityResult` in particle order
-    (rho, h, omega (N,), converged, list_ok, iterations), and the neighbour list's needed (3,)
+    (rho, h, omega (N,), converged, list_ok, iterations), and the neighbour lists' needed (6,)
     and overflow. Unless converged & list_ok & ~overflow, the result is incomplete and must be
     redone."""
 
@@ -244,30 +220,39 @@ class TreeDensity(NamedTuple):
     overflow: jax.Array
 
 
+def _density_attempt(positions, masses, h_start, h_search, h_fact, leaf_size, capacity):
+    """Tree and neighbour lists for the search radii h_search (N,), then the h solve from
+    h_start: (tree, lists, slot positions, slot masses, DensityResult in slot order)."""
+    tree, lists = neighbour_lists(positions, masses, h_search, leaf_size=leaf_size,
+                                  capacity=capacity)
+    x, m = to_slots(positions, tree), to_slots(masses, tree)
+    res = solve_density(x, m, tree.valid, to_slots(h_start, tree, 1.0),
+                        to_slots(h_search, tree, 1.0), lists, h_fact=h_fact)
+    return tree, lists, x, m, res
+
+
+def _in_particle_order(res: DensityResult, tree, n: int) -> DensityResult:
+    return res._replace(rho=from_slots(res.rho, tree, n), h=from_slots(res.h, tree, n),
+                        omega=from_slots(res.omega, tree, n))
+
+
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity"))
 def density_on_tree(positions, masses, h_guess, search_factor, h_fact, *, leaf_size: int,
-                    capacity: WalkCapacity) -> TreeDensity:
+                    capacity: NeighbourCapacity) -> TreeDensity:
     """Density and h (eq. 40) with fixed capacities, for use inside a caller's ``jit``/``scan``:
-    builds the tree with search radii h_search = search_factor * h_guess, takes the neighbour
-    leaf pairs (:func:`neighbour_pairs`) and solves h and rho on them (:func:`solve_density`).
-    positions (N, 3), masses (N,), h_guess (N,). Nothing is validated or retried here
-    (:func:`density` does both); the caller checks the flags of the :class:`TreeDensity`."""
-    n = positions.shape[0]
-    layout = tree_layout(n, leaf_size)
-    h_search = h_guess * search_factor
-    tree = build_tree(positions, masses, h_search, leaf_size=leaf_size)
-    pairs, pair_valid, needed, overflow = neighbour_pairs(tree, layout, capacity)
-    x, m = to_slots(positions, tree), to_slots(masses, tree)
-    res = solve_density(x, m, tree.valid, to_slots(h_guess, tree, 1.0),
-                        to_slots(h_search, tree, 1.0), pairs, pair_valid, layout.leaf_slots,
-                        h_fact=h_fact)
-    in_order = res._replace(rho=from_slots(res.rho, tree, n), h=from_slots(res.h, tree, n),
-                            omega=from_slots(res.omega, tree, n))
-    return TreeDensity(in_order, needed, overflow)
+    builds the tree with search radii h_search = search_factor * h_guess, its neighbour lists
+    (:func:`fmmjax.neighbours.neighbour_lists`) and solves h and rho on them
+    (:func:`solve_density`). positions (N, 3), masses (N,), h_guess (N,). Nothing is validated
+    or retried here (:func:`density` does both); the caller checks the flags."""
+    tree, lists, _, _, res = _density_attempt(positions, masses, h_guess,
+                                              h_guess * search_factor, h_fact, leaf_size,
+                                              capacity)
+    return TreeDensity(_in_particle_order(res, tree, positions.shape[0]), lists.needed,
+                       lists.overflow)
 
 
 def density(positions, masses, h_guess, *, h_fact: float = H_FACT, search_factor: float = 1.3,
-            leaf_size: int = DEFAULT_LEAF_SIZE, capacity: WalkCapacity | None = None):
+            leaf_size: int = DEFAULT_LEAF_SIZE, capacity: NeighbourCapacity | None = None):
     """Densities rho (N,), smoothing lengths h (N,) with h = h_fact (m/rho)^(1/3) and the grad-h
     terms Omega (N,), from a first guess of h. Neighbour candidates are searched within
     2 * search_factor * h_guess; if a solved h exceeds that, or a list overflows, the search is
@@ -299,7 +284,8 @@ def density(positions, masses, h_guess, *, h_fact: float = H_FACT, search_factor
 
 
 def hydro_accelerations(positions, velocities, masses, rho, h, omega, params: SPHParams, *,
-                        leaf_size: int = DEFAULT_LEAF_SIZE, capacity: WalkCapacity | None = None):
+                        leaf_size: int = DEFAULT_LEAF_SIZE,
+                        capacity: NeighbourCapacity | None = None):
     """Pressure and viscosity accelerations (N, 3) and signal speeds (N,) for given rho, h,
     Omega (from :func:`density`). Inputs are validated first
     (:func:`fmmjax.validation.check_hydro_inputs`, errors naming the argument)."""
@@ -319,7 +305,7 @@ def hydro_accelerations(positions, velocities, masses, rho, h, omega, params: SP
 
 class TreeHydro(NamedTuple):
     """What :func:`hydro_on_tree` returns: accelerations (N, 3), signal speeds (N,), and the
-    neighbour list's needed (3,) and overflow (if set, the result is incomplete)."""
+    neighbour lists' needed (6,) and overflow (if set, the result is incomplete)."""
 
     acc: jax.Array
     vsig: jax.Array
@@ -327,24 +313,190 @@ class TreeHydro(NamedTuple):
     overflow: jax.Array
 
 
-@functools.partial(jax.jit, static_argnames=("leaf_size", "capacity"))
-def hydro_on_tree(positions, velocities, masses, rho, h, omega, params, *, leaf_size: int,
-                  capacity: WalkCapacity) -> TreeHydro:
-    """Pressure and viscosity accelerations with fixed capacities, for use inside a caller's
-    ``jit``/``scan``: the tree built with the solved h, its neighbour leaf pairs and
-    :func:`hydro_pair_accelerations`. Nothing is validated or retried here
-    (:func:`hydro_accelerations` does both); the caller checks ``overflow``."""
-    n = positions.shape[0]
-    layout = tree_layout(n, leaf_size)
-    tree = build_tree(positions, masses, h, leaf_size=leaf_size)
-    pairs, pair_valid, needed, overflow = neighbour_pairs(tree, layout, capacity)
+def _hydro_in_slots(tree, lists, positions, velocities, masses, rho, h, omega, params):
     dtype = positions.dtype
 
     def slots(vals, fill):
         return to_slots(vals.astype(dtype), tree, fill)
 
-    acc, vsig = hydro_pair_accelerations(
+    return hydro_list_accelerations(
         slots(positions, 0.0), slots(velocities, 0.0), slots(masses, 0.0), tree.valid,
-        slots(rho, 1.0), slots(h, 1.0), slots(omega, 1.0), pairs, pair_valid,
-        layout.leaf_slots, params)
-    return TreeHydro(from_slots(acc, tree, n), from_slots(vsig, tree, n), needed, overflow)
+        slots(rho, 1.0), slots(h, 1.0), slots(omega, 1.0), lists, params)
+
+
+@functools.partial(jax.jit, static_argnames=("leaf_size", "capacity"))
+def hydro_on_tree(positions, velocities, masses, rho, h, omega, params, *, leaf_size: int,
+                  capacity: NeighbourCapacity) -> TreeHydro:
+    """Pressure and viscosity accelerations with fixed capacities, for use inside a caller's
+    ``jit``/``scan``: the tree built with the solved h, its neighbour lists and
+    :func:`hydro_list_accelerations`. Nothing is validated or retried here
+    (:func:`hydro_accelerations` does both); the caller checks ``overflow``."""
+    n = positions.shape[0]
+    tree, lists = neighbour_lists(positions, masses, h, leaf_size=leaf_size, capacity=capacity)
+    acc, vsig = _hydro_in_slots(tree, lists, positions, velocities, masses, rho, h, omega,
+                                params)
+    return TreeHydro(from_slots(acc, tree, n), from_slots(vsig, tree, n), lists.needed,
+                     lists.overflow)
+
+
+class SPHForces(NamedTuple):
+    """What :func:`sph_forces` returns, in particle order: accelerations (N, 3), signal speeds
+    (N,), rho, h, omega (N,); converged (the h iteration met its tolerance), list_ok (every
+    solved h inside its search radius), the neighbour lists' needed (6,) and overflow, and the
+    number of neighbour searches used (1 unless an h outgrew its radius)."""
+
+    acc: jax.Array
+    vsig: jax.Array
+    rho: jax.Array
+    h: jax.Array
+    omega: jax.Array
+    converged: jax.Array
+    list_ok: jax.Array
+    needed: jax.Array
+    overflow: jax.Array
+    searches: jax.Array
+
+
+SEARCH_GROWTH = 1.1  # a redone search uses this factor times the h where the solve stopped
+
+
+@functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches"))
+def sph_forces(positions, velocities, masses, h_guess, params: SPHParams, search_factor, *,
+               leaf_size: int, capacity: NeighbourCapacity, max_searches: int = 3) -> SPHForces:
+    """Density + h, then pressure and viscosity forces, from ONE tree and ONE neighbour list
+    per evaluation (PHANTOM's one ``getneigh`` per leaf serving density and force).
+
+    The search radii are search_factor * h_guess. If a solved h leaves its radius, the search
+    is redone inside this call (a ``while_loop``, at most ``max_searches`` searches) with radii
+    SEARCH_GROWTH times the h where the solve stopped, the solve continuing from there
+    (PHANTOM's dens.F90 redoes such cells the same way); the flags say whether it settled.
+    The hydro forces use the final lists: they hold every j with r < 2 max(h_i, h_j) because
+    h <= h_search. positions, velocities (N, 3), masses, h_guess (N,); jit-able and vmap-able;
+    nothing is validated here."""
+    n = positions.shape[0]
+    h_fact = params.h_fact
+
+    def attempt(h_start, h_search):
+        return _density_attempt(positions, masses, h_start, h_search, h_fact, leaf_size,
+                                capacity)
+
+    h_search0 = h_guess * search_factor
+    first = attempt(h_guess, h_search0)
+
+    def again(carry):
+        searches, h_search, (tree, lists, x, m, res) = carry
+        h_stop = from_slots(res.h, tree, n)
+        h_search = jnp.maximum(h_search, SEARCH_GROWTH * h_stop)
+        return searches + 1, h_search, attempt(h_stop, h_search)
+
+    def unsettled(carry):
+        searches, _, (_, lists, _, _, res) = carry
+        return (searches < max_searches) & ~res.list_ok & ~lists.overflow
+
+    searches, _, (tree, lists, x, m, res) = jax.lax.while_loop(
+        unsettled, again, (jnp.asarray(1, jnp.int32), h_search0, first))
+    dens = _in_particle_order(res, tree, n)
+    acc, vsig = _hydro_in_slots(tree, lists, positions, velocities, masses, dens.rho, dens.h,
+                                dens.omega, params)
+    return SPHForces(from_slots(acc, tree, n), from_slots(vsig, tree, n), dens.rho, dens.h,
+                     dens.omega, res.converged, res.list_ok, lists.needed, lists.overflow,
+                     searches)
+
+
+class NeighbourCache(NamedTuple):
+    """Neighbour lists kept from one evaluation to the next (a Verlet list with a skin, as
+    jax-md's ``partition``): the slot order they were built in (perm (n_pad,), slot_valid
+    (n_pad,)), the lists (index, valid (n_pad, K)), the search radii h_search (N,) and the
+    positions x_ref (N, 3) they were built at.
+
+    Reuse is exact: a pair missing from the lists was at r_ref >= 2 max(hs_i, hs_j); with
+    displacements d_k = |x_k - x_ref,k| since then, r >= r_ref - d_i - d_j, so the lists still
+    hold every pair with r < 2 max(h_i, h_j) while 2 h_i + d_i + d_max <= 2 hs_i for every i,
+    i.e. h_i <= hs_i - (d_i + d_max) / 2 (take i the particle of the larger h). The h solve on
+    cached lists uses those reduced radii; an h beyond them triggers a new search."""
+
+    perm: jax.Array
+    slot_valid: jax.Array
+    index: jax.Array
+    valid: jax.Array
+    h_search: jax.Array
+    x_ref: jax.Array
+
+
+def empty_neighbour_cache(n: int, leaf_size: int, capacity: NeighbourCapacity,
+                          dtype=jnp.float64) -> NeighbourCache:
+    """A cache that holds no lists (radii 0): the first evaluation searches."""
+    from .tree import tree_layout
+    n_pad = tree_layout(n, leaf_size).n_pad
+    k = capacity.per_particle
+    perm = jnp.arange(n_pad, dtype=jnp.int32)
+    return NeighbourCache(perm, perm < n, jnp.zeros((n_pad, k), jnp.int32),
+                          jnp.zeros((n_pad, k), bool), jnp.zeros((n,), dtype),
+                          jnp.zeros((n, 3), dtype))
+
+
+def _slots(values, perm, fill=0.0):
+    pad = perm.shape[0] - values.shape[0]
+    tail = jnp.full((pad,) + values.shape[1:], fill, values.dtype)
+    return jnp.concatenate([values, tail])[perm]
+
+
+def _unslot(values, perm, n):
+    return jnp.zeros_like(values).at[perm].set(values)[:n]
+
+
+@functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches"))
+def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams, search_factor,
+                      cache: NeighbourCache, *, leaf_size: int, capacity: NeighbourCapacity,
+                      max_searches: int = 3):
+    """:func:`sph_forces` with neighbour lists carried between calls: (SPHForces, cache).
+
+    The h solve first runs on the cached lists, within the radii that keep them exact
+    (:class:`NeighbourCache`). Only if an h leaves those radii (or the cache is empty) is the
+    tree rebuilt and the lists searched anew, with radii search_factor * h (search_factor - 1
+    is the skin), at most ``max_searches`` times (a ``while_loop``: inside a scan a search costs
+    only when it is needed). ``searches`` in the result counts the new searches (0: the cached
+    lists served). The hydro forces use the final lists."""
+    n = positions.shape[0]
+    h_fact = params.h_fact
+    d = jnp.sqrt(jnp.sum((positions - cache.x_ref) ** 2, axis=1))
+    h_reach = cache.h_search - 0.5 * (d + jnp.max(d))
+
+    def solve(c: NeighbourCache, h_start, h_search):
+        lists = NeighbourList(c.index, c.valid, jnp.sum(c.valid, axis=1),
+                              jnp.zeros(6, jnp.float32), jnp.zeros((), bool))
+        x, m = _slots(positions, c.perm), _slots(masses, c.perm)
+        return solve_density(x, m, c.slot_valid, _slots(h_start, c.perm, 1.0),
+                             _slots(h_search, c.perm, 1.0), lists, h_fact=h_fact)
+
+    first = solve(cache, h_guess, h_reach)
+
+    def search(carry):
+        searches, _, c, res, _, _ = carry
+        h_stop = _unslot(res.h, c.perm, n)
+        h_search = search_factor * jnp.maximum(h_guess, h_stop)
+        tree, lists = neighbour_lists(positions, masses, h_search, leaf_size=leaf_size,
+                                      capacity=capacity)
+        new = NeighbourCache(tree.perm.astype(jnp.int32), tree.valid, lists.index, lists.valid,
+                             h_search, positions)
+        return (searches + 1, h_search, new, solve(new, h_stop, h_search), lists.needed,
+                lists.overflow)
+
+    def unsettled(carry):
+        searches, _, _, res, _, overflow = carry
+        return (searches < max_searches) & ~res.list_ok & ~overflow
+
+    init = (jnp.asarray(0, jnp.int32), h_reach, cache, first, jnp.zeros(6, jnp.float32),
+            jnp.zeros((), bool))
+    searches, _, cache, res, needed, overflow = jax.lax.while_loop(unsettled, search, init)
+    perm = cache.perm
+    rho, h, omega = (_unslot(a, perm, n) for a in (res.rho, res.h, res.omega))
+    lists = NeighbourList(cache.index, cache.valid, None, needed, overflow)
+    dtype = positions.dtype
+    acc, vsig = hydro_list_accelerations(
+        _slots(positions, perm), _slots(velocities.astype(dtype), perm),
+        _slots(masses.astype(dtype), perm), cache.slot_valid, _slots(rho, perm, 1.0),
+        _slots(h, perm, 1.0), _slots(omega, perm, 1.0), lists, params)
+    out = SPHForces(_unslot(acc, perm, n), _unslot(vsig, perm, n), rho, h, omega,
+                    res.converged, res.list_ok, needed, overflow, searches)
+    return out, cache

@@ -1,7 +1,8 @@
 """``python -m fmmjax bench step``: time per SPH step of the neutron star, split into stages.
 
-For each N: the density + h solve (tree build with the search radii, neighbour walk, Newton
-iterations), the hydro forces (tree build with h, walk, pressure + viscosity), self-gravity
+For each N: the neighbour lists (tree build with the search radii, leaf-pair walk, per-particle
+lists), the density + h Newton iterations on them, the hydro forces (pressure + viscosity) on
+them, the three together as one SPH evaluation (``sph.sph_forces``, as a step runs it), self-gravity
 (``tree_gravity``: tree with moments, walk, M2L, L2P, P2P), and one full leapfrog step inside
 ``run_chunk`` (all of them plus the kick-drift-kick and the diagnostics), each jitted alone and
 timed by :func:`fmmjax.bench.timing.time_call`: median of ``repeats`` calls after a warm-up with
@@ -14,8 +15,12 @@ from __future__ import annotations
 import argparse
 import resource
 
+import numpy as np
+
 from .stages import print_stage_table
 from .timing import time_call
+
+CHUNK_STEPS = 32  # steps of the chunk whose time per step is reported
 
 
 def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repeats=3):
@@ -50,18 +55,41 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
         rows.append((name, t.run_s, t.compile_s))
         return t.output
 
-    dens = timed("density + h (tree, walk, Newton)", lambda x, m, h: sph.density_on_tree(
-        x, m, h, cfg.search_factor, params.h_fact, leaf_size=cfg.leaf_size,
-        capacity=cfg.neighbour_capacity), x, m, h)
-    rho, h_new, omega = dens.density.rho, dens.density.h, dens.density.omega
-    timed("hydro forces (tree, walk, pairs)", lambda x, v, m, r, hh, o: sph.hydro_on_tree(
-        x, v, m, r, hh, o, params, leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity),
-        x, v, m, rho, h_new, omega)
+    from ..neighbours import neighbour_lists
+    from ..tree import to_slots
+    hs = h * cfg.search_factor
+    tree, lists = timed("neighbour lists (tree, walk, lists)", lambda x, m, hs: neighbour_lists(
+        x, m, hs, leaf_size=cfg.leaf_size, capacity=cfg.neighbour_capacity), x, m, hs)
+    xs, ms = to_slots(x, tree), to_slots(m, tree)
+    res = timed("density + h (Newton on the lists)", lambda xs, ms, hh, hs, sv, nl:
+                sph.solve_density(xs, ms, sv, hh, hs, nl, h_fact=params.h_fact), xs, ms,
+                to_slots(h, tree, 1.0), to_slots(hs, tree, 1.0), tree.valid, lists)
+    vs = to_slots(v, tree)
+    timed("hydro forces (on the lists)", lambda xs, vs, ms, sv, r, hh, o, nl:
+          sph.hydro_list_accelerations(xs, vs, ms, sv, r, hh, o, nl, params),
+          xs, vs, ms, tree.valid, res.rho, res.h, res.omega, lists)
+    sphf = timed("SPH with a new search (sph_forces)",
+                 lambda x, v, m, hh: sph.sph_forces(x, v, m, hh, params, cfg.search_factor,
+                                                    leaf_size=cfg.leaf_size,
+                                                    capacity=cfg.neighbour_capacity), x, v, m, h)
+    h_new = sphf.h
     timed(f"gravity ({walk}, {kernel} p={order}, theta={theta})", lambda x, m, hh, th:
           tree_gravity(x, m, hh, th, walk=cfg.walk, kernel=cfg.kernel, leaf_size=cfg.leaf_size,
                        capacity=cfg.gravity_capacity, mac=cfg.mac), x, m, h_new, th)
-    timed("one full leapfrog step (run_chunk)", lambda st: integrator.run_chunk(
-        st, m, th, params, jnp.asarray(0.0), jnp.asarray(1e30), cfg=cfg, steps=1), state)
+
+    def chunk(st, steps):
+        return integrator.run_chunk(st, m, th, params, jnp.asarray(0.0), jnp.asarray(1e30),
+                                    cfg=cfg, steps=steps)
+
+    timed("full leapfrog step, cached neighbour lists", lambda st: chunk(st, 1), state)
+    timed("full leapfrog step, new neighbour search", lambda st: chunk(st, 1),
+          state._replace(neighbours=None))
+    out = timed(f"{CHUNK_STEPS} steps (run_chunk), per step", lambda st: chunk(st, CHUNK_STEPS),
+                state)
+    name, run_s, compile_s = rows[-1]
+    searches = int(np.sum(np.asarray(out[1]["neighbour_searches"])))
+    rows[-1] = (f"{name} ({searches} neighbour searches in {CHUNK_STEPS} steps)",
+                run_s / CHUNK_STEPS, compile_s)
     return rows
 
 

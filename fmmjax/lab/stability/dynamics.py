@@ -127,8 +127,7 @@ def stiff_convergence():
     theta, zero, t_end_arr = jnp.asarray(0.5), jnp.asarray(0.0), jnp.asarray(t_end)
     errors, steps = [], []
     for f in (1.0, 0.5, 0.25):
-        cfg = RunConfig(c_cour=0.3 * f, c_force=0.25 * f, search_factor=2.0,
-                        neighbour_capacity=WalkCapacity(128, 128, 256),
+        cfg = RunConfig(c_cour=0.3 * f, c_force=0.25 * f,
                         gravity_capacity=WalkCapacity(128, 192, 256))
         st, d0, bad = initial_state(jnp.asarray(star.positions), jnp.zeros((star.n, 3)), m,
                                     jnp.asarray(star.h), theta, pr, cfg)

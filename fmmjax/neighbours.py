@@ -1,0 +1,191 @@
+"""Per-particle SPH neighbour lists from the kd-tree: fixed capacity, overflow reported as data.
+
+A neighbour list is built once per SPH evaluation and serves the density + h Newton
+iterations and the hydro forces (PHANTOM builds one trial-neighbour cache per leaf with
+``getneigh`` and reuses it the same way; Price et al. 2018, PASA 35, e031, section 2.1).
+
+Search radii. Every particle i has a search smoothing length hs_i >= h_i; the list of i holds
+every other particle j with
+
+    |x_i - x_j| < R_kern max(hs_i, hs_j)          (R_kern = 2, the M4 support),
+
+so it holds every j that a kernel of either particle reaches while h_i <= hs_i and
+h_j <= hs_j: the density sum of i needs r < 2 h_i, the symmetric hydro force r < 2 max(h_i,
+h_j). Membership is symmetric (j in i's list exactly when i is in j's): r^2 is computed
+from x_i - x_j, which is x_j - x_i negated, bitwise.
+
+How. The tree is built with h = hs; the mutual walk at theta = 1 (test (5) of the paper,
+r > s_a + s_b + R_kern max(h_max^a, h_max^b)) gives the unordered leaf pairs whose particles
+can be that close. They are turned receiver-major (a table of source leaves per leaf, both
+directions of every pair), and each receiver leaf tests its particles against the candidate
+slots of its source leaves, in batches of leaves (``lax.map``) so the candidate blocks never
+exceed a fixed memory. Each particle's hits are compacted into its row of K entries.
+
+Everything is in the tree's slot order (rows and entries are slot indices; padding slots have
+empty rows). Capacities are static (:class:`NeighbourCapacity`); what each list needed is
+reported (``needed``: requested / capacity, > 1 means overflow), and an overflowed list must
+be rebuilt with more room -- it is never used truncated.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .tree import Tree, TreeLayout, build_tree, tree_layout
+from .walks import R_KERN, WalkCapacity, mutual_walk
+
+__all__ = ["NeighbourCapacity", "NeighbourList", "neighbour_lists", "lists_on_tree",
+           "DEFAULT_NEIGHBOUR_CAPACITY", "LEAVES_PER_BATCH"]
+
+LEAVES_PER_BATCH = 256  # receiver leaves tested at once (bounds the candidate blocks' memory)
+
+
+@dataclasses.dataclass(frozen=True)
+class NeighbourCapacity:
+    """Static capacities of a neighbour search: ``per_particle`` neighbours per particle (K),
+    ``trial_per_leaf`` trial neighbours per leaf (T), ``leaves_per_leaf`` source leaves per
+    receiver leaf (both directions, the leaf itself included), and the leaf-pair walk's :class:`~fmmjax.walks.WalkCapacity` (its near list
+    holds the unordered leaf pairs)."""
+
+    per_particle: int = 192
+    trial_per_leaf: int = 640
+    leaves_per_leaf: int = 256
+    walk: WalkCapacity = WalkCapacity(64, 80, 128)
+
+    def grown(self, factor: int = 2) -> "NeighbourCapacity":
+        """Every capacity multiplied by ``factor``."""
+        return NeighbourCapacity(self.per_particle * factor, self.trial_per_leaf * factor,
+                                 self.leaves_per_leaf * factor, self.walk.grown(factor))
+
+    def grown_to(self, needed, margin: float = 1.25) -> "NeighbourCapacity":
+        """The capacities that overflowed grown to ``margin`` times what was requested, from
+        ``needed`` (6,): the walk's (far, near, candidates), source leaves per leaf, trial
+        neighbours per leaf, neighbours per particle. A truncated list hides what the lists
+        after it would need, so a retry may overflow again."""
+        def grow(cap, ratio):
+            ratio = float(ratio)
+            return cap if ratio <= 1 else max(cap + 1, int(cap * ratio * margin + 1))
+        return NeighbourCapacity(grow(self.per_particle, needed[5]),
+                                 grow(self.trial_per_leaf, needed[4]),
+                                 grow(self.leaves_per_leaf, needed[3]),
+                                 self.walk.grown_to(needed[:3], margin))
+
+
+DEFAULT_NEIGHBOUR_CAPACITY = NeighbourCapacity()
+
+
+class NeighbourList(NamedTuple):
+    """Neighbours in slot order. index: (n_pad, K) int32 slot of each neighbour (entries past
+    ``count`` point at the row's own slot); valid: (n_pad, K) bool; count: (n_pad,) int32 real
+    neighbours of each slot (0 for padding); needed: (6,) requested / capacity (walk far, near,
+    candidates; leaves per leaf; trial neighbours per leaf; neighbours per particle); overflow: bool."""
+
+    index: jax.Array
+    valid: jax.Array
+    count: jax.Array
+    needed: jax.Array
+    overflow: jax.Array
+
+
+def _source_table(near, near_valid, n_leaves: int, cap: int):
+    """Receiver-major table (n_leaves, cap) of source leaves from the unordered leaf pairs
+    (P, 2) (both directions; a self pair once), its per-leaf counts (n_leaves,) and the
+    largest count / cap."""
+    a, b = near[:, 0], near[:, 1]
+    recv = jnp.concatenate([a, b])
+    src = jnp.concatenate([b, a])
+    ok = jnp.concatenate([near_valid, near_valid & (a != b)])
+    key = jnp.where(ok, recv, n_leaves)
+    order = jnp.argsort(key, stable=True)
+    recv_sorted, src_sorted = key[order], src[order]
+    counts = jax.ops.segment_sum(ok.astype(jnp.int32), jnp.where(ok, recv, 0),
+                                 num_segments=n_leaves)
+    starts = jnp.cumsum(counts) - counts
+    rank = jnp.arange(recv.shape[0]) - starts[jnp.minimum(recv_sorted, n_leaves - 1)]
+    kept = (recv_sorted < n_leaves) & (rank < cap)
+    row = jnp.where(kept, recv_sorted, n_leaves)  # dropped entries go to a spare row
+    table = jnp.zeros((n_leaves + 1, cap), jnp.int32).at[row, jnp.where(kept, rank, 0)].set(
+        src_sorted)
+    return table[:n_leaves], counts, jnp.max(counts) / cap
+
+
+def _first_hits(hit, candidates, k: int, fill):
+    """The first ``k`` candidates of each row where ``hit`` (R, M) is set, in candidate order:
+    (R, k) entries (``fill`` past the row's count) and the counts (R,). Compaction by a binary
+    search of the running hit count (the j-th hit is the first position where it reaches j),
+    which costs O(k log M) per row instead of a scatter of all M candidates."""
+    csum = jnp.cumsum(hit.astype(jnp.int32), axis=1)
+    count = csum[:, -1]
+    want = jnp.arange(1, k + 1, dtype=jnp.int32)
+    pos = jax.vmap(lambda c: jnp.searchsorted(c, want, side="left"))(csum)
+    pos = jnp.minimum(pos, hit.shape[1] - 1)
+    chosen = jnp.take_along_axis(jnp.broadcast_to(candidates, hit.shape), pos, axis=1)
+    return jnp.where(want[None, :] <= count[:, None], chosen, fill), count
+
+
+def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
+                  capacity: NeighbourCapacity, r_kern: float = R_KERN) -> NeighbourList:
+    """The neighbour lists of a tree built with h = hs (see the module docstring).
+
+    x_slots (n_pad, 3) and hs_slots (n_pad,) are the positions and search smoothing lengths in
+    the tree's slot order (``to_slots``); padding slots are excluded by ``tree.valid``.
+
+    Three filters, each exact for what it keeps: the leaf pairs of the walk (no particle pair
+    of a rejected leaf pair is within reach); per receiver leaf a, the trial neighbours j of its
+    source leaves with |x_j - com_a| < s_a + R_kern max(hs_max^a, hs_j) (PHANTOM's per-leaf
+    trial-neighbour cache; a particle i of a is within s_a of com_a, so every j it needs
+    passes); per particle, r_ij < R_kern max(hs_i, hs_j)."""
+    walk = mutual_walk(tree, layout, 1.0, capacity.walk, r_kern)
+    depth = layout.depth
+    n_leaves, s = layout.nodes(depth), layout.leaf_slots
+    c, k, t = capacity.leaves_per_leaf, capacity.per_particle, capacity.trial_per_leaf
+    table, leaf_counts, leaf_ratio = _source_table(walk.near, walk.near_valid, n_leaves, c)
+    valid_slots = tree.valid
+    com, size, hmax = tree.com[depth], tree.size[depth], tree.hmax[depth]
+
+    def one_leaf(args):
+        leaf, sources, n_sources = args
+        own = leaf * s + jnp.arange(s)                                   # (S,)
+        cand = (sources[:, None] * s + jnp.arange(s)[None, :]).reshape(-1)  # (C S,)
+        cand_ok = jnp.repeat(jnp.arange(c) < n_sources, s) & valid_slots[cand]
+        # trial neighbours of the leaf
+        d = x_slots[cand] - com[leaf]
+        reach_leaf = size[leaf] + r_kern * jnp.maximum(hmax[leaf], hs_slots[cand])
+        near_leaf = cand_ok & (jnp.sum(d * d, axis=-1) < reach_leaf * reach_leaf)
+        trial, n_trial = _first_hits(near_leaf[None], cand[None], t, 0)
+        trial, n_trial = trial[0], n_trial[0]
+        trial_ok = jnp.arange(t) < n_trial
+        # neighbours of each particle of the leaf among the trial neighbours
+        dx = x_slots[own][:, None, :] - x_slots[trial][None, :, :]
+        r2 = jnp.sum(dx * dx, axis=-1)                                  # (S, T)
+        reach = r_kern * jnp.maximum(hs_slots[own][:, None], hs_slots[trial][None, :])
+        hit = (trial_ok[None, :] & valid_slots[own][:, None] & (r2 < reach * reach)
+               & (trial[None, :] != own[:, None]))
+        index, count = _first_hits(hit, trial[None, :], k, own[:, None])
+        return index, count, n_trial
+
+    leaves = jnp.arange(n_leaves, dtype=jnp.int32)
+    index, count, n_trial = jax.lax.map(one_leaf, (leaves, table, jnp.minimum(leaf_counts, c)),
+                                        batch_size=min(LEAVES_PER_BATCH, n_leaves))
+    index = index.reshape(n_leaves * s, k)
+    count = count.reshape(n_leaves * s)
+    valid = jnp.arange(k)[None, :] < jnp.minimum(count, k)[:, None]
+    needed = jnp.concatenate([walk.needed, jnp.stack([leaf_ratio, jnp.max(n_trial) / t,
+                                                      jnp.max(count) / k])]).astype(jnp.float32)
+    return NeighbourList(index.astype(jnp.int32), valid, count, needed, jnp.any(needed > 1))
+
+
+def neighbour_lists(positions, masses, h_search, *, leaf_size: int,
+                    capacity: NeighbourCapacity = DEFAULT_NEIGHBOUR_CAPACITY):
+    """Build the tree of (N, 3) ``positions`` with search smoothing lengths ``h_search`` (N,)
+    and its neighbour lists: (Tree, NeighbourList), the lists in slot order. jit-able
+    (``leaf_size``, ``capacity`` static); nothing is retried here (check ``overflow``)."""
+    from .tree import to_slots
+    layout = tree_layout(positions.shape[0], leaf_size)
+    tree = build_tree(positions, masses, h_search, leaf_size=leaf_size)
+    lists = lists_on_tree(tree, layout, to_slots(positions, tree),
+                          to_slots(h_search, tree, 1.0), capacity)
+    return tree, lists

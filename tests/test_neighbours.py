@@ -1,0 +1,98 @@
+"""Per-particle SPH neighbour lists (fmmjax.neighbours) and their reuse between steps
+(fmmjax.sph.sph_forces_cached) against brute force."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fmmjax import scenes, sph
+from fmmjax.neighbours import NeighbourCapacity, neighbour_lists
+from fmmjax.walks import WalkCapacity
+
+N = 600
+LEAF = 10
+
+
+@pytest.fixture(scope="module")
+def star():
+    """A small n = 1 star (edge particles with large h beside small-h interior ones) with its
+    solved h."""
+    s = scenes.neutron_star(N, seed=3)
+    x, m = jnp.asarray(s.positions), jnp.asarray(s.masses)
+    rho, h, omega = sph.density(x, m, jnp.asarray(s.h))
+    return s, x, m, h
+
+
+def brute_sets(x, hs):
+    x = np.asarray(x)
+    r = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    reach = 2.0 * np.maximum(hs[:, None], hs[None, :])
+    inside = (r < reach) & ~np.eye(len(x), dtype=bool)
+    return [set(np.flatnonzero(row)) for row in inside]
+
+
+def lists_as_sets(tree, lists, n):
+    perm = np.asarray(tree.perm)
+    index, valid = np.asarray(lists.index), np.asarray(lists.valid)
+    out = [set() for _ in range(n)]
+    for slot in range(len(perm)):
+        if perm[slot] < n:
+            out[perm[slot]] = {int(perm[j]) for j in index[slot][valid[slot]]}
+    return out
+
+
+def test_lists_are_exactly_the_pairs_within_reach(star):
+    _, x, m, h = star
+    hs = 1.2 * np.asarray(h)
+    tree, lists = jax.jit(lambda x, m, hs: neighbour_lists(x, m, hs, leaf_size=LEAF))(
+        x, m, jnp.asarray(hs))
+    assert not bool(lists.overflow)
+    got, want = lists_as_sets(tree, lists, N), brute_sets(x, hs)
+    assert got == want
+    assert all(i in got[j] for i in range(N) for j in got[i])  # symmetric membership
+    counts = np.asarray(lists.count)[np.asarray(tree.valid)]
+    assert counts.min() > 20 and np.all(counts == [len(s) for s in np.asarray(got, object)[
+        np.asarray(tree.perm)[np.asarray(tree.valid)]]])
+
+
+@pytest.mark.parametrize("capacity, which", [
+    (NeighbourCapacity(per_particle=16), 5),
+    (NeighbourCapacity(trial_per_leaf=40), 4),
+    (NeighbourCapacity(leaves_per_leaf=4), 3),
+    (NeighbourCapacity(walk=WalkCapacity(64, 2, 128)), 1),
+])
+def test_short_lists_overflow_and_say_what_they_needed(star, capacity, which):
+    _, x, m, h = star
+    _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
+    needed = np.asarray(lists.needed)
+    assert bool(lists.overflow) and needed[which] > 1
+    for _ in range(3):  # grown to what was needed, the lists fit (a truncated list may hide
+        capacity = capacity.grown_to(np.asarray(lists.needed))  # what the next needs)
+        _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
+    assert not bool(lists.overflow)
+
+
+def test_cached_lists_give_the_fresh_result_and_search_only_when_needed(star):
+    s, x, m, h = star
+    params = jax.tree.map(jnp.asarray, s.params)
+    rng = np.random.default_rng(0)
+    v = jnp.asarray(rng.normal(scale=0.05, size=(N, 3)))
+    cap = NeighbourCapacity()
+    cache = sph.empty_neighbour_cache(N, LEAF, cap)
+    first, cache = sph.sph_forces_cached(x, v, m, h, params, 1.1, cache, leaf_size=LEAF,
+                                         capacity=cap)
+    assert int(first.searches) == 1
+    for shift, expect_search in ((1e-4, False), (0.3, True)):
+        x2 = x + shift * jnp.asarray(rng.normal(size=(N, 3)))
+        cached, new_cache = sph.sph_forces_cached(x2, v, m, first.h, params, 1.1, cache,
+                                                  leaf_size=LEAF, capacity=cap)
+        fresh = sph.sph_forces(x2, v, m, first.h, params, 1.1, leaf_size=LEAF, capacity=cap)
+        assert (int(cached.searches) > 0) == expect_search
+        assert bool(cached.list_ok) and bool(cached.converged) and not bool(cached.overflow)
+        for a, b in ((cached.rho, fresh.rho), (cached.h, fresh.h), (cached.acc, fresh.acc)):
+            scale = np.max(np.abs(np.asarray(b)))
+            assert np.max(np.abs(np.asarray(a) - np.asarray(b))) < 1e-10 * scale
+        # the SPH forces conserve momentum at round-off (each pair from identical operands)
+        ma = np.asarray(m)[:, None] * np.asarray(cached.acc)
+        assert np.linalg.norm(ma.sum(0)) / np.abs(ma).sum() < 1e-15
