@@ -8,7 +8,8 @@ far-field kernels (:mod:`fmmjax.kernels`) and PHANTOM's literal formulas
 (:mod:`fmmjax.phantom_m2l`); the tree solver's stages live in :mod:`fmmjax.solver`.
 
 The experiments (:mod:`fmmjax.lab`) and the benchmarks (:mod:`fmmjax.bench`) are built on this
-package and are not imported by it.
+package and are not imported by it; ``fmmjax.drift`` (the drift run files:
+``fmmjax.drift.load("drift_out")``) is imported from :mod:`fmmjax.lab.drift` on first use.
 
 Library code never changes JAX's global configuration; call
 ``jax.config.update("jax_enable_x64", True)`` yourself for float64.
@@ -22,6 +23,15 @@ from .integrator import simulate, simulate_batch
 from .kernels import Kernel, get_kernel, stepwise_kernel, symmetric_kernel
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name):
+    """``fmmjax.drift`` on first use (PEP 562), so that ``import fmmjax`` imports no lab code."""
+    if name == "drift":
+        import importlib
+
+        return importlib.import_module(".drift", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "gravity",

@@ -1,0 +1,177 @@
+"""The drift experiments' run files (fmmjax.lab.drift, python -m fmmjax drift): one netCDF file
+per run group that describes itself (dimensions, units, configuration, versions), loads back,
+is reused only for the same configuration, fmmjax version and float type.
+
+One small group is integrated once (module fixture: N = 200, 2 steps, phantom walk, a batch of
+2); every later run in this file (the recompute) has the same shape
+and configuration, so they reuse its compiled program."""
+import datetime
+import json
+import shutil
+import types
+
+import jax
+import jaxlib
+import numpy as np
+import pytest
+import xarray as xr
+
+import fmmjax
+from fmmjax.integrator import DIAGNOSTIC_NAMES
+from fmmjax.lab import drift
+
+N = 200
+STEPS = 4  # steps per compiled chunk, shared by every run here (one program)
+T_END = 2.0  # 2 steps at N = 200
+GROUP = drift.RunGroup(n=N, t_end=T_END, thetas=(0.0, 0.5))
+EXPECTED_UNITS = {"t": "u_time", "dt": "u_time", "com": "km", "com_velocity": "km / u_time",
+                  "momentum": "M_sun km / u_time", "net_force": "M_sun km / u_time^2",
+                  "e_kin": "M_sun km^2 / u_time^2", "e_therm": "M_sun km^2 / u_time^2",
+                  "e_pot": "M_sun km^2 / u_time^2"}
+VECTORS = ("com", "com_velocity", "momentum", "net_force")
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    runs = drift.run_group(GROUP, out, steps_per_chunk=STEPS, progress=False)
+    return out, runs
+
+
+# --- the file ---------------------------------------------------------------------------------
+
+def test_group_file_describes_itself(written):
+    out, runs = written
+    assert sorted(p.name for p in out.iterdir()) == [GROUP.tag + ".nc"]  # no checkpoint left
+    with xr.open_dataset(out / f"{GROUP.tag}.nc", engine="h5netcdf") as ds:  # plain xarray
+        ds = ds.load()
+    steps = len(runs[0]["t"]) - 1
+    assert steps >= 1 and dict(ds.sizes) == dict(run=2, step=steps + 1, xyz=3)
+    for name in DIAGNOSTIC_NAMES:
+        dims = ("run", "step", "xyz") if name in VECTORS else ("run", "step")
+        assert ds[name].dims == dims, name
+        assert ds[name].attrs["units"] == EXPECTED_UNITS[name], name
+        assert ds[name].attrs["long_name"]
+    np.testing.assert_array_equal(ds["steps"], [len(r["t"]) - 1 for r in runs])
+    np.testing.assert_array_equal(ds["theta"], [0.0, 0.5])
+    np.testing.assert_array_equal(ds["seed"], [0, 0])
+    assert list(ds["walk"].values) == ["phantom"] * 2 and list(ds["kernel"].values) == [
+        "stepwise"] * 2
+    assert (ds["mass"].attrs["units"], ds["radius"].attrs["units"]) == ("M_sun", "km")
+    np.testing.assert_array_equal(ds["radius"], [10.0, 10.0])
+    assert list(ds["xyz"].values) == ["x", "y", "z"]
+    # the whole configuration and the versions, as attributes
+    assert json.loads(ds.attrs["config"]) == GROUP.config()
+    assert drift.RunGroup.from_config(ds.attrs["config"]) == GROUP
+    assert ds.attrs["fmmjax_version"] == fmmjax.__version__
+    assert ds.attrs["jax_version"] == jax.__version__
+    assert ds.attrs["jaxlib_version"] == jaxlib.__version__
+    assert ds.attrs["dtype"] == "float64" and ds.attrs["steps_per_chunk"] == STEPS
+    age = datetime.datetime.now(datetime.timezone.utc) - datetime.datetime.fromisoformat(
+        ds.attrs["created"])
+    assert datetime.timedelta(0) <= age < datetime.timedelta(hours=1)
+    assert "2.745e-06 s" in ds.attrs["units"]
+    # the values are the run's, member by member; and the physics is in them: theta = 0
+    # (direct sum) has a round-off net force, theta = 0.5 under the phantom walk does not
+    for i, run in enumerate(runs):
+        for name in DIAGNOSTIC_NAMES:
+            np.testing.assert_array_equal(ds[name].values[i], run[name], err_msg=name)
+    f = [drift.run_summary(r)["F_max"] for r in runs]
+    assert f[0] < 1e-16 and f[1] > 1e6 * f[0]
+
+
+def test_load_gives_every_group_and_its_runs(written):
+    out, runs = written
+    groups = fmmjax.drift.load(out)
+    assert fmmjax.drift.load is drift.load
+    assert len(groups) == 1 and groups[0].attrs["tag"] == GROUP.tag
+    loaded = drift.load_runs(out)
+    assert [(r["theta"], r["seed"], r["file"]) for r in loaded] == [
+        (0.0, 0, GROUP.tag + ".nc"), (0.5, 0, GROUP.tag + ".nc")]
+    for a, b in zip(loaded, runs):
+        for name in DIAGNOSTIC_NAMES:
+            np.testing.assert_array_equal(a[name], b[name])
+    # reloaded through run_group, not rerun (the stored wall time comes back)
+    again = drift.run_group(GROUP, out, steps_per_chunk=STEPS, progress=False)
+    assert again[1]["wall_s"] == runs[1]["wall_s"]
+
+
+def test_shorter_runs_are_padded_with_nan_and_trimmed_back(tmp_path):
+    """Members of 2 and 4 steps in one file: NaN past each run's steps; group_runs returns the
+    arrays as they were (synthetic diagnostics: no run needed)."""
+    group = drift.RunGroup(n=N, t_end=T_END, thetas=(0.3, 0.7))
+    rng = np.random.default_rng(0)
+    diags = [{k: rng.normal(size=(rows, 3) if k in VECTORS else (rows,))
+              for k in DIAGNOSTIC_NAMES} for rows in (3, 5)]
+    star = types.SimpleNamespace(meta=dict(mass=1.0, radius=10.0), masses=np.ones(N))
+    path = drift.write_group(drift.group_dataset(group, diags, [star, star], 1.5),
+                             tmp_path / f"{group.tag}.nc")
+    ds = drift.read_group(path)
+    np.testing.assert_array_equal(ds["steps"], [2, 4])
+    assert np.all(np.isnan(ds["com"].values[0, 3:])) and np.all(np.isnan(ds["t"].values[0, 3:]))
+    assert not np.any(np.isnan(ds["com"].values[1]))
+    for run, d in zip(drift.group_runs(ds), diags):
+        for k in DIAGNOSTIC_NAMES:
+            np.testing.assert_array_equal(run[k], d[k])
+    bad = [dict(diags[0], com=diags[0]["com"][:, :2]), diags[1]]
+    with pytest.raises(ValueError, match="com"):
+        drift.group_dataset(group, bad, [star, star], 1.5)
+
+
+# --- caches to trust -----------------------------------------------------------------------------
+
+def test_a_mismatching_configuration_is_not_reused(written, tmp_path):
+    """order = 5 with the stepwise kernel has the same tag (the kernel ignores the order) but
+    another configuration: an error by default, a recompute (with a warning) on request."""
+    out, _ = written
+    shutil.copy(out / f"{GROUP.tag}.nc", tmp_path)
+    other = drift.RunGroup(n=N, t_end=T_END, thetas=(0.0, 0.5), order=5)
+    assert other.tag == GROUP.tag and other.config() != GROUP.config()
+    before = (tmp_path / f"{GROUP.tag}.nc").read_bytes()
+    with pytest.raises(drift.StaleRunFile, match="order: 3 != 5"):
+        drift.run_group(other, tmp_path, steps_per_chunk=STEPS, progress=False)
+    assert (tmp_path / f"{GROUP.tag}.nc").read_bytes() == before  # nothing overwritten
+    with pytest.warns(drift.RunFileWarning, match="recomputing"):
+        runs = drift.run_group(other, tmp_path, steps_per_chunk=STEPS, progress=False,
+                               on_mismatch="recompute")
+    ds = drift.read_group(tmp_path / f"{GROUP.tag}.nc")
+    assert json.loads(ds.attrs["config"])["order"] == 5 and len(runs) == 2
+    assert drift.stale_reason(ds, other) is None and drift.stale_reason(ds, GROUP) is not None
+
+
+def test_another_version_or_float_type_is_not_reused(written, tmp_path, monkeypatch):
+    out, _ = written
+    shutil.copy(out / f"{GROUP.tag}.nc", tmp_path)
+    ds = drift.read_group(tmp_path / f"{GROUP.tag}.nc")
+    assert drift.stale_reason(ds, GROUP) is None
+    assert "float type float64" in drift.stale_reason(ds, GROUP, dtype="float32")
+    mine = fmmjax.__version__
+    monkeypatch.setattr(fmmjax, "__version__", mine + "+other")
+    assert "fmmjax" in drift.stale_reason(ds, GROUP)
+    with pytest.raises(drift.StaleRunFile, match=f"written by fmmjax {mine}, this is"):
+        drift.run_group(GROUP, tmp_path, steps_per_chunk=STEPS, progress=False)
+    # an unfinished group's checkpoint is keyed by the version too: never resumed across it
+    key_other = drift._checkpoint(GROUP, tmp_path, "float64")
+    monkeypatch.setattr(fmmjax, "__version__", mine)
+    assert drift._checkpoint(GROUP, tmp_path, "float64") != key_other
+
+
+def test_an_unreadable_file_or_an_old_npz_is_not_reused(tmp_path):
+    (tmp_path / f"{GROUP.tag}.nc").write_bytes(b"not netCDF")
+    with pytest.raises(drift.StaleRunFile, match="cannot be read"):
+        drift.run_group(GROUP, tmp_path, progress=False)
+    old = tmp_path / "old"
+    old.mkdir()
+    np.savez(old / f"{GROUP.tag}.npz", meta=json.dumps([{}]), m0_t=np.zeros(2))
+    with pytest.warns(drift.RunFileWarning, match="old NPZ format"):
+        assert drift.load(old) == []
+
+
+def test_run_group_checks_its_input_first():
+    for bad in (dict(n=1), dict(seeds=(-1,)), dict(thetas=()), dict(thetas=(1.5,)),
+                dict(t_relax=-1.0), dict(c_cour=0.0), dict(walk="mutual", mac="pair"),
+                dict(scene="sun"), dict(t_end=float("nan"))):
+        with pytest.raises(ValueError):
+            drift.RunGroup(**dict(dict(n=N, t_end=T_END), **bad))
+    with pytest.raises(ValueError, match="on_mismatch"):
+        drift.run_group(GROUP, "unused", on_mismatch="reuse")
