@@ -1,9 +1,10 @@
 """The drift experiments' run files (fmmjax.lab.drift, python -m fmmjax drift): one netCDF file
 per run group that describes itself (dimensions, units, configuration, versions), loads back,
-is reused only for the same configuration, fmmjax version and float type.
+is reused only for the same configuration, fmmjax version and float type; the command gathers
+every group file of its folder; its options reach the runs.
 
 One small group is integrated once (module fixture: N = 200, 2 steps, phantom walk, a batch of
-2); every later run in this file (the recompute) has the same shape
+2); every later run in this file (the command's two calls, the recompute) has the same shape
 and configuration, so they reuse its compiled program."""
 import datetime
 import json
@@ -18,7 +19,7 @@ import xarray as xr
 
 import fmmjax
 from fmmjax.integrator import DIAGNOSTIC_NAMES
-from fmmjax.lab import drift
+from fmmjax.lab import drift, drift_report
 
 N = 200
 STEPS = 4  # steps per compiled chunk, shared by every run here (one program)
@@ -36,6 +37,11 @@ def written(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
     runs = drift.run_group(GROUP, out, steps_per_chunk=STEPS, progress=False)
     return out, runs
+
+
+def _cli_args(out, *extra):
+    return ["--walk", "phantom", "--n", str(N), "--t-end", str(T_END), "--theta", "0", "0.5",
+            "--steps-per-chunk", str(STEPS), "--no-progress", "--out", str(out), *extra]
 
 
 # --- the file ---------------------------------------------------------------------------------
@@ -175,3 +181,75 @@ def test_run_group_checks_its_input_first():
             drift.RunGroup(**dict(dict(n=N, t_end=T_END), **bad))
     with pytest.raises(ValueError, match="on_mismatch"):
         drift.run_group(GROUP, "unused", on_mismatch="reuse")
+
+
+# --- the command ---------------------------------------------------------------------------------
+
+def test_the_command_gathers_every_group_file(written, tmp_path, capsys):
+    """Two calls with other seeds write two groups; runs.csv, report.md and drift.png of the
+    second call hold both."""
+    assert drift_report.main(_cli_args(tmp_path, "--seeds", "1")) == 0
+    assert drift_report.main(_cli_args(tmp_path, "--seeds", "2")) == 0
+    capsys.readouterr()
+    tags = [GROUP.tag.replace("_s0_", f"_s{s}_") for s in (1, 2)]
+    assert sorted(p.name for p in tmp_path.glob("*.nc")) == sorted(t + ".nc" for t in tags)
+    import csv
+
+    with open(tmp_path / "runs.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted((r["seed"], r["theta"], r["file"]) for r in rows) == sorted(
+        (str(s), th, t + ".nc") for s, t in zip((1, 2), tags) for th in ("0.0", "0.5"))
+    report = (tmp_path / "report.md").read_text()
+    assert all(t + ".nc" in report for t in tags) and "4 runs in 2 group files" in report
+    assert (tmp_path / "drift.png").stat().st_size > 1000
+
+
+def test_the_command_honours_theta_for_every_walk(tmp_path, capsys):
+    """--walk mutual --theta 0 ran theta = 0.5 before; the plan (--dry-run: the groups main
+    runs) now has theta = 0. Without --theta, the main job's groups stay as they were."""
+    assert drift_report.main(["--walk", "mutual", "--theta", "0", "--n", str(N), "--dry-run",
+                              "--out", str(tmp_path)]) == 0
+    plan = capsys.readouterr().out.strip().splitlines()
+    assert len(plan) == 1 and f"neutron_star_N{N}_mutual_stepwise_th0_s0_T400.nc: run" in plan[0]
+    assert "theta=0 seed=0" in plan[0] and "theta=0.5" not in plan[0]
+    assert drift_report.main(["--dry-run", "--out", str(tmp_path)]) == 0
+    plan = capsys.readouterr().out
+    assert "N500_phantom_stepwise_th0-0.5_s0_T400.nc: run" in plan
+    assert "N500_mutual_stepwise_th0.5_s0_T400.nc: run" in plan
+    assert drift_report.main(["--n", "300", "600", "--walk", "phantom", "--theta", "0.4",
+                              "--leaf-size", "16", "--mac", "pair", "--c-cour", "0.2",
+                              "--dry-run", "--out", str(tmp_path)]) == 0
+    plan = capsys.readouterr().out
+    assert "N300_phantom_stepwise_th0.4_s0_T400_L16_macpair_cc0.2.nc" in plan
+    assert "N600_phantom_stepwise_th0.4_s0_T400_L16_macpair_cc0.2.nc" in plan
+    assert list(tmp_path.iterdir()) == []  # a dry run writes nothing
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--walk", "mutual", "--mac", "pair"], "mac applies to walk='phantom' only"),
+    (["--paper", "--n", "500"], "--paper runs fixed groups"),
+    (["--theta", "2"], "theta must lie in"),
+    (["--paper-t-end", "10"], "--paper-t-end needs --paper"),
+])
+def test_the_command_rejects_bad_options_before_running(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        drift_report.main(argv + ["--dry-run", "--out", str(tmp_path)])
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_power_laws_across_n_recover_the_exponents():
+    rng = np.random.default_rng(1)
+    rows = []
+    for n in (250, 500, 1000, 2000):
+        for seed in (0, 1):
+            noise = np.exp(rng.normal(0, 0.02, 3))
+            rows.append(dict(scene="neutron_star", walk="phantom", kernel="stepwise",
+                             theta=0.5, t_end=400.0, options="-", n=n,
+                             displacement=1e-6 * n**0.8 * noise[0],
+                             F_max=2e-9 * n**0.3 * noise[1], f_median=0.0))
+    rows.append(dict(rows[0], walk="mutual"))  # one N only: no fit
+    (fit,) = drift_report.power_laws_across_n(rows)
+    assert fit["ns"] == "250, 500, 1000, 2000" and fit["runs"] == 8
+    assert abs(fit["a_d"] - 0.8) < 4 * fit["a_d_err"] and fit["a_d_err"] < 0.05
+    assert abs(fit["sigma"] - 0.3) < 4 * fit["sigma_err"] and fit["sigma_err"] < 0.05
+    assert fit["b_f"] is None  # zeros are not fitted

@@ -3,40 +3,62 @@
 Default (README's main job): the neutron star at N = 500 to T = 400 u_time under PHANTOM's
 walk with theta = 0 and 0.5 (one vmapped batch) and under the mutual walk at theta = 0.5, both
 with PHANTOM's stepwise kernel: Fig. 4's comparison plus the mutual walk, at a size this CPU
-runs in minutes. ``--paper`` runs the scaled reproduction of sections 5-6 (Figs. 3-5, sigma,
-the T^(3/2) law on an ensemble and on synthetic kicks, eq. 53's white dwarf, the walk x kernel
-table); its sizes are printed with every table and are far below the paper's (N up to 2000
-here, T = 400 u_time against 4e4): the results are the scaled runs, and the extrapolation to the
-paper's T uses the fitted law, stated with its assumptions.
+runs in minutes. The options make it a scan: several N (``--n 500 1000 2000``; report.md then
+fits power laws across N), other theta values (``--theta``: the given values under every
+walk), seeds, kernel, leaf size, opening criterion, step factors and a relaxation before the
+run. ``--paper`` runs the scaled reproduction of sections 5-6 (Figs. 3-5, sigma, the T^(3/2)
+law on an ensemble and on synthetic kicks, eq. 53's white dwarf, the walk x kernel table); its
+sizes are printed with every table and are far below the paper's (N up to 2000 here, T = 400
+u_time against 4e4): the results are the scaled runs, and the extrapolation to the paper's T
+uses the fitted law, stated with its assumptions.
 
-Everything is written under ``--out``: one ``<tag>.npz`` per run group (resumed from
-``<tag>.partial.npz`` if interrupted), ``runs.csv``, ``report.md`` and the figures (PNG).
+Units: G = 1, u_dist = 1 km, u_mass = 1 M_sun, u_time = 2.745e-6 s.
+
+Everything is written under ``--out``: one self-describing netCDF file ``<tag>.nc`` per run
+group (fmmjax.lab.drift.group_dataset; read them back with fmmjax.drift.load), resumed from
+``<tag>.partial-<key>.npz`` if interrupted; a group whose file exists is loaded, not rerun,
+if it was written with the same configuration, fmmjax version and float type (otherwise the
+command stops, or with ``--on-mismatch recompute`` reruns it). ``runs.csv`` (one row per
+run), ``report.md`` and ``drift.png`` gather every group file in the folder, from this call
+and earlier ones.
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .drift import (SCENES, RunGroup, displacement, fit_power_law, list_census, net_force,
-                    random_walk_prediction, run_group, run_summary, synthetic_kicks)
+from ..integrator import C_COUR, C_FORCE
+from ..scenes import U_TIME_S
+from .drift import (ON_MISMATCH, SCENES, RunFileError, RunGroup, displacement, fit_power_law,
+                    group_runs, list_census, load, net_force, random_walk_prediction,
+                    read_group, run_group, run_summary, stale_reason, synthetic_kicks)
 from .tables import markdown_table
 
 PAPER_T = 4.0e4  # the paper's run length in u_time (section 6)
 
+# the main job's theta values per walk when --theta is not given: the mutual walk only at
+# 0.5 (at theta = 0 both walks are the direct sum); a given --theta runs under every walk
+DEFAULT_THETAS = {"phantom": (0.0, 0.5), "mutual": (0.5,)}
 
-def default_groups(n: int, t_end: float, walks, kernel: str, order: int, thetas, seeds,
-                   scene: str) -> list[RunGroup]:
-    """One group per walk; the mutual walk only at theta > 0 (at theta = 0 both walks are the
-    direct sum)."""
+
+def default_groups(ns, t_end: float, walks, kernel: str, order: int, thetas, seeds,
+                   scene: str, **options) -> list[RunGroup]:
+    """One group per (N, walk), N in ``ns`` (an int or a sequence). ``thetas``: the values for
+    every walk, or None for :data:`DEFAULT_THETAS`. ``options``: further RunGroup fields
+    (leaf_size, mac, c_cour, c_force, t_relax). Raises ValueError (from RunGroup) on bad
+    values, before anything runs."""
+    ns = [ns] if np.isscalar(ns) else list(ns)
     groups = []
-    for walk in walks:
-        th = tuple(thetas) if walk == "phantom" else tuple(t for t in thetas if t > 0) or (0.5,)
-        groups.append(RunGroup(n=n, t_end=t_end, walk=walk, kernel=kernel, order=order,
-                               thetas=th, seeds=tuple(seeds), scene=scene))
+    for n in ns:
+        for walk in walks:
+            th = DEFAULT_THETAS[walk] if thetas is None else tuple(thetas)
+            groups.append(RunGroup(n=n, t_end=t_end, walk=walk, kernel=kernel, order=order,
+                                   thetas=th, seeds=tuple(seeds), scene=scene, **options))
     return groups
 
 
@@ -70,7 +92,8 @@ RUN_COLUMNS = [("scene", "scene"), ("N", "n"), ("walk", "walk"), ("kernel", "ker
                ("d(T) [km]", "displacement", DIGITS), ("d/R", "displacement_over_R", DIGITS),
                ("F=max f", "F_max", DIGITS), ("median f", "f_median", DIGITS),
                ("eq.37 with F", "eq37", DIGITS), ("|V_com|(T)", "v_com", DIGITS),
-               ("coherence", "coherence", DIGITS), ("group wall s", "wall_s", DIGITS)]
+               ("coherence", "coherence", DIGITS), ("group wall s", "wall_s", DIGITS),
+               ("options", "options")]
 THETA_SCAN_COLUMNS = [("theta", "theta", DIGITS), ("steps", "steps"),
                       ("d(T) [km]", "displacement", DIGITS), ("F=max f", "F_max", DIGITS),
                       ("median f", "f_median", DIGITS), ("group wall s", "wall_s", DIGITS)]
@@ -120,25 +143,102 @@ def _figure(path, draw):
     plt.close(fig)
 
 
-def default_report(runs, out: Path) -> str:
-    """Figure (displacement and f against t for every run) and the run table."""
+def _positive(values):
+    """``values`` with non-positive entries as NaN (gaps on a log axis, never a floor)."""
+    values = np.asarray(values, float)
+    return np.where(values > 0, values, np.nan)
+
+
+def drift_figure(runs, path: Path) -> None:
+    """drift.png: displacement (km) and f = |sum m a| (M_sun km / u_time^2) against t
+    (u_time) for every run, log axes (zeros are gaps)."""
     def draw(plt):
         fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
         for r in runs:
-            lab = f"{r['walk']} {r['kernel']} theta={r['theta']:g} N={r['n']}"
-            d = displacement(r)
-            f = net_force(r)
-            ax1.semilogy(r["t"][1:], np.maximum(d[1:], 1e-20), label=lab)
-            ax2.semilogy(r["t"][1:], np.maximum(f[1:], 1e-30), label=lab, lw=0.7)
+            lab = f"{r['walk']} {r['kernel']} theta={r['theta']:g} N={r['n']} seed={r['seed']}"
+            ax1.semilogy(r["t"][1:], _positive(displacement(r)[1:]), label=lab)
+            ax2.semilogy(r["t"][1:], _positive(net_force(r)[1:]), label=lab, lw=0.7)
         ax1.set(xlabel="t [u_time]", ylabel="|X_com(t) - X_com(0)| [km]",
                 title="centre-of-mass displacement")
-        ax2.set(xlabel="t [u_time]", ylabel="f = |sum m a|", title="net force per step")
-        ax1.legend(fontsize=7)
+        ax2.set(xlabel="t [u_time]", ylabel="f = |sum m a| [M_sun km / u_time^2]",
+                title="net force per step")
+        ax1.legend(fontsize=6, ncol=1 + len(runs) // 12)
         return fig
 
-    _figure(out / "drift.png", draw)
+    _figure(path, draw)
+
+
+FIT_COLUMNS = [("scene", "scene"), ("walk", "walk"), ("kernel", "kernel"),
+               ("theta", "theta", DIGITS), ("t_end", "t_end", DIGITS),
+               ("options", "options"), ("N values", "ns"), ("runs", "runs"),
+               ("d(T) ~ N^a: a", "a_d", DIGITS), ("+-", "a_d_err", ".2g"),
+               ("F ~ N^sigma: sigma", "sigma", DIGITS), ("+-", "sigma_err", ".2g"),
+               ("median f ~ N^b: b", "b_f", DIGITS), ("+-", "b_f_err", ".2g")]
+
+
+def power_laws_across_n(rows) -> list[dict]:
+    """Power laws across N (:func:`fmmjax.lab.drift.fit_power_law`, least squares in log-log)
+    of run-table rows (:func:`fmmjax.lab.drift.run_summary`) that differ only in N and seed:
+    for each (scene, walk, kernel, theta, t_end, options) with at least two distinct N, the
+    exponents of the final displacement d(T), of F = max f (eq. 48's sigma) and of the median
+    f against N, each with its error (from the residuals; NaN with two points; every seed is
+    a point). An exponent whose values are not all positive and finite is None (not fitted)."""
+    series = {}
+    for r in rows:
+        key = (r["scene"], r["walk"], r["kernel"], r["theta"], r["t_end"], r["options"])
+        series.setdefault(key, []).append(r)
+    fits = []
+    for (scene, walk, kernel, theta, t_end, options), rs in series.items():
+        ns = np.array([r["n"] for r in rs], float)
+        if len(set(ns)) < 2:
+            continue
+        fit = dict(scene=scene, walk=walk, kernel=kernel, theta=theta, t_end=t_end,
+                   options=options, ns=", ".join(str(int(n)) for n in sorted(set(ns))),
+                   runs=len(rs))
+        for name, key in (("a_d", "displacement"), ("sigma", "F_max"), ("b_f", "f_median")):
+            y = np.array([r[key] for r in rs], float)
+            if np.all(np.isfinite(y) & (y > 0)):
+                fit[name], fit[f"{name}_err"], _ = fit_power_law(ns, y)
+            else:
+                fit[name] = fit[f"{name}_err"] = None
+        fits.append(fit)
+    return fits
+
+
+FILE_COLUMNS = [("file", "file"), ("runs", "runs"), ("fmmjax", "fmmjax_version"),
+                ("JAX", "jax_version"), ("float", "dtype"), ("platform", "platform"),
+                ("created (UTC)", "created")]
+
+
+def folder_report(datasets, out: Path) -> str:
+    """The part of report.md that gathers every group file of the folder (``datasets``, as
+    from :func:`fmmjax.lab.drift.load`): drift.png, the run table, the power laws across N
+    (:func:`power_laws_across_n`, where a series has two N or more) and the list of files with
+    their fmmjax and JAX versions."""
+    runs = [r for ds in datasets for r in group_runs(ds)]
+    if not runs:
+        return f"No run-group files in {out}/."
+    drift_figure(runs, out / "drift.png")
     rows = [run_summary(r) for r in runs]
-    return markdown_table(rows, RUN_COLUMNS)
+    lines = [f"### Every run in {out}/ ({len(rows)} runs in {len(datasets)} group files)", "",
+             "Units: km, u_time = {:g} s, M_sun; f in M_sun km / u_time^2.".format(U_TIME_S),
+             "", markdown_table(rows, RUN_COLUMNS), ""]
+    fits = power_laws_across_n(rows)
+    if fits:
+        lines += ["### Power laws across N (least squares in log-log; error from the residuals, "
+                  "nan with two points; '-': values not all > 0)", "",
+                  markdown_table(fits, FIT_COLUMNS), ""]
+    files = [dict(file=os.path.basename(ds.encoding.get("source", ds.attrs["tag"] + ".nc")),
+                  runs=ds.sizes["run"], **{k: ds.attrs.get(k) for k in
+                                          ("fmmjax_version", "jax_version", "dtype",
+                                           "platform", "created")}) for ds in datasets]
+    lines += ["### Group files", "", markdown_table(files, FILE_COLUMNS), ""]
+    for key, what in (("fmmjax_version", "fmmjax versions"), ("dtype", "float types")):
+        seen = sorted({str(f[key]) for f in files})
+        if len(seen) > 1:
+            lines += [f"Note: these files were written with different {what}: "
+                      f"{', '.join(seen)}.", ""]
+    return "\n".join(lines)
 
 
 def paper_report(results: dict, out: Path) -> str:
@@ -321,55 +421,164 @@ def _write_csv(path, rows):
         w.writerows(rows)
 
 
-def main(argv=None) -> int:
+# the options that make a scan; None means "not given" (the default is in the help)
+SCAN_DEFAULTS = dict(scene="neutron_star", n=[500], t_end=400.0, walk=["phantom", "mutual"],
+                     kernel="stepwise", order=3, theta=None, seeds=[0], leaf_size=10,
+                     mac="source", c_cour=C_COUR, c_force=C_FORCE, t_relax=0.0)
+
+
+def parser() -> argparse.ArgumentParser:
+    """The options of ``python -m fmmjax drift``."""
     p = argparse.ArgumentParser(prog="python -m fmmjax drift", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scene", default="neutron_star", choices=["neutron_star", "white_dwarf"])
-    p.add_argument("--n", type=int, default=500)
-    p.add_argument("--t-end", type=float, default=400.0)
-    p.add_argument("--walk", nargs="+", default=["phantom", "mutual"],
-                   choices=["phantom", "mutual"])
-    p.add_argument("--kernel", default="stepwise", choices=["stepwise", "symmetric"])
-    p.add_argument("--order", type=int, default=3)
-    p.add_argument("--theta", type=float, nargs="+", default=[0.0, 0.5])
-    p.add_argument("--seeds", type=int, nargs="+", default=[0])
-    p.add_argument("--out", default="drift_out")
+    u = f"u_time = {U_TIME_S:g} s"
+    scan = p.add_argument_group("the runs (a scan: one group per N and walk; not with --paper)")
+    scan.add_argument("--scene", choices=sorted(SCENES), default=None,
+                      help="the star: neutron_star (n = 1 polytrope, gamma = 2, R = 10 km, "
+                           "M = 1 M_sun) or white_dwarf (the same stretched 600x: R = 6000 km, "
+                           "gamma = 5/3). Default: neutron_star")
+    scan.add_argument("--n", type=int, nargs="+", default=None, metavar="N",
+                      help="particle numbers, one set of groups each; two or more add power "
+                           "laws across N to report.md. Default: 500")
+    scan.add_argument("--t-end", type=float, default=None, metavar="T",
+                      help=f"end time of every run in u_time ({u}). Default: 400")
+    scan.add_argument("--walk", nargs="+", choices=["phantom", "mutual"], default=None,
+                      help="tree walks, one group each: phantom (PHANTOM's leaf <- node walk) "
+                           "and/or mutual (the mutual dual walk). Default: phantom mutual")
+    scan.add_argument("--kernel", choices=["stepwise", "symmetric"], default=None,
+                      help="far-field kernel: stepwise (PHANTOM's) or symmetric (with "
+                           "--order). Default: stepwise")
+    scan.add_argument("--order", type=int, default=None,
+                      help="expansion order of the symmetric kernel (ignored by stepwise). "
+                           "Default: 3")
+    scan.add_argument("--theta", type=float, nargs="+", default=None,
+                      help="opening angles in [0, 1] (0: direct summation), run under every "
+                           "walk (one vmapped batch per group). Default: 0 and 0.5 for the "
+                           "phantom walk, 0.5 for the mutual walk")
+    scan.add_argument("--seeds", type=int, nargs="+", default=None,
+                      help="realisations of the star (ints >= 0; the batch is theta x seeds). "
+                           "Default: 0")
+    scan.add_argument("--leaf-size", type=int, default=None,
+                      help="particles per tree leaf (gravity tree). Default: 10")
+    scan.add_argument("--mac", choices=["source", "pair"], default=None,
+                      help="opening criterion of the phantom walk: source (theta r > s_b, "
+                           "eq. 4) or pair (theta r > s_a + s_b); pair needs --walk phantom. "
+                           "Default: source")
+    scan.add_argument("--c-cour", type=float, default=None,
+                      help=f"Courant factor C_cour of the step dt = C_cour min h / v_sig "
+                           f"(eq. 39), > 0. Default: {C_COUR}")
+    scan.add_argument("--c-force", type=float, default=None,
+                      help=f"factor C_force of the force step C_force min sqrt(h / |a|), > 0. "
+                           f"Default: {C_FORCE}")
+    scan.add_argument("--t-relax", type=float, default=None,
+                      help=f"damped relaxation of each realisation before the run, in u_time "
+                           f"({u}; fmmjax.integrator.relax: mutual walk, theta 0.5, velocities "
+                           f"damped at rate 1 / t_dyn, then the centre of mass recentred and "
+                           f"the velocities zeroed); 0: none. Default: 0")
     p.add_argument("--paper", action="store_true",
-                   help="the scaled reproduction of sections 5-6 (tens of minutes)")
-    p.add_argument("--paper-t-end", type=float, default=PAPER_T_END)
+                   help="the scaled reproduction of sections 5-6 instead (tens of minutes; its "
+                        "runs are fixed: not with the options above)")
+    p.add_argument("--paper-t-end", type=float, default=None,
+                   help=f"end time of the --paper runs in u_time ({u}). Default: "
+                        f"{PAPER_T_END:g}")
+    p.add_argument("--out", default="drift_out",
+                   help="output folder (group files, runs.csv, report.md, figures). Default: "
+                        "drift_out")
+    p.add_argument("--on-mismatch", choices=list(ON_MISMATCH), default="error",
+                   help="a group file written with another configuration, fmmjax version or "
+                        "float type: error (stop before running anything more) or recompute "
+                        "(rerun the group and overwrite the file). Default: error")
+    p.add_argument("--steps-per-chunk", type=int, default=64,
+                   help="leapfrog steps per compiled chunk (speed and checkpoint interval, "
+                        "not results). Default: 64")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the groups, their files and whether each would be loaded or "
+                        "run, then stop (nothing is run or written)")
     p.add_argument("--devices", action="store_true",
                    help="split each batch over all JAX devices (jax.sharding)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def _plan_line(group: RunGroup, out: Path, on_mismatch: str) -> str:
+    """What run_group would do with ``group`` in ``out`` now (for --dry-run)."""
+    path = out / f"{group.tag}.nc"
+    members = ", ".join(f"theta={th:g} seed={s}" for th, s in group.members)
+    if not path.exists():
+        action = "run"
+    else:
+        try:
+            reason = stale_reason(read_group(path), group)
+        except RunFileError as exc:
+            reason = str(exc)
+        action = ("load" if reason is None else
+                  f"{'stop' if on_mismatch == 'error' else 'rerun'}: {reason}")
+    return f"{path}: {action} ({len(group.members)} runs: {members})"
+
+
+def main(argv=None) -> int:
+    p = parser()
     args = p.parse_args(argv)
+    given = [name for name in SCAN_DEFAULTS if getattr(args, name) is not None]
+    if args.paper and given:
+        p.error("--paper runs fixed groups; it takes none of "
+                + ", ".join("--" + g.replace("_", "-") for g in given))
+    if args.paper_t_end is not None and not args.paper:
+        p.error("--paper-t-end needs --paper (the end time of a scan is --t-end)")
+    if args.steps_per_chunk < 1:
+        p.error(f"--steps-per-chunk must be >= 1, got {args.steps_per_chunk}")
+    opt = {k: (SCAN_DEFAULTS[k] if getattr(args, k) is None else getattr(args, k))
+           for k in SCAN_DEFAULTS}
 
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_enable_x64", True)  # the command runs in float64
+    out = Path(args.out)
+    try:
+        if args.paper:
+            by_figure = paper_groups(PAPER_T_END if args.paper_t_end is None
+                                     else args.paper_t_end)
+            groups = list({g.tag: g for gs in by_figure.values() for g in gs}.values())
+        else:
+            groups = default_groups(opt["n"], opt["t_end"], opt["walk"], opt["kernel"],
+                                    opt["order"], opt["theta"], opt["seeds"], opt["scene"],
+                                    leaf_size=opt["leaf_size"], mac=opt["mac"],
+                                    c_cour=opt["c_cour"], c_force=opt["c_force"],
+                                    t_relax=opt["t_relax"])
+    except ValueError as exc:
+        p.error(str(exc))
+    if args.dry_run:
+        for g in groups:
+            print(_plan_line(g, out, args.on_mismatch))
+        return 0
+
     from ..integrator import batch_mesh
 
     mesh = batch_mesh() if args.devices else None
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    kw = dict(progress=not args.no_progress, mesh=mesh, on_mismatch=args.on_mismatch,
+              steps_per_chunk=args.steps_per_chunk)
     if args.paper:
         results, seen = {}, {}
-        for name, groups in paper_groups(args.paper_t_end).items():
+        for name, gs in by_figure.items():
             results[name] = []
-            for g in groups:
+            for g in gs:
                 if g.tag not in seen:
                     print(f"[{name}] {g.tag}", flush=True)
-                    seen[g.tag] = run_group(g, out, progress=not args.no_progress, mesh=mesh)
+                    seen[g.tag] = run_group(g, out, **kw)
                 results[name] += seen[g.tag]
-        report = paper_report(results, out)
-        runs = [r for rs in seen.values() for r in rs]
+        report = paper_report(results, out) + "\n"
     else:
-        runs = []
-        for g in default_groups(args.n, args.t_end, args.walk, args.kernel, args.order,
-                                args.theta, args.seeds, args.scene):
+        for g in groups:
             print(f"{g.tag}", flush=True)
-            runs += run_group(g, out, progress=not args.no_progress, mesh=mesh)
-        report = default_report(runs, out)
-    _write_csv(out / "runs.csv", [run_summary(r) for r in runs])
+            run_group(g, out, **kw)
+        report = ""
+    datasets = load(out)  # every group file in the folder, this call's and earlier ones
+    report += folder_report(datasets, out)
+    rows = [run_summary(r) for ds in datasets for r in group_runs(ds)]
+    if rows:
+        _write_csv(out / "runs.csv", rows)
     wall = time.perf_counter() - t0
     text = (f"{report}\n\nfloat64, JAX {jax.__version__} on {jax.devices()[0].platform}; "
             f"wall time of this command {wall:.0f} s (runs loaded from {out} count 0).\n")
