@@ -32,7 +32,8 @@ def main(argv=None) -> int:
     command, rest = argv[0], argv[1:]
     if command == "bench":
         if not rest or rest[0] in ("-h", "--help"):
-            print(f"python -m fmmjax bench NAME [options]; NAME in {', '.join(BENCHMARKS)}")
+            print(f"python -m fmmjax bench NAME [options]; NAME in {', '.join(BENCHMARKS)}; "
+                  "python -m fmmjax bench NAME --help: that benchmark's options")
             return 0 if rest else 2
         if rest[0] not in BENCHMARKS:
             print(f"unknown benchmark {rest[0]!r}; choose from {', '.join(BENCHMARKS)}",

@@ -1,7 +1,8 @@
 """The drift experiments' run files (fmmjax.lab.drift, python -m fmmjax drift): one netCDF file
 per run group that describes itself (dimensions, units, configuration, versions), loads back,
 is reused only for the same configuration, fmmjax version and float type; the command gathers
-every group file of its folder; its options reach the runs.
+every group file of its folder; its options reach the runs; ``bench NAME --help`` shows the
+benchmark's own options.
 
 One small group is integrated once (module fixture: N = 200, 2 steps, phantom walk, a batch of
 2); every later run in this file (the command's two calls, the recompute) has the same shape
@@ -18,6 +19,7 @@ import pytest
 import xarray as xr
 
 import fmmjax
+from fmmjax import __main__ as cli
 from fmmjax.integrator import DIAGNOSTIC_NAMES
 from fmmjax.lab import drift, drift_report
 
@@ -253,3 +255,14 @@ def test_power_laws_across_n_recover_the_exponents():
     assert abs(fit["a_d"] - 0.8) < 4 * fit["a_d_err"] and fit["a_d_err"] < 0.05
     assert abs(fit["sigma"] - 0.3) < 4 * fit["sigma_err"] and fit["sigma_err"] < 0.05
     assert fit["b_f"] is None  # zeros are not fitted
+
+
+@pytest.mark.parametrize("name, option", [("step", "--repeats"), ("gravity", "--dists"),
+                                          ("stages", "--dist"), ("momentum", "--theta"),
+                                          ("batch", "--chunk"), ("derivatives", "--max-order")])
+def test_bench_help_shows_the_benchmarks_own_options(name, option, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["bench", name, "--help"])
+    out = capsys.readouterr().out
+    assert exit_.value.code == 0
+    assert out.startswith(f"usage: python -m fmmjax bench {name}") and option in out

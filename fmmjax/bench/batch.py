@@ -58,15 +58,25 @@ def _chunk_timing(scenes, walk, kernel, theta, steps, repeats):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m fmmjax bench batch", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--n", type=int, default=500, help="N of table 1")
-    p.add_argument("--batch", type=int, nargs="+", default=[1, 2, 4])
-    p.add_argument("--ns", type=int, nargs="+", default=[500, 1000, 2000])
-    p.add_argument("--walk", default="phantom")
-    p.add_argument("--kernel", default="stepwise")
-    p.add_argument("--theta", type=float, default=0.5)
-    p.add_argument("--chunk", type=int, default=8, help="steps per compiled chunk")
-    p.add_argument("--steps", type=int, default=1000, help="run length for table 2's totals")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--n", type=int, default=500,
+                   help="particles of the neutron star in table 1 (default: 500)")
+    p.add_argument("--batch", type=int, nargs="+", default=[1, 2, 4],
+                   help="batch sizes B of table 1 (default: 1 2 4)")
+    p.add_argument("--ns", type=int, nargs="+", default=[500, 1000, 2000],
+                   help="particle numbers of table 2, one program each (default: 500 1000 "
+                        "2000)")
+    p.add_argument("--walk", choices=["phantom", "mutual"], default="phantom",
+                   help="gravity walk (default: phantom)")
+    p.add_argument("--kernel", choices=["stepwise", "symmetric"], default="stepwise",
+                   help="far-field kernel (default: stepwise)")
+    p.add_argument("--theta", type=float, default=0.5,
+                   help="opening angle in [0, 1] (default: 0.5)")
+    p.add_argument("--chunk", type=int, default=8,
+                   help="leapfrog steps per compiled chunk (default: 8)")
+    p.add_argument("--steps", type=int, default=1000,
+                   help="run length in steps for table 2's totals (default: 1000)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="timed chunks; the table gives their median (default: 3)")
     args = p.parse_args(argv)
 
     import jax

@@ -86,9 +86,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m fmmjax bench derivatives",
                                      description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--max-order", type=int, default=8)
-    parser.add_argument("--n", type=int, default=20000, help="separations per call")
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--max-order", type=int, default=8,
+                        help="highest derivative order k (default: 8)")
+    parser.add_argument("--n", type=int, default=20000,
+                        help="separations per call (default: 20000)")
+    parser.add_argument("--repeats", type=int, default=7,
+                        help="timed calls; the table gives their median (default: 7)")
     parser.add_argument("--csv", default=None, help="also write the table as CSV here")
     args = parser.parse_args(argv)
     jax.config.update("jax_enable_x64", True)

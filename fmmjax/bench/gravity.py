@@ -533,14 +533,20 @@ def main(argv=None) -> int:
     """``python -m fmmjax bench gravity [options]`` (see the module docstring)."""
     parser = argparse.ArgumentParser(prog="python -m fmmjax bench gravity",
                                      description=__doc__.split("\n\n")[0])
-    parser.add_argument("--n", type=int, nargs="+", default=[10000, 100000])
+    parser.add_argument("--n", type=int, nargs="+", default=[10000, 100000],
+                        help="particle numbers, one table each (default: 10000 100000)")
     parser.add_argument("--dists", nargs="+", choices=sorted(DISTRIBUTIONS),
-                        default=["plummer", "polytrope"])
-    parser.add_argument("--repeats", type=int, default=5)
+                        default=["plummer", "polytrope"],
+                        help="particle distributions (default: plummer polytrope)")
+    parser.add_argument("--repeats", type=int, default=5,
+                        help="timed calls per row; the table gives their median (default: 5)")
     parser.add_argument("--direct-repeats", type=int, default=None,
                         help="timed calls of the exact sum (default: --repeats)")
-    parser.add_argument("--out", default="bench_out/gravity")
-    parser.add_argument("--methods", nargs="+", choices=METHOD_GROUPS, default=list(METHOD_GROUPS))
+    parser.add_argument("--out", default="bench_out/gravity",
+                        help="folder of the cached exact sums, tables and figure (default: "
+                             "bench_out/gravity)")
+    parser.add_argument("--methods", nargs="+", choices=METHOD_GROUPS, default=list(METHOD_GROUPS),
+                        help="row groups to run (default: all)")
     parser.add_argument("--thetas", type=float, nargs="+", default=list(FMMJAX_THETAS),
                         help="opening angles of the fmmjax rows")
     parser.add_argument("--tree-thetas", type=float, nargs="+", default=list(TREE_THETAS),
@@ -551,7 +557,8 @@ def main(argv=None) -> int:
                         help="jaxFMM leaf size N_max (plan's is 128)")
     parser.add_argument("--jaxfmm-rungs", nargs="+", default=None, metavar="P,THETA",
                         help="jaxFMM (p, theta) rungs, e.g. 3,0.85 5,0.7 (default: the ladder)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the particle sample (default: 0)")
     parser.add_argument("--timeout", type=float, default=7200.0, help="seconds per row")
     parser.add_argument("--quick", action="store_true",
                         help="smoke test: N = 1000, 2000; θ = 0.5; 2 repeats; jaxFMM rungs "

@@ -55,14 +55,16 @@ def residual_table(ns, thetas, kernels=("stepwise", "symmetric"), seed=0):
 
 def main(argv=None):
     """``python -m fmmjax bench momentum [--n N ...] [--theta T ...]``: one table."""
+    p = argparse.ArgumentParser(prog="python -m fmmjax bench momentum", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--n", type=int, nargs="+", default=[1000, 10000, 100000],
+                   help="particle numbers of the polytrope (default: 1000 10000 100000)")
+    p.add_argument("--theta", type=float, nargs="+", default=[0.3, 0.5, 0.7],
+                   help="opening angles in [0, 1] (default: 0.3 0.5 0.7)")
+    a = p.parse_args(argv)  # first: --help and bad options answer before any work
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    p = argparse.ArgumentParser(prog="python -m fmmjax bench momentum", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--n", type=int, nargs="+", default=[1000, 10000, 100000])
-    p.add_argument("--theta", type=float, nargs="+", default=[0.3, 0.5, 0.7])
-    a = p.parse_args(argv)
     rows = residual_table(a.n, a.theta)
     print(f"n = 1 polytrope, Newtonian\n\n{machine_line()}\n")
     print(markdown_table(rows, COLUMNS))

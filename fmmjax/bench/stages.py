@@ -117,20 +117,26 @@ def sample(dist: str, n: int, seed: int = 0):
 def main(argv=None):
     """``python -m fmmjax bench stages [--n N ...] [--dist D] [--walk W] [--kernel K]
     [--order P] [--theta T] [--repeats R]``: one table per N."""
+    p = argparse.ArgumentParser(prog="python -m fmmjax bench stages", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--n", type=int, nargs="+", default=[10000, 100000],
+                   help="particle numbers, one table each (default: 10000 100000)")
+    p.add_argument("--dist", choices=["plummer", "polytrope", "cube"], default="plummer",
+                   help="particle distribution (default: plummer)")
+    p.add_argument("--walk", choices=["mutual", "phantom"], default="mutual",
+                   help="gravity walk (default: mutual)")
+    p.add_argument("--kernel", choices=["symmetric", "stepwise"], default="symmetric",
+                   help="far-field kernel (default: symmetric)")
+    p.add_argument("--order", type=int, default=3,
+                   help="expansion order of the symmetric kernel (default: 3)")
+    p.add_argument("--theta", type=float, default=0.5,
+                   help="opening angle in [0, 1] (default: 0.5)")
+    p.add_argument("--repeats", type=int, default=5,
+                   help="timed calls per stage; the table gives their median (default: 5)")
+    a = p.parse_args(argv)  # first: --help and bad options answer before any work
     import jax
 
     jax.config.update("jax_enable_x64", True)
-
-    p = argparse.ArgumentParser(prog="python -m fmmjax bench stages", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--n", type=int, nargs="+", default=[10000, 100000])
-    p.add_argument("--dist", choices=["plummer", "polytrope", "cube"], default="plummer")
-    p.add_argument("--walk", default="mutual")
-    p.add_argument("--kernel", default="symmetric")
-    p.add_argument("--order", type=int, default=3)
-    p.add_argument("--theta", type=float, default=0.5)
-    p.add_argument("--repeats", type=int, default=5)
-    a = p.parse_args(argv)
     for n in a.n:
         pos, m = sample(a.dist, n, 0)
         rows, info = stage_times(pos, m, theta=a.theta, walk=a.walk, kernel=a.kernel,

@@ -67,14 +67,19 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
 
 def main(argv=None):
     """``python -m fmmjax bench step [--n N ...] [--walk W] [--repeats R]``: one table per N."""
+    p = argparse.ArgumentParser(prog="python -m fmmjax bench step", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--n", type=int, nargs="+", default=[1000, 10000, 50000],
+                   help="particle numbers of the neutron star, one table each "
+                        "(default: 1000 10000 50000)")
+    p.add_argument("--walk", choices=["mutual", "phantom"], default="mutual",
+                   help="gravity walk (default: mutual)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="timed calls per stage; the table gives their median (default: 3)")
+    a = p.parse_args(argv)  # first: --help and bad options answer before any work
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    p = argparse.ArgumentParser(prog="python -m fmmjax bench step", description=__doc__)
-    p.add_argument("--n", type=int, nargs="+", default=[1000, 10000, 50000])
-    p.add_argument("--walk", default="mutual")
-    p.add_argument("--repeats", type=int, default=3)
-    a = p.parse_args(argv)
     for n in a.n:
         rows = step_table(n, walk=a.walk, repeats=a.repeats)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
