@@ -227,6 +227,20 @@ def test_the_command_honours_theta_for_every_walk(tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []  # a dry run writes nothing
 
 
+def test_the_command_stops_at_a_mismatching_group_file(written, tmp_path, capsys):
+    """--order 5 (ignored by the stepwise kernel, same tag) against a file of order 3: the
+    plan says it would stop, the command stops with a message and leaves the file alone."""
+    out, _ = written
+    shutil.copy(out / f"{GROUP.tag}.nc", tmp_path)
+    before = (tmp_path / f"{GROUP.tag}.nc").read_bytes()
+    assert drift_report.main(_cli_args(tmp_path, "--order", "5", "--dry-run")) == 0
+    assert "stop: configuration differs" in capsys.readouterr().out
+    assert drift_report.main(_cli_args(tmp_path, "--order", "5")) == 2
+    assert f"{GROUP.tag}.nc: configuration differs" in capsys.readouterr().err
+    assert (tmp_path / f"{GROUP.tag}.nc").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [GROUP.tag + ".nc"]
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--walk", "mutual", "--mac", "pair"], "mac applies to walk='phantom' only"),
     (["--paper", "--n", "500"], "--paper runs fixed groups"),

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -34,9 +35,10 @@ import numpy as np
 
 from ..integrator import C_COUR, C_FORCE
 from ..scenes import U_TIME_S
-from .drift import (ON_MISMATCH, SCENES, RunFileError, RunGroup, displacement, fit_power_law,
-                    group_runs, list_census, load, net_force, random_walk_prediction,
-                    read_group, run_group, run_summary, stale_reason, synthetic_kicks)
+from .drift import (ON_MISMATCH, SCENES, RunFileError, RunGroup, StaleRunFile, displacement,
+                    fit_power_law, group_runs, list_census, load, net_force,
+                    random_walk_prediction, read_group, run_group, run_summary, stale_reason,
+                    synthetic_kicks)
 from .tables import markdown_table
 
 PAPER_T = 4.0e4  # the paper's run length in u_time (section 6)
@@ -500,23 +502,33 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _file_state(group: RunGroup, out: Path):
+    """(path of the group's file, state): state None if there is no file, "" if the file
+    stands for the group (it would be loaded), else why it does not (:func:`stale_reason`, or
+    why it cannot be read)."""
+    path = out / f"{group.tag}.nc"
+    if not path.exists():
+        return path, None
+    try:
+        return path, stale_reason(read_group(path), group) or ""
+    except RunFileError as exc:
+        return path, str(exc)
+
+
 def _plan_line(group: RunGroup, out: Path, on_mismatch: str) -> str:
     """What run_group would do with ``group`` in ``out`` now (for --dry-run)."""
-    path = out / f"{group.tag}.nc"
+    path, state = _file_state(group, out)
     members = ", ".join(f"theta={th:g} seed={s}" for th, s in group.members)
-    if not path.exists():
-        action = "run"
-    else:
-        try:
-            reason = stale_reason(read_group(path), group)
-        except RunFileError as exc:
-            reason = str(exc)
-        action = ("load" if reason is None else
-                  f"{'stop' if on_mismatch == 'error' else 'rerun'}: {reason}")
+    action = ("run" if state is None else "load" if state == "" else
+              f"{'stop' if on_mismatch == 'error' else 'rerun'}: {state}")
     return f"{path}: {action} ({len(group.members)} runs: {members})"
 
 
 def main(argv=None) -> int:
+    """``python -m fmmjax drift [options]`` (see :func:`parser`): run or load the groups, then
+    write runs.csv, report.md and the figures of every group file in --out. Returns 0, or 2
+    (with a message) when a group file there does not match its group (--on-mismatch
+    error)."""
     p = parser()
     args = p.parse_args(argv)
     given = [name for name in SCAN_DEFAULTS if getattr(args, name) is not None]
@@ -551,6 +563,14 @@ def main(argv=None) -> int:
         for g in groups:
             print(_plan_line(g, out, args.on_mismatch))
         return 0
+    if args.on_mismatch == "error":  # every group's file checked before anything runs
+        stale = [(path, why) for path, why in (_file_state(g, out) for g in groups) if why]
+        if stale:
+            print("python -m fmmjax drift: group files that do not match their groups (not "
+                  "reused; move or delete them, choose another --out, or pass --on-mismatch "
+                  "recompute):\n" + "\n".join(f"  {path}: {why}" for path, why in stale),
+                  file=sys.stderr)
+            return 2
 
     from ..integrator import batch_mesh
 
@@ -559,21 +579,25 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     kw = dict(progress=not args.no_progress, mesh=mesh, on_mismatch=args.on_mismatch,
               steps_per_chunk=args.steps_per_chunk)
-    if args.paper:
-        results, seen = {}, {}
-        for name, gs in by_figure.items():
-            results[name] = []
-            for g in gs:
-                if g.tag not in seen:
-                    print(f"[{name}] {g.tag}", flush=True)
-                    seen[g.tag] = run_group(g, out, **kw)
-                results[name] += seen[g.tag]
-        report = paper_report(results, out) + "\n"
-    else:
-        for g in groups:
-            print(f"{g.tag}", flush=True)
-            run_group(g, out, **kw)
-        report = ""
+    try:
+        if args.paper:
+            results, seen = {}, {}
+            for name, gs in by_figure.items():
+                results[name] = []
+                for g in gs:
+                    if g.tag not in seen:
+                        print(f"[{name}] {g.tag}", flush=True)
+                        seen[g.tag] = run_group(g, out, **kw)
+                    results[name] += seen[g.tag]
+            report = paper_report(results, out) + "\n"
+        else:
+            for g in groups:
+                print(f"{g.tag}", flush=True)
+                run_group(g, out, **kw)
+            report = ""
+    except StaleRunFile as exc:
+        print(f"python -m fmmjax drift: {exc}", file=sys.stderr)
+        return 2
     datasets = load(out)  # every group file in the folder, this call's and earlier ones
     report += folder_report(datasets, out)
     rows = [run_summary(r) for ds in datasets for r in group_runs(ds)]
