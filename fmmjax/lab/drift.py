@@ -103,12 +103,15 @@ def _note(text: str) -> None:
 
 
 def _int_tuple(values, name, low):
+    """``values`` (an int or a sequence of ints, each >= low) as a tuple of ints; ValueError
+    naming ``name`` otherwise."""
+    given = values
     values = tuple(values) if isinstance(values, (tuple, list, np.ndarray)) else (values,)
     if not values:
         raise ValueError(f"{name} needs at least one value")
     for v in values:
         if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
-            raise ValueError(f"{name} must be ints >= {low}, got {values!r}")
+            raise ValueError(f"{name} must be made of ints >= {low}, got {given!r}")
     return tuple(int(v) for v in values)
 
 
@@ -518,10 +521,13 @@ def load(out_dir) -> list:
     ``*.nc`` group file, sorted by file name (layout: :func:`group_dataset`; attributes
     ``config``, ``fmmjax_version``, ``created``, ...). Select runs with the per-run
     coordinates, e.g. ``ds.com.where(ds.theta == 0.5, drop=True)``; join the groups with
-    ``xarray.concat(load(out_dir), dim="run")`` (shorter runs padded with NaN); trim to dicts
-    with :func:`group_runs` or :func:`load_runs`. Files that are not group files of this
-    layout, old-format NPZ groups and checkpoints of unfinished groups are skipped with a
-    :class:`RunFileWarning` each. Raises FileNotFoundError if the folder does not exist."""
+    ``xarray.concat(load(out_dir), dim="run", join="outer")`` (shorter runs padded with NaN;
+    the attributes are the first file's, the per-run coordinate ``group`` tells the runs
+    apart); trim to dicts with :func:`group_runs` or :func:`load_runs`. Padded rows are NaN:
+    reduce over ``step`` with numpy (NaN stays NaN), not xarray's skipna sums. Files that are
+    not group files of this layout, old-format NPZ groups and checkpoints of unfinished groups
+    are skipped with a :class:`RunFileWarning` each. Raises FileNotFoundError if the folder
+    does not exist."""
     out = Path(out_dir)
     if not out.is_dir():
         raise FileNotFoundError(f"no folder {out}")
