@@ -73,7 +73,7 @@ class RunConfig:
     mac: str = "source"
     gravity_capacity: WalkCapacity = DEFAULT_CAPACITY["mutual"]
     neighbour_capacity: NeighbourCapacity = DEFAULT_NEIGHBOUR_CAPACITY
-    search_factor: float = 1.3
+    search_factor: float = 1.15  # SPH search radii / h: 0.15 is the neighbour lists' skin
     c_cour: float = C_COUR
     c_force: float = C_FORCE
 
@@ -298,19 +298,61 @@ def _state_from_arrays(get, has) -> State:
                  neighbours=cache)
 
 
-def _save_checkpoint(path, state: State, diags) -> None:
+def run_identity(label: str, start_cfg: RunConfig, thetas, arrays) -> dict:
+    """What a checkpoint must match to be resumed: the program, the starting configuration,
+    theta per member, the float type, the fmmjax version and a SHA-256 digest of the initial
+    arrays (positions, velocities, masses, h, SPH parameters, damping). t_end is not part of
+    it: a finished run may be continued to a later time."""
+    import hashlib
+    from importlib import metadata
+    digest = hashlib.sha256()
+    for a in jax.tree.leaves(arrays):
+        a = np.ascontiguousarray(np.asarray(a))
+        digest.update(str((a.dtype, a.shape)).encode())
+        digest.update(a.tobytes())
+    try:
+        version = metadata.version("fmmjax")
+    except metadata.PackageNotFoundError:  # pragma: no cover (an uninstalled checkout)
+        version = "unknown"
+    return dict(program=label, config=repr(start_cfg),
+                theta=[float(t) for t in np.atleast_1d(np.asarray(thetas))],
+                dtype=str(np.asarray(jax.tree.leaves(arrays)[0]).dtype),
+                fmmjax_version=version, initial_state_sha256=digest.hexdigest())
+
+
+def _save_checkpoint(path, state: State, diags, identity: dict | None = None) -> None:
     """Write state and per-member diagnostics to ``path`` atomically (a temporary file, then a
-    rename), so an interrupted write never leaves a file that cannot be resumed."""
+    rename), so an interrupted write never leaves a file that cannot be resumed; ``identity``
+    (:func:`run_identity`) is stored beside them as JSON."""
+    import json
     path = os.fspath(path)
     tmp = path + ".tmp.npz"  # np.savez keeps a name that ends in .npz as it is
-    np.savez(tmp, **{f"state_{k}": a for k, a in _state_arrays(state).items()},
+    extra = {} if identity is None else {"run_identity": np.asarray(json.dumps(identity))}
+    np.savez(tmp, **extra, **{f"state_{k}": a for k, a in _state_arrays(state).items()},
              **{f"diag_{k}_{i}": d[k] for i, d in enumerate(diags) for k in d})
     os.replace(tmp, path)
 
 
+def _check_identity(path, saved, identity: dict | None) -> None:
+    """Refuse to resume a checkpoint of another run (ValueError naming what differs)."""
+    import json
+    if identity is None:
+        return
+    if "run_identity" not in saved.files:
+        raise ValueError(f"checkpoint {path} does not say which run it belongs to (written by "
+                         "an older fmmjax); remove it to start afresh")
+    stored = json.loads(str(saved["run_identity"]))
+    differ = sorted(k for k in set(stored) | set(identity) if stored.get(k) != identity.get(k))
+    if differ:
+        details = "; ".join(f"{k}: checkpoint {stored.get(k)!r}, this run {identity.get(k)!r}"
+                            for k in differ)
+        raise ValueError(f"checkpoint {path} belongs to another run ({details}); remove it or "
+                         "pass another checkpoint path")
+
+
 def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, t_end: float,
            initial, chunk, *, batched: bool, checkpoint, progress: bool, max_chunks,
-           on_problem, check_state=None):
+           on_problem, check_state=None, identity: dict | None = None):
     """The one chunk driver of :func:`simulate` and :func:`simulate_batch`.
 
     ``initial(cfg)`` -> (State, diagnostics of t = 0, Problems) and ``chunk(cfg, state)`` ->
@@ -346,6 +388,7 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
     cfg = learned_config(start_cfg, n)
     if checkpoint is not None and os.path.exists(checkpoint):
         saved = np.load(checkpoint, allow_pickle=False)
+        _check_identity(checkpoint, saved, identity)
         state = _state_from_arrays(lambda k: saved[f"state_{k}"],
                                    lambda k: f"state_{k}" in saved.files)
         if check_state is not None:
@@ -378,7 +421,7 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
         state = new_state
         chunks += 1
         if checkpoint is not None:
-            _save_checkpoint(checkpoint, state, diags)
+            _save_checkpoint(checkpoint, state, diags, identity)
     if bar is not None:
         bar.close()
     return state, diags
@@ -420,7 +463,8 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
         lambda c, st: run_chunk(st, m, theta, params, damping, t_end_arr, cfg=c,
                                 steps=steps_per_chunk),
         batched=False, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
-        on_problem=on_problem)
+        on_problem=on_problem,
+        identity=run_identity("simulate", start_cfg, theta, (x0, v0, m, h0, params, damping)))
     return state, diags[0]
 
 
@@ -551,7 +595,9 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
         lambda c, st: batched_programs(c, steps_per_chunk, mesh)[1](st, m, theta_arr, params,
                                                                     damping, t_end_arr),
         batched=True, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
-        on_problem=on_problem, check_state=check_state)
+        on_problem=on_problem, check_state=check_state,
+        identity=run_identity("simulate_batch", start_cfg, thetas[:b],
+                              (x0[:b], v0[:b], m[:b], h0[:b], params, damping[:b])))
     state = jax.tree.map(lambda a: a[:b], state)
     return state, diags
 

@@ -50,9 +50,9 @@ class NeighbourCapacity:
     receiver leaf (both directions, the leaf itself included), and the leaf-pair walk's :class:`~fmmjax.walks.WalkCapacity` (its near list
     holds the unordered leaf pairs)."""
 
-    per_particle: int = 192
-    trial_per_leaf: int = 640
-    leaves_per_leaf: int = 256
+    per_particle: int = 224
+    trial_per_leaf: int = 1920
+    leaves_per_leaf: int = 320
     walk: WalkCapacity = WalkCapacity(64, 80, 128)
 
     def grown(self, factor: int = 2) -> "NeighbourCapacity":

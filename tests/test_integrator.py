@@ -87,6 +87,14 @@ def test_checkpoint_resume_gives_the_same_run(mutual_run, tmp_path):
     for k in DIAGNOSTIC_NAMES:
         np.testing.assert_array_equal(diag2[k], diag[k])
     np.testing.assert_array_equal(np.asarray(state2.x), np.asarray(state.x))
+    # a checkpoint of another run (theta, walk, scene) is refused, never silently resumed
+    for other in (dict(theta=0.3), dict(theta=0.5, walk="phantom")):
+        with pytest.raises(ValueError, match="belongs to another run"):
+            fmmjax.simulate(star, T_SHORT, steps_per_chunk=8, progress=False, checkpoint=path,
+                            **other)
+    with pytest.raises(ValueError, match="initial_state_sha256"):
+        fmmjax.simulate(star.replace(positions=star.positions * 1.001), T_SHORT, theta=0.5,
+                        steps_per_chunk=8, progress=False, checkpoint=path)
 
 
 @pytest.mark.slow

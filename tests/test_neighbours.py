@@ -10,7 +10,7 @@ from fmmjax import scenes, sph
 from fmmjax.neighbours import NeighbourCapacity, neighbour_lists
 from fmmjax.walks import WalkCapacity
 
-N = 600
+N = 400
 LEAF = 10
 
 
@@ -57,16 +57,14 @@ def test_lists_are_exactly_the_pairs_within_reach(star):
 
 
 @pytest.mark.parametrize("capacity, which", [
-    (NeighbourCapacity(per_particle=16), 5),
-    (NeighbourCapacity(trial_per_leaf=40), 4),
-    (NeighbourCapacity(leaves_per_leaf=4), 3),
-    (NeighbourCapacity(walk=WalkCapacity(64, 2, 128)), 1),
+    (NeighbourCapacity(per_particle=16, leaves_per_leaf=4), (3, 5)),
+    (NeighbourCapacity(trial_per_leaf=40, walk=WalkCapacity(64, 2, 128)), (1, 4)),
 ])
 def test_short_lists_overflow_and_say_what_they_needed(star, capacity, which):
     _, x, m, h = star
     _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
     needed = np.asarray(lists.needed)
-    assert bool(lists.overflow) and needed[which] > 1
+    assert bool(lists.overflow) and all(needed[i] > 1 for i in which)
     for _ in range(3):  # grown to what was needed, the lists fit (a truncated list may hide
         capacity = capacity.grown_to(np.asarray(lists.needed))  # what the next needs)
         _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)

@@ -59,14 +59,16 @@ SCENES = {"neutron_star": scene_lib.neutron_star, "white_dwarf": scene_lib.white
 
 # the value of the ``fmmjax_run_file`` attribute of every group file; a change of the layout
 # changes it, and read_group refuses files of another layout
-FILE_FORMAT = "fmmjax.lab.drift run group, layout 1"
+FILE_FORMAT = "fmmjax.lab.drift run group, layout 2"
 
 # units of the per-step diagnostics (fmmjax.integrator.DIAGNOSTIC_NAMES) in the star scenes'
 # code units (G = 1, u_dist = 1 km, u_mass = 1 M_sun, u_time = 2.745e-6 s)
 UNITS = {"t": "u_time", "dt": "u_time", "com": "km", "com_velocity": "km / u_time",
          "momentum": "M_sun km / u_time", "net_force": "M_sun km / u_time^2",
          "e_kin": "M_sun km^2 / u_time^2", "e_therm": "M_sun km^2 / u_time^2",
-         "e_pot": "M_sun km^2 / u_time^2"}
+         "e_pot": "M_sun km^2 / u_time^2", "angular_momentum": "M_sun km^2 / u_time",
+         "net_force_gravity": "M_sun km / u_time^2", "rho_max": "M_sun / km^3",
+         "rho_mean": "M_sun / km^3", "neighbour_searches": "1"}
 LONG_NAMES = {"t": "time after the step (step 0: t = 0)",
               "dt": "the step that led to this row (step 0: the first step to take)",
               "com": "centre of mass X_com = sum m x / M",
@@ -75,11 +77,19 @@ LONG_NAMES = {"t": "time after the step (step 0: t = 0)",
               "net_force": "net force f = sum m a (the paper's f is its norm)",
               "e_kin": "kinetic energy 1/2 sum m v^2",
               "e_therm": "thermal energy sum m K rho^(gamma-1) / (gamma-1)",
-              "e_pot": "potential energy 1/2 sum m Phi"}
+              "e_pot": "potential energy 1/2 sum m Phi",
+              "angular_momentum": "total angular momentum L = sum m x cross v about the origin",
+              "net_force_gravity": "net gravitational force sum m a_grav (SPH forces cancel "
+                                   "pairwise)",
+              "rho_max": "largest SPH density (0 without hydro)",
+              "rho_mean": "mean SPH density over the particles (0 without hydro)",
+              "neighbour_searches": "SPH neighbour searches of the step (0: the lists kept "
+                                    "from the previous step served)"}
 if set(UNITS) != set(DIAGNOSTIC_NAMES):  # a new diagnostic needs its units here
     raise ImportError(f"fmmjax.lab.drift.UNITS {sorted(UNITS)} does not match "
                       f"fmmjax.integrator.DIAGNOSTIC_NAMES {sorted(DIAGNOSTIC_NAMES)}")
-VECTORS = ("com", "com_velocity", "momentum", "net_force")
+VECTORS = ("com", "com_velocity", "momentum", "angular_momentum", "net_force",
+           "net_force_gravity")
 UNIT_SYSTEM = ("G = 1; u_dist = 1 km, u_mass = 1 M_sun, u_time = sqrt(u_dist^3 / (G u_mass)) "
                f"= {scene_lib.U_TIME_S} s (Potashov 2024, eq. 1)")
 
