@@ -120,11 +120,12 @@ class Derivs(NamedTuple):
 
 def _usable_cache(cache, n: int, cfg: RunConfig, dtype):
     """``cache`` if it fits the configuration's capacity and leaf size, else an empty one."""
-    k = cfg.neighbour_capacity.per_particle
-    if cache is not None and cache.index.shape[-1] == k:
-        from .tree import tree_layout
-        if cache.perm.shape[-1] == tree_layout(n, cfg.leaf_size).n_pad:
-            return cache
+    from .tree import tree_layout
+    layout = tree_layout(n, cfg.leaf_size)
+    k = cfg.neighbour_capacity.sizes(layout)[0]
+    if (cache is not None and cache.index.shape[-1] == k
+            and cache.perm.shape[-1] == layout.n_pad):
+        return cache
     return sph.empty_neighbour_cache(n, cfg.leaf_size, cfg.neighbour_capacity, dtype)
 
 

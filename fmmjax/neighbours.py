@@ -74,6 +74,15 @@ class NeighbourCapacity:
                                  self.walk.grown_to(needed[:3], margin))
 
 
+    def sizes(self, layout: TreeLayout) -> tuple[int, int, int]:
+        """The list sizes used for a tree of this layout: (K, T, C), each capped by what the
+        tree can hold (a particle has at most n_pad - 1 neighbours, a leaf at most n_pad trial
+        neighbours and 2^D source leaves), so small N pays for no padding beyond N."""
+        n_leaves = layout.nodes(layout.depth)
+        return (min(self.per_particle, layout.n_pad), min(self.trial_per_leaf, layout.n_pad),
+                min(self.leaves_per_leaf, n_leaves))
+
+
 DEFAULT_NEIGHBOUR_CAPACITY = NeighbourCapacity()
 
 
@@ -141,7 +150,7 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     walk = mutual_walk(tree, layout, 1.0, capacity.walk, r_kern)
     depth = layout.depth
     n_leaves, s = layout.nodes(depth), layout.leaf_slots
-    c, k, t = capacity.leaves_per_leaf, capacity.per_particle, capacity.trial_per_leaf
+    k, t, c = capacity.sizes(layout)
     table, leaf_counts, leaf_ratio = _source_table(walk.near, walk.near_valid, n_leaves, c)
     valid_slots = tree.valid
     com, size, hmax = tree.com[depth], tree.size[depth], tree.hmax[depth]

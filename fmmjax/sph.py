@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity, NeighbourList, neighbour_lists
-from .tree import DEFAULT_LEAF_SIZE, from_slots, to_slots
+from .tree import DEFAULT_LEAF_SIZE, from_slots, to_slots, tree_layout
 from .validation import check_density_inputs, check_hydro_inputs, check_options
 
 __all__ = ["H_FACT", "SPHParams", "DensityResult", "TreeDensity", "TreeHydro", "SPHForces",
@@ -427,8 +427,8 @@ def empty_neighbour_cache(n: int, leaf_size: int, capacity: NeighbourCapacity,
                           dtype=jnp.float64) -> NeighbourCache:
     """A cache that holds no lists (radii 0): the first evaluation searches."""
     from .tree import tree_layout
-    n_pad = tree_layout(n, leaf_size).n_pad
-    k = capacity.per_particle
+    layout = tree_layout(n, leaf_size)
+    n_pad, k = layout.n_pad, capacity.sizes(layout)[0]
     perm = jnp.arange(n_pad, dtype=jnp.int32)
     return NeighbourCache(perm, perm < n, jnp.zeros((n_pad, k), jnp.int32),
                           jnp.zeros((n_pad, k), bool), jnp.zeros((n,), dtype),
@@ -448,7 +448,7 @@ def _unslot(values, perm, n):
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches"))
 def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams, search_factor,
                       cache: NeighbourCache, *, leaf_size: int, capacity: NeighbourCapacity,
-                      max_searches: int = 3):
+                      max_searches: int = 6):
     """:func:`sph_forces` with neighbour lists carried between calls: (SPHForces, cache).
 
     The h solve first runs on the cached lists, within the radii that keep them exact
@@ -471,24 +471,39 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
 
     first = solve(cache, h_guess, h_reach)
 
+    empty = jnp.all(cache.h_search == 0)  # no lists yet: the solve above had no neighbours
+    k = capacity.sizes(tree_layout(n, leaf_size))[0]
+
     def search(carry):
-        searches, _, c, res, _, _ = carry
+        searches, h_search, c, res, _, overflow, count = carry
         h_stop = _unslot(res.h, c.perm, n)
-        h_search = search_factor * jnp.maximum(h_guess, h_stop)
+        # the first search of an empty cache starts from the guess (the solve without
+        # neighbours only ran h up to its 1.2 step limit); later ones from where h stopped
+        h_stop = jnp.where(empty & (searches == 0), h_guess, h_stop)
+        # a first search sizes every radius afresh; a later one (after the solve left some
+        # radii) grows only the radii that were left, so it cannot re-inflate the others
+        grown = jnp.where(searches == 0, search_factor * jnp.maximum(h_guess, h_stop),
+                          jnp.where(h_stop >= h_search, search_factor * h_stop, h_search))
+        # after an overflowing search (radii too large for the capacity, e.g. a first guess of
+        # h far too large) the radii of the particles with too many neighbours shrink to hold
+        # 0.8 K, and the solve restarts from the guess; what still overflows is reported
+        shrunk = h_search * jnp.minimum(1.0, 0.8 * k / jnp.maximum(count, 1)) ** (1.0 / 3.0)
+        h_search = jnp.where(overflow, shrunk, grown)
+        h_start = jnp.where(overflow, jnp.minimum(h_guess, h_search), h_stop)
         tree, lists = neighbour_lists(positions, masses, h_search, leaf_size=leaf_size,
                                       capacity=capacity)
         new = NeighbourCache(tree.perm.astype(jnp.int32), tree.valid, lists.index, lists.valid,
                              h_search, positions)
-        return (searches + 1, h_search, new, solve(new, h_stop, h_search), lists.needed,
-                lists.overflow)
+        return (searches + 1, h_search, new, solve(new, h_start, h_search), lists.needed,
+                lists.overflow, _unslot(lists.count, new.perm, n))
 
     def unsettled(carry):
-        searches, _, _, res, _, overflow = carry
-        return (searches < max_searches) & ~res.list_ok & ~overflow
+        searches, _, _, res, _, overflow, _ = carry
+        return (searches < max_searches) & (~res.list_ok | overflow)
 
     init = (jnp.asarray(0, jnp.int32), h_reach, cache, first, jnp.zeros(6, jnp.float32),
-            jnp.zeros((), bool))
-    searches, _, cache, res, needed, overflow = jax.lax.while_loop(unsettled, search, init)
+            jnp.zeros((), bool), jnp.zeros((n,), jnp.int32))
+    searches, _, cache, res, needed, overflow, _ = jax.lax.while_loop(unsettled, search, init)
     perm = cache.perm
     rho, h, omega = (_unslot(a, perm, n) for a in (res.rho, res.h, res.omega))
     lists = NeighbourList(cache.index, cache.valid, None, needed, overflow)

@@ -283,3 +283,19 @@ def test_bench_help_shows_the_benchmarks_own_options(name, option, capsys):
     out = capsys.readouterr().out
     assert exit_.value.code == 0
     assert out.startswith(f"usage: python -m fmmjax bench {name}") and option in out
+
+
+def test_presets_plan_the_runs_at_scale(tmp_path, capsys):
+    """--preset runs fixed groups (the drift at scale); with scan options it is refused."""
+    assert drift_report.main(["--preset", "scale-1e4", "--dry-run", "--out", str(tmp_path)]) == 0
+    plan = capsys.readouterr().out
+    for tag in ("N10000_phantom_stepwise_th0.5_s0_T2500", "N10000_mutual_stepwise_th0.5_s0_T2500",
+                "N10000_phantom_stepwise_th0_s0_T250"):
+        assert tag + ".nc: run" in plan
+    assert drift_report.main(["--preset", "sigma", "--dry-run", "--out", str(tmp_path)]) == 0
+    plan = capsys.readouterr().out
+    assert all(f"N{n}_phantom_stepwise_th0.5_s0_T400.nc" in plan
+               for n in (1000, 3000, 10000, 30000))
+    with pytest.raises(SystemExit):
+        drift_report.main(["--preset", "scale-3e3", "--n", "500", "--dry-run"])
+    assert list(tmp_path.iterdir()) == []

@@ -85,6 +85,32 @@ def paper_groups(t_end: float = PAPER_T_END) -> dict[str, list[RunGroup]]:
                 theta_scan=theta_scan)
 
 
+# the drift at scale (issue: "the drift at PHANTOM's scale"): each preset a list of groups; the
+# theta = 0 runs (direct summation: the momentum floor) go to a tenth of the time
+PRESET_T = {"scale-1e4": 2500.0, "scale-3e3": 1.0e4}
+
+
+def preset_groups(name: str) -> list[RunGroup]:
+    """The groups of a ``--preset``: ``scale-1e4`` (N = 1e4 to t = 2500: PHANTOM's walk at
+    theta = 0.5 with the stepwise kernel, the mutual walk at theta = 0.5, theta = 0 to
+    t = 250), ``scale-3e3`` (N = 3000 to t = 1e4, the same three, theta = 0 to t = 1e3),
+    ``sigma`` (PHANTOM's walk at theta = 0.5 for N = 1e3, 3e3, 1e4, 3e4 to t = 400: the spread
+    of the drift over a factor 30 in N, fitted across N in the report)."""
+    if name == "sigma":
+        return [RunGroup(n=n, t_end=PAPER_T_END, walk="phantom", thetas=(0.5,))
+                for n in (1000, 3000, 10000, 30000)]
+    if name not in PRESET_T:
+        raise ValueError(f"unknown preset {name!r}; choose from {PRESETS}")
+    n = 10000 if name == "scale-1e4" else 3000
+    t = PRESET_T[name]
+    return [RunGroup(n=n, t_end=t, walk="phantom", thetas=(0.5,)),
+            RunGroup(n=n, t_end=t, walk="mutual", thetas=(0.5,)),
+            RunGroup(n=n, t_end=t / 10, walk="phantom", thetas=(0.0,))]
+
+
+PRESETS = ("scale-1e4", "scale-3e3", "sigma")
+
+
 # column specs (header, key, format spec) for fmmjax.lab.tables.markdown_table: measured
 # floats to 3 significant digits, counts and strings as they are
 DIGITS = ".3g"
@@ -477,6 +503,12 @@ def parser() -> argparse.ArgumentParser:
                            f"({u}; fmmjax.integrator.relax: mutual walk, theta 0.5, velocities "
                            f"damped at rate 1 / t_dyn, then the centre of mass recentred and "
                            f"the velocities zeroed); 0: none. Default: 0")
+    p.add_argument("--preset", choices=PRESETS, default=None,
+                   help="a fixed set of groups at scale (not with --paper or scan options): "
+                        "scale-1e4 = N 1e4 to t 2500 u_time (phantom and mutual at theta 0.5, "
+                        "theta 0 to t 250); scale-3e3 = N 3000 to t 1e4 (theta 0 to 1e3); "
+                        "sigma = phantom theta 0.5, N 1e3, 3e3, 1e4, 3e4 to t 400. Long: "
+                        "see docs/results.md for the measured wall times")
     p.add_argument("--paper", action="store_true",
                    help="the scaled reproduction of sections 5-6 instead (tens of minutes; its "
                         "runs are fixed: not with the options above)")
@@ -535,6 +567,9 @@ def main(argv=None) -> int:
     if args.paper and given:
         p.error("--paper runs fixed groups; it takes none of "
                 + ", ".join("--" + g.replace("_", "-") for g in given))
+    if args.preset is not None and (given or args.paper):
+        p.error(f"--preset {args.preset} runs fixed groups; it takes neither --paper nor "
+                + ", ".join("--" + g.replace("_", "-") for g in given))
     if args.paper_t_end is not None and not args.paper:
         p.error("--paper-t-end needs --paper (the end time of a scan is --t-end)")
     if args.steps_per_chunk < 1:
@@ -551,6 +586,8 @@ def main(argv=None) -> int:
             by_figure = paper_groups(PAPER_T_END if args.paper_t_end is None
                                      else args.paper_t_end)
             groups = list({g.tag: g for gs in by_figure.values() for g in gs}.values())
+        elif args.preset is not None:
+            groups = preset_groups(args.preset)
         else:
             groups = default_groups(opt["n"], opt["t_end"], opt["walk"], opt["kernel"],
                                     opt["order"], opt["theta"], opt["seeds"], opt["scene"],
