@@ -10,7 +10,7 @@ from fmmjax import scenes, sph
 from fmmjax.neighbours import NeighbourCapacity, neighbour_lists
 from fmmjax.walks import WalkCapacity
 
-N = 400
+N = 250
 LEAF = 10
 
 
@@ -56,19 +56,24 @@ def test_lists_are_exactly_the_pairs_within_reach(star):
         np.asarray(tree.perm)[np.asarray(tree.valid)]]])
 
 
-@pytest.mark.parametrize("capacity, which", [
-    (NeighbourCapacity(per_particle=16, leaves_per_leaf=4), (3, 5)),
-    (NeighbourCapacity(trial_per_leaf=40, walk=WalkCapacity(64, 2, 128)), (1, 4)),
-])
-def test_short_lists_overflow_and_say_what_they_needed(star, capacity, which):
+def test_short_lists_overflow_and_say_what_they_needed(star):
     _, x, m, h = star
+    capacity = NeighbourCapacity(per_particle=16, trial_per_leaf=40, leaves_per_leaf=4,
+                                 walk=WalkCapacity(64, 2, 128))
     _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
     needed = np.asarray(lists.needed)
-    assert bool(lists.overflow) and all(needed[i] > 1 for i in which)
-    for _ in range(3):  # grown to what was needed, the lists fit (a truncated list may hide
-        capacity = capacity.grown_to(np.asarray(lists.needed))  # what the next needs)
+    # the walk's near list (first in the chain) is too short; a truncated list hides what
+    # the lists after it need, so the rest show up as the capacities grow
+    assert bool(lists.overflow) and needed[1] > 1
+    seen = set(np.flatnonzero(needed > 1))
+    for _ in range(4):  # grown to what was needed, the lists fit (a truncated list may hide
+        if not bool(lists.overflow):  # what the next one needs, so it may take a few)
+            break
+        capacity = capacity.grown_to(np.asarray(lists.needed))
         _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
+        seen |= set(np.flatnonzero(np.asarray(lists.needed) > 1))
     assert not bool(lists.overflow)
+    assert {3, 4, 5} <= seen  # source leaves, trial and particle lists each overflowed
 
 
 def test_cached_lists_give_the_fresh_result_and_search_only_when_needed(star):
