@@ -45,6 +45,7 @@ from .kernels import Kernel, get_kernel
 from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity
 from .scenes import Scene
 from .solver import DEFAULT_CAPACITY, tree_gravity
+from .tree import tree_layout
 from .validation import (check_options, check_scene, check_step_factors, check_t_end,
                          check_theta)
 from .walks import WalkCapacity
@@ -120,7 +121,6 @@ class Derivs(NamedTuple):
 
 def _usable_cache(cache, n: int, cfg: RunConfig, dtype):
     """``cache`` if it fits the configuration's capacity and leaf size, else an empty one."""
-    from .tree import tree_layout
     layout = tree_layout(n, cfg.leaf_size)
     k = cfg.neighbour_capacity.sizes(layout)[0]
     if (cache is not None and cache.index.shape[-1] == k
@@ -175,9 +175,9 @@ def _next_dt(d: Derivs, cfg: RunConfig):
 
 def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool):
     mtot = jnp.sum(m)
-    e_therm = (jnp.sum(m * params.K * d.rho ** (params.gamma - 1.0)) / (params.gamma - 1.0)
-               if hydro else jnp.zeros((), x.dtype))
     zero = jnp.zeros((), x.dtype)
+    e_therm = (jnp.sum(m * params.K * d.rho ** (params.gamma - 1.0)) / (params.gamma - 1.0)
+               if hydro else zero)
     return dict(t=t, dt=dt, com=m @ x / mtot, com_velocity=m @ v / mtot, momentum=m @ v,
                 angular_momentum=jnp.sum(m[:, None] * jnp.cross(x, v), axis=0),
                 net_force=m @ d.acc, net_force_gravity=m @ d.acc_gravity,

@@ -34,7 +34,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .tree import Tree, TreeLayout, build_tree, tree_layout
+from .tree import Tree, TreeLayout, build_tree, to_slots, tree_layout
 from .walks import R_KERN, WalkCapacity, mutual_walk
 
 __all__ = ["NeighbourCapacity", "NeighbourList", "neighbour_lists", "lists_on_tree",
@@ -192,7 +192,6 @@ def neighbour_lists(positions, masses, h_search, *, leaf_size: int,
     """Build the tree of (N, 3) ``positions`` with search smoothing lengths ``h_search`` (N,)
     and its neighbour lists: (Tree, NeighbourList), the lists in slot order. jit-able
     (``leaf_size``, ``capacity`` static); nothing is retried here (check ``overflow``)."""
-    from .tree import to_slots
     layout = tree_layout(positions.shape[0], leaf_size)
     tree = build_tree(positions, masses, h_search, leaf_size=leaf_size)
     lists = lists_on_tree(tree, layout, to_slots(positions, tree),

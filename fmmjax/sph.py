@@ -39,7 +39,8 @@ import jax
 import jax.numpy as jnp
 
 from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity, NeighbourList, neighbour_lists
-from .tree import DEFAULT_LEAF_SIZE, from_slots, to_slots, tree_layout
+from .tree import (DEFAULT_LEAF_SIZE, from_slots, permute_from_slots, permute_to_slots,
+                   to_slots, tree_layout)
 from .validation import check_density_inputs, check_hydro_inputs, check_options
 
 __all__ = ["H_FACT", "SPHParams", "DensityResult", "TreeDensity", "TreeHydro", "SPHForces",
@@ -231,9 +232,11 @@ def _density_attempt(positions, masses, h_start, h_search, h_fact, leaf_size, ca
     return tree, lists, x, m, res
 
 
-def _in_particle_order(res: DensityResult, tree, n: int) -> DensityResult:
-    return res._replace(rho=from_slots(res.rho, tree, n), h=from_slots(res.h, tree, n),
-                        omega=from_slots(res.omega, tree, n))
+def _in_particle_order(res: DensityResult, perm, n: int) -> DensityResult:
+    """The per-slot fields of ``res`` back in particle order (``perm``: the slot order)."""
+    return res._replace(rho=permute_from_slots(res.rho, perm, n),
+                        h=permute_from_slots(res.h, perm, n),
+                        omega=permute_from_slots(res.omega, perm, n))
 
 
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity"))
@@ -247,7 +250,7 @@ def density_on_tree(positions, masses, h_guess, search_factor, h_fact, *, leaf_s
     tree, lists, _, _, res = _density_attempt(positions, masses, h_guess,
                                               h_guess * search_factor, h_fact, leaf_size,
                                               capacity)
-    return TreeDensity(_in_particle_order(res, tree, positions.shape[0]), lists.needed,
+    return TreeDensity(_in_particle_order(res, tree.perm, positions.shape[0]), lists.needed,
                        lists.overflow)
 
 
@@ -313,14 +316,17 @@ class TreeHydro(NamedTuple):
     overflow: jax.Array
 
 
-def _hydro_in_slots(tree, lists, positions, velocities, masses, rho, h, omega, params):
+def _hydro_in_slots(perm, slot_valid, lists, positions, velocities, masses, rho, h, omega,
+                    params):
+    """:func:`hydro_list_accelerations` from particle-order inputs, in the slot order ``perm``
+    of the lists; returns (acc, vsig) per slot."""
     dtype = positions.dtype
 
     def slots(vals, fill):
-        return to_slots(vals.astype(dtype), tree, fill)
+        return permute_to_slots(vals.astype(dtype), perm, fill)
 
     return hydro_list_accelerations(
-        slots(positions, 0.0), slots(velocities, 0.0), slots(masses, 0.0), tree.valid,
+        slots(positions, 0.0), slots(velocities, 0.0), slots(masses, 0.0), slot_valid,
         slots(rho, 1.0), slots(h, 1.0), slots(omega, 1.0), lists, params)
 
 
@@ -333,8 +339,8 @@ def hydro_on_tree(positions, velocities, masses, rho, h, omega, params, *, leaf_
     (:func:`hydro_accelerations` does both); the caller checks ``overflow``."""
     n = positions.shape[0]
     tree, lists = neighbour_lists(positions, masses, h, leaf_size=leaf_size, capacity=capacity)
-    acc, vsig = _hydro_in_slots(tree, lists, positions, velocities, masses, rho, h, omega,
-                                params)
+    acc, vsig = _hydro_in_slots(tree.perm, tree.valid, lists, positions, velocities, masses,
+                                rho, h, omega, params)
     return TreeHydro(from_slots(acc, tree, n), from_slots(vsig, tree, n), lists.needed,
                      lists.overflow)
 
@@ -357,50 +363,21 @@ class SPHForces(NamedTuple):
     searches: jax.Array
 
 
-SEARCH_GROWTH = 1.1  # a redone search uses this factor times the h where the solve stopped
-
-
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches"))
 def sph_forces(positions, velocities, masses, h_guess, params: SPHParams, search_factor, *,
-               leaf_size: int, capacity: NeighbourCapacity, max_searches: int = 3) -> SPHForces:
+               leaf_size: int, capacity: NeighbourCapacity, max_searches: int = 6) -> SPHForces:
     """Density + h, then pressure and viscosity forces, from ONE tree and ONE neighbour list
-    per evaluation (PHANTOM's one ``getneigh`` per leaf serving density and force).
-
-    The search radii are search_factor * h_guess. If a solved h leaves its radius, the search
-    is redone inside this call (a ``while_loop``, at most ``max_searches`` searches) with radii
-    SEARCH_GROWTH times the h where the solve stopped, the solve continuing from there
-    (PHANTOM's dens.F90 redoes such cells the same way); the flags say whether it settled.
-    The hydro forces use the final lists: they hold every j with r < 2 max(h_i, h_j) because
-    h <= h_search. positions, velocities (N, 3), masses, h_guess (N,); jit-able and vmap-able;
-    nothing is validated here."""
-    n = positions.shape[0]
-    h_fact = params.h_fact
-
-    def attempt(h_start, h_search):
-        return _density_attempt(positions, masses, h_start, h_search, h_fact, leaf_size,
-                                capacity)
-
-    h_search0 = h_guess * search_factor
-    first = attempt(h_guess, h_search0)
-
-    def again(carry):
-        searches, h_search, (tree, lists, x, m, res) = carry
-        h_stop = from_slots(res.h, tree, n)
-        h_search = jnp.maximum(h_search, SEARCH_GROWTH * h_stop)
-        return searches + 1, h_search, attempt(h_stop, h_search)
-
-    def unsettled(carry):
-        searches, _, (_, lists, _, _, res) = carry
-        return (searches < max_searches) & ~res.list_ok & ~lists.overflow
-
-    searches, _, (tree, lists, x, m, res) = jax.lax.while_loop(
-        unsettled, again, (jnp.asarray(1, jnp.int32), h_search0, first))
-    dens = _in_particle_order(res, tree, n)
-    acc, vsig = _hydro_in_slots(tree, lists, positions, velocities, masses, dens.rho, dens.h,
-                                dens.omega, params)
-    return SPHForces(from_slots(acc, tree, n), from_slots(vsig, tree, n), dens.rho, dens.h,
-                     dens.omega, res.converged, res.list_ok, lists.needed, lists.overflow,
-                     searches)
+    per evaluation (PHANTOM's one ``getneigh`` per leaf serving density and force): the search
+    of :func:`sph_forces_cached` from an empty cache (radii search_factor * h_guess, redone
+    inside the call when an h leaves its radius or a list overflows, at most ``max_searches``
+    searches; the flags say whether it settled). The hydro forces use the final lists: they
+    hold every j with r < 2 max(h_i, h_j) because h <= h_search. positions, velocities (N, 3),
+    masses, h_guess (N,); jit-able and vmap-able; nothing is validated here."""
+    empty = empty_neighbour_cache(positions.shape[0], leaf_size, capacity, positions.dtype)
+    forces, _ = sph_forces_cached(positions, velocities, masses, h_guess, params,
+                                  search_factor, empty, leaf_size=leaf_size, capacity=capacity,
+                                  max_searches=max_searches)
+    return forces
 
 
 class NeighbourCache(NamedTuple):
@@ -426,23 +403,12 @@ class NeighbourCache(NamedTuple):
 def empty_neighbour_cache(n: int, leaf_size: int, capacity: NeighbourCapacity,
                           dtype=jnp.float64) -> NeighbourCache:
     """A cache that holds no lists (radii 0): the first evaluation searches."""
-    from .tree import tree_layout
     layout = tree_layout(n, leaf_size)
     n_pad, k = layout.n_pad, capacity.sizes(layout)[0]
     perm = jnp.arange(n_pad, dtype=jnp.int32)
     return NeighbourCache(perm, perm < n, jnp.zeros((n_pad, k), jnp.int32),
                           jnp.zeros((n_pad, k), bool), jnp.zeros((n,), dtype),
                           jnp.zeros((n, 3), dtype))
-
-
-def _slots(values, perm, fill=0.0):
-    pad = perm.shape[0] - values.shape[0]
-    tail = jnp.full((pad,) + values.shape[1:], fill, values.dtype)
-    return jnp.concatenate([values, tail])[perm]
-
-
-def _unslot(values, perm, n):
-    return jnp.zeros_like(values).at[perm].set(values)[:n]
 
 
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches"))
@@ -463,11 +429,10 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
     h_reach = cache.h_search - 0.5 * (d + jnp.max(d))
 
     def solve(c: NeighbourCache, h_start, h_search):
-        lists = NeighbourList(c.index, c.valid, jnp.sum(c.valid, axis=1),
-                              jnp.zeros(6, jnp.float32), jnp.zeros((), bool))
-        x, m = _slots(positions, c.perm), _slots(masses, c.perm)
-        return solve_density(x, m, c.slot_valid, _slots(h_start, c.perm, 1.0),
-                             _slots(h_search, c.perm, 1.0), lists, h_fact=h_fact)
+        lists = NeighbourList(c.index, c.valid, None, None, None)  # the solve reads the lists
+        x, m = permute_to_slots(positions, c.perm), permute_to_slots(masses, c.perm)
+        return solve_density(x, m, c.slot_valid, permute_to_slots(h_start, c.perm, 1.0),
+                             permute_to_slots(h_search, c.perm, 1.0), lists, h_fact=h_fact)
 
     first = solve(cache, h_guess, h_reach)
 
@@ -476,7 +441,7 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
 
     def search(carry):
         searches, h_search, c, res, _, overflow, count = carry
-        h_stop = _unslot(res.h, c.perm, n)
+        h_stop = permute_from_slots(res.h, c.perm, n)
         # the first search of an empty cache starts from the guess (the solve without
         # neighbours only ran h up to its 1.2 step limit); later ones from where h stopped
         h_stop = jnp.where(empty & (searches == 0), h_guess, h_stop)
@@ -495,7 +460,7 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
         new = NeighbourCache(tree.perm.astype(jnp.int32), tree.valid, lists.index, lists.valid,
                              h_search, positions)
         return (searches + 1, h_search, new, solve(new, h_start, h_search), lists.needed,
-                lists.overflow, _unslot(lists.count, new.perm, n))
+                lists.overflow, permute_from_slots(lists.count, new.perm, n))
 
     def unsettled(carry):
         searches, _, _, res, _, overflow, _ = carry
@@ -505,13 +470,12 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
             jnp.zeros((), bool), jnp.zeros((n,), jnp.int32))
     searches, _, cache, res, needed, overflow, _ = jax.lax.while_loop(unsettled, search, init)
     perm = cache.perm
-    rho, h, omega = (_unslot(a, perm, n) for a in (res.rho, res.h, res.omega))
-    lists = NeighbourList(cache.index, cache.valid, None, needed, overflow)
-    dtype = positions.dtype
-    acc, vsig = hydro_list_accelerations(
-        _slots(positions, perm), _slots(velocities.astype(dtype), perm),
-        _slots(masses.astype(dtype), perm), cache.slot_valid, _slots(rho, perm, 1.0),
-        _slots(h, perm, 1.0), _slots(omega, perm, 1.0), lists, params)
-    out = SPHForces(_unslot(acc, perm, n), _unslot(vsig, perm, n), rho, h, omega,
-                    res.converged, res.list_ok, needed, overflow, searches)
+    dens = _in_particle_order(res, perm, n)
+    acc, vsig = _hydro_in_slots(perm, cache.slot_valid,
+                                NeighbourList(cache.index, cache.valid, None, needed, overflow),
+                                positions, velocities, masses, dens.rho, dens.h, dens.omega,
+                                params)
+    out = SPHForces(permute_from_slots(acc, perm, n), permute_from_slots(vsig, perm, n),
+                    dens.rho, dens.h, dens.omega, res.converged, res.list_ok, needed, overflow,
+                    searches)
     return out, cache

@@ -33,7 +33,7 @@ from .green import monomials
 from .multiindex import num_components
 
 __all__ = ["TreeLayout", "Tree", "tree_layout", "build_tree", "DEFAULT_LEAF_SIZE", "to_slots",
-           "from_slots"]
+           "from_slots", "permute_to_slots", "permute_from_slots"]
 
 DEFAULT_LEAF_SIZE = 10  # PHANTOM's minpart
 
@@ -161,17 +161,29 @@ def _level_size(x, v, com, level, layout: TreeLayout):
                                         indices_are_sorted=True))
 
 
-def to_slots(values, tree: Tree, fill=0.0):
-    """Per-particle values (N, ...) in the tree's slot order (n_pad, ...); the padding slots get
-    ``fill`` (0 for positions and masses, 1 for lengths and densities, so nothing divides by 0)."""
-    pad = tree.perm.shape[0] - values.shape[0]
+def permute_to_slots(values, perm, fill=0.0):
+    """Per-particle values (N, ...) in the slot order of the permutation ``perm`` (n_pad,)
+    (slot -> particle index, padding slots holding N..n_pad-1); the padding slots get ``fill``
+    (0 for positions and masses, 1 for lengths and densities, so nothing divides by 0)."""
+    pad = perm.shape[0] - values.shape[0]
     tail = jnp.full((pad,) + values.shape[1:], fill, values.dtype)
-    return jnp.concatenate([values, tail])[tree.perm]
+    return jnp.concatenate([values, tail])[perm]
+
+
+def permute_from_slots(values, perm, n: int):
+    """Per-slot values (n_pad, ...) of the permutation ``perm`` back in particle order (N, ...)."""
+    return jnp.zeros_like(values).at[perm].set(values)[:n]
+
+
+def to_slots(values, tree: Tree, fill=0.0):
+    """Per-particle values (N, ...) in the tree's slot order (n_pad, ...)
+    (:func:`permute_to_slots` with ``tree.perm``)."""
+    return permute_to_slots(values, tree.perm, fill)
 
 
 def from_slots(values, tree: Tree, n: int):
     """Per-slot values (n_pad, ...) back in particle order (N, ...)."""
-    return jnp.zeros_like(values).at[tree.perm].set(values)[:n]
+    return permute_from_slots(values, tree.perm, n)
 
 
 def _level_moments(x_slots, m_slots, com, layout: TreeLayout, order: int) -> tuple:
