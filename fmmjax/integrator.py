@@ -246,6 +246,46 @@ def _to_numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
 
+def _save_plan(save_times, dumps, t_end: float, scenes, label: str):
+    """Validated (sorted save times (S,), one writer per member or None) for ``save_times`` and
+    ``dumps``. A writer is called ``writer(index, t, x, v, h)``: a path prefix becomes
+    :class:`fmmjax.io.PhantomDumps` (PHANTOM full dumps ``<prefix>_00000``, ...); a callable is
+    used as it is. Raises ValueError (save times not finite, not in (0, t_end], repeated; save
+    times without dumps; not one writer per member) before any work."""
+    times = np.zeros(0)
+    if save_times is not None:
+        times = np.asarray(save_times, dtype=float).reshape(-1)
+        if not np.all(np.isfinite(times)) or np.any(times < 0) or np.any(times > t_end):
+            raise ValueError(f"{label}: save_times must be finite and in [0, t_end = {t_end}], "
+                             f"got {times.tolist()}")
+        times = np.sort(times)
+        if np.any(np.diff(times) == 0):
+            raise ValueError(f"{label}: save_times has repeated times {times.tolist()}")
+        if dumps is None:
+            raise ValueError(f"{label}: save_times needs dumps= (a path prefix for PHANTOM "
+                             f"dumps, or a callable writer(index, t, x, v, h))")
+    if dumps is None:
+        return times, None
+    if label == "simulate_batch":
+        if isinstance(dumps, (str, os.PathLike)) or callable(dumps) \
+                or len(list(dumps)) != len(scenes):
+            raise ValueError(f"{label}: dumps must be a sequence of {len(scenes)} path prefixes "
+                             f"or callables, one per scene")
+        dumps = list(dumps)
+    else:
+        dumps = [dumps]
+
+    def writer(d, scene):
+        if callable(d):
+            return d
+        if isinstance(d, (str, os.PathLike)):
+            from .io import PhantomDumps
+            return PhantomDumps(d, scene)
+        raise ValueError(f"{label}: dumps entries must be path prefixes or callables, got {d!r}")
+
+    return times, [writer(d, s) for d, s in zip(dumps, scenes)]
+
+
 # run configurations grown after a problem, remembered per (N, starting configuration) so the
 # next run of the same shape starts with enough room instead of redoing its chunks again
 LEARNED_RUN_CONFIGS = CapacityCache("run configurations per (N, starting RunConfig)")
@@ -299,11 +339,12 @@ def _state_from_arrays(get, has) -> State:
                  neighbours=cache)
 
 
-def run_identity(label: str, start_cfg: RunConfig, thetas, arrays) -> dict:
+def run_identity(label: str, start_cfg: RunConfig, thetas, arrays, save_times=()) -> dict:
     """What a checkpoint must match to be resumed: the program, the starting configuration,
-    theta per member, the float type, the fmmjax version and a SHA-256 digest of the initial
-    arrays (positions, velocities, masses, h, SPH parameters, damping). t_end is not part of
-    it: a finished run may be continued to a later time."""
+    theta per member, the float type, the fmmjax version, a SHA-256 digest of the initial
+    arrays (positions, velocities, masses, h, SPH parameters, damping) and the save times (they
+    shorten steps). t_end is not part of it: a finished run may be continued to a later
+    time."""
     import hashlib
     from importlib import metadata
     digest = hashlib.sha256()
@@ -318,7 +359,8 @@ def run_identity(label: str, start_cfg: RunConfig, thetas, arrays) -> dict:
     return dict(program=label, config=repr(start_cfg),
                 theta=[float(t) for t in np.atleast_1d(np.asarray(thetas))],
                 dtype=str(np.asarray(jax.tree.leaves(arrays)[0]).dtype),
-                fmmjax_version=version, initial_state_sha256=digest.hexdigest())
+                fmmjax_version=version, initial_state_sha256=digest.hexdigest(),
+                save_times=[float(t) for t in np.asarray(save_times, float).reshape(-1)])
 
 
 def _save_checkpoint(path, state: State, diags, identity: dict | None = None) -> None:
@@ -353,7 +395,8 @@ def _check_identity(path, saved, identity: dict | None) -> None:
 
 def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, t_end: float,
            initial, chunk, *, batched: bool, checkpoint, progress: bool, max_chunks,
-           on_problem, check_state=None, identity: dict | None = None):
+           on_problem, check_state=None, identity: dict | None = None,
+           save_times=np.zeros(0), writers=None):
     """The one chunk driver of :func:`simulate` and :func:`simulate_batch`.
 
     ``initial(cfg)`` -> (State, diagnostics of t = 0, Problems) and ``chunk(cfg, state)`` ->
@@ -365,7 +408,14 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
     ``cfg.grown(problems)`` (``on_problem(problems, grown_cfg)`` is told), at most MAX_REDOS
     times. Each chunk must advance t with finite values; with ``checkpoint`` the run is saved
     after each chunk and resumed from an existing file (``check_state`` vets its shape).
-    Returns (final State, one diagnostics dict per member)."""
+
+    ``chunk`` runs to its target time ``t_stop`` (traced, so no recompile): the next of the
+    sorted ``save_times`` not yet reached, else t_end. On reaching a save time (relative
+    tolerance 1e-12) each member's ``writers[i](index, t, x, v, h)`` is called, index = the save
+    time's rank; when the run reaches t_end, the final state is written with index S (unless
+    t_end is itself a save time). A resumed run writes the save times from its t on (the one at
+    its t again: the write is idempotent). Returns (final State, one diagnostics dict per
+    member)."""
     def sized(run, cfg, what):
         for _ in range(MAX_REDOS):
             *out, problems = run(cfg)
@@ -403,17 +453,42 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
     def t_min(st):
         return float(np.min(np.asarray(real(st).t)))
 
+    def reached(t_now, t_target):
+        return t_now >= t_target * (1 - 1e-12)
+
+    def write(st, index):
+        for i, (t, x, v, h) in enumerate(members(_to_numpy((st.t, st.x, st.v, st.h)))):
+            writers[i](index, float(t), x, v, h)
+
+    next_save = 0
+    t_start = t_min(state)
+    if writers is not None:  # save times already passed (a resumed run) are not written again
+        while next_save < len(save_times) and save_times[next_save] < t_start * (1 - 1e-12):
+            next_save += 1
+
+    def write_reached(st):
+        nonlocal next_save
+        if writers is None:
+            return
+        t_now = t_min(st)
+        while next_save < len(save_times) and reached(t_now, save_times[next_save]):
+            write(st, next_save)
+            next_save += 1
+
+    write_reached(state)
+
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=float(t_end), initial=t_min(state), unit="t", desc=desc)
     chunks = 0
     while t_min(state) < t_end * (1 - 1e-12) and (max_chunks is None or chunks < max_chunks):
-        (new_state, chunk_diag), cfg = sized(lambda c: chunk(c, state), cfg,
+        t_stop = float(save_times[next_save]) if next_save < len(save_times) else t_end
+        (new_state, chunk_diag), cfg = sized(lambda c: chunk(c, state, t_stop), cfg,
                                              "lists kept overflowing")
         if cfg != start_cfg:
             LEARNED_RUN_CONFIGS.remember((n, start_cfg), cfg)
-        _check_progress(real(state), real(new_state), t_end, label)
+        _check_progress(real(state), real(new_state), t_stop, label)
         for i, d in enumerate(members(_to_numpy(chunk_diag))):
             keep = d["dt"] > 0
             diags[i] = {k: np.concatenate([diags[i][k], d[k][keep]]) for k in DIAGNOSTIC_NAMES}
@@ -421,10 +496,14 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
             bar.update(t_min(new_state) - t_min(state))
         state = new_state
         chunks += 1
+        write_reached(state)
         if checkpoint is not None:
             _save_checkpoint(checkpoint, state, diags, identity)
     if bar is not None:
         bar.close()
+    if writers is not None and reached(t_min(state), t_end) and not (
+            len(save_times) and reached(save_times[-1], t_end)):
+        write(state, len(save_times))
     return state, diags
 
 
@@ -432,7 +511,8 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
              order: int = 3, theta: float = 0.5, leaf_size: int = 10, mac: str = "source",
              steps_per_chunk: int = 64, max_chunks: int | None = None, progress: bool = True,
              checkpoint: str | os.PathLike | None = None, c_cour: float = C_COUR,
-             c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None):
+             c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
+             save_times=None, dumps=None):
     """Integrate ``scene`` to ``t_end``: returns (final State, diagnostics dict of per-step
     numpy arrays named as :data:`DIAGNOSTIC_NAMES`, row 0 = t = 0).
 
@@ -444,9 +524,19 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     and an existing checkpoint is resumed: the result is the same as an uninterrupted run.
     ``c_cour`` and ``c_force`` are the step factors of (39) and of the force criterion. A chunk
     that leaves non-finite values or does not advance t raises RuntimeError (never a silent
-    endless loop)."""
+    endless loop).
+
+    ``save_times`` (code time units, in [0, t_end]) and ``dumps``: snapshots. ``dumps`` is a
+    path prefix (PHANTOM full dumps ``<prefix>_00000``, ``_00001``, ... through
+    :class:`fmmjax.io.PhantomDumps`, readable by sarracen and :func:`fmmjax.io.read_phantom`; an
+    SPH scene, the ``phantom`` extra) or a callable ``writer(index, t, x, v, h)``. The save
+    times get indices 0..S-1 in time order, and the final state at t_end index S (unless t_end
+    is a save time). The step before a save time is shortened to land on it, as PHANTOM does
+    for its dumps, so a run with save times differs from one without at round-off level of the
+    integrator's step choice (save_times are part of a checkpoint's identity)."""
     _check_run([scene], t_end, theta, c_cour, c_force,
                dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order))
+    save_times, writers = _save_plan(save_times, dumps, t_end, [scene], "simulate")
     start_cfg = run_config(hydro=scene.hydro, gravity=scene.gravity, walk=walk, kernel=kernel,
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
                            c_force=c_force)
@@ -454,18 +544,19 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
     theta = jnp.asarray(theta, dtype)
     damping = jnp.asarray(scene.damping, dtype)
-    t_end_arr = jnp.asarray(t_end, dtype)
     x0 = jnp.asarray(scene.positions, dtype)
     v0 = jnp.asarray(scene.velocities, dtype)
     h0 = jnp.asarray(scene.h, dtype)
     state, diags = _drive(
         "simulate", scene.name, scene.n, 1, start_cfg, t_end,
         lambda c: initial_state(x0, v0, m, h0, theta, params, c),
-        lambda c, st: run_chunk(st, m, theta, params, damping, t_end_arr, cfg=c,
-                                steps=steps_per_chunk),
+        lambda c, st, t_stop: run_chunk(st, m, theta, params, damping,
+                                        jnp.asarray(t_stop, dtype), cfg=c,
+                                        steps=steps_per_chunk),
         batched=False, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
-        on_problem=on_problem,
-        identity=run_identity("simulate", start_cfg, theta, (x0, v0, m, h0, params, damping)))
+        on_problem=on_problem, save_times=save_times, writers=writers,
+        identity=run_identity("simulate", start_cfg, theta, (x0, v0, m, h0, params, damping),
+                              save_times))
     return state, diags[0]
 
 
@@ -543,7 +634,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                    mac: str = "source", steps_per_chunk: int = 64, mesh=None,
                    progress: bool = True, checkpoint: str | os.PathLike | None = None,
                    max_chunks: int | None = None, c_cour: float = C_COUR,
-                   c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None):
+                   c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
+                   save_times=None, dumps=None):
     """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
     jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
     pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
@@ -553,7 +645,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     Every member has its own global dt; the chunk loop runs until every member reached t_end
     (a member that has arrived takes dt = 0 steps, which change nothing and are dropped). If
     any member overflows a list or outgrows its search radius, the chunk is redone for all with
-    more room. ``checkpoint``, ``on_problem`` and the step factors as in :func:`simulate`.
+    more room. ``checkpoint``, ``on_problem``, the step factors and ``save_times`` as in
+    :func:`simulate`; ``dumps`` is then one path prefix or writer per scene.
     Returns (final States stacked (B, ...), list of B diagnostics dicts as from
     :func:`simulate`)."""
     scenes = list(scenes)
@@ -561,6 +654,7 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
         raise ValueError("simulate_batch needs at least one scene")
     _check_run(scenes, t_end, theta, c_cour, c_force,
                dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order))
+    save_times, writers = _save_plan(save_times, dumps, t_end, scenes, "simulate_batch")
     first = scenes[0]
     for s in scenes:
         if s.n != first.n or s.hydro != first.hydro or s.gravity != first.gravity:
@@ -574,7 +668,6 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     thetas = np.concatenate([thetas, np.full(b_pad - b, thetas[-1])])
     x0, v0, m, h0, params, damping = stack_scenes(members, dtype)
     theta_arr = jnp.asarray(thetas, dtype)
-    t_end_arr = jnp.asarray(t_end, dtype)
     sharded = mesh is not None and mesh.size > 1
     if sharded:
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
@@ -593,12 +686,13 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
         "simulate_batch", f"batch of {b} x {first.name}", first.n, b, start_cfg, t_end,
         lambda c: batched_programs(c, steps_per_chunk, mesh)[0](x0, v0, m, h0, theta_arr,
                                                                 params),
-        lambda c, st: batched_programs(c, steps_per_chunk, mesh)[1](st, m, theta_arr, params,
-                                                                    damping, t_end_arr),
+        lambda c, st, t_stop: batched_programs(c, steps_per_chunk, mesh)[1](
+            st, m, theta_arr, params, damping, jnp.asarray(t_stop, dtype)),
         batched=True, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
-        on_problem=on_problem, check_state=check_state,
+        on_problem=on_problem, check_state=check_state, save_times=save_times, writers=writers,
         identity=run_identity("simulate_batch", start_cfg, thetas[:b],
-                              (x0[:b], v0[:b], m[:b], h0[:b], params, damping[:b])))
+                              (x0[:b], v0[:b], m[:b], h0[:b], params, damping[:b]),
+                              save_times))
     state = jax.tree.map(lambda a: a[:b], state)
     return state, diags
 

@@ -98,6 +98,72 @@ def test_checkpoint_resume_gives_the_same_run(mutual_run, tmp_path):
 
 
 @pytest.mark.slow
+def test_save_times_write_phantom_dumps_and_survive_a_resume(mutual_run, tmp_path):
+    """Dumps at the save times and at t_end, read back by sarracen (fmmjax.io.read_phantom);
+    a run interrupted after its first chunk and resumed writes the same files as an
+    uninterrupted run, and its steps land on the save times."""
+    from fmmjax import io as fio
+
+    star, (state_free, _) = mutual_run
+    times = [0.0, 2.0, 7.5]
+    seen = {}
+
+    def writer(index, t, x, v, h):
+        seen[index] = (t, np.array(x), np.array(v), np.array(h))
+
+    state, diag = fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
+                                  save_times=times, dumps=writer)
+    assert sorted(seen) == [0, 1, 2, 3]
+    np.testing.assert_allclose([seen[i][0] for i in range(4)], times + [T_SHORT], rtol=1e-12)
+    assert np.all(np.isin(times[1:], diag["t"]))  # steps were shortened to land on them
+    np.testing.assert_array_equal(seen[3][1], np.asarray(state.x))
+    # the shortened steps change the trajectory only at the integrator's error level
+    assert np.max(np.abs(np.asarray(state.x) - np.asarray(state_free.x))) < 1e-2
+
+    prefix = tmp_path / "star"
+    path = tmp_path / "run.npz"
+    fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
+                    save_times=times, dumps=prefix, checkpoint=path, max_chunks=1)
+    assert sorted(p.name for p in tmp_path.glob("star_*")) == ["star_00000", "star_00001"]
+    with pytest.raises(ValueError, match="save_times"):  # they are part of the run's identity
+        fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
+                        save_times=[1.0], dumps=prefix, checkpoint=path)
+    fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
+                    save_times=times, dumps=prefix, checkpoint=path)
+    names = sorted(p.name for p in tmp_path.glob("star_*"))
+    assert names == [f"star_{i:05d}" for i in range(4)]
+    for i, name in enumerate(names):
+        dump = fio.read_phantom(tmp_path / name)
+        t, x, v, h = seen[i]
+        assert dump.meta["time"] == t and dump.meta["ieos"] == 2
+        np.testing.assert_array_equal(dump.positions, x)
+        np.testing.assert_array_equal(dump.velocities, v)
+        np.testing.assert_allclose(dump.h, h, rtol=6e-8)  # PHANTOM keeps h in 4-byte reals
+        # u = K rho^(gamma - 1) / (gamma - 1) of the barotropic EOS: K comes back to round-off
+        np.testing.assert_allclose(dump.params.K, star.params.K, rtol=1e-13)
+        assert dump.meta["K_spread"]["rel_std"] < 1e-13
+        assert dump.meta["units"]["G_is_one"] and dump.meta["units"]["udist"] == 1e5
+
+
+def test_bad_save_times_raise_before_any_work(tmp_path):
+    star = scenes.neutron_star(50)
+    for times, match in (([1.0, 20.0], "in \\[0, t_end"), ([1.0, 1.0], "repeated"),
+                         ([float("nan")], "finite"), ([-1.0], "in \\[0, t_end")):
+        with pytest.raises(ValueError, match=match):
+            fmmjax.simulate(star, 10.0, save_times=times, dumps=tmp_path / "s")
+    with pytest.raises(ValueError, match="needs dumps"):
+        fmmjax.simulate(star, 10.0, save_times=[1.0])
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        fmmjax.simulate(star, 10.0, save_times=[1.0], dumps=tmp_path / "no" / "s")
+    with pytest.raises(ValueError, match="not an SPH scene"):
+        fmmjax.simulate(scenes.plummer(50).replace(h=np.full(50, 0.1)), 10.0,
+                        dumps=tmp_path / "s")
+    with pytest.raises(ValueError, match="one per scene"):
+        fmmjax.integrator.simulate_batch([star, star], 10.0, dumps=tmp_path / "s")
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.slow
 def test_gravity_only_plummer_conserves_energy():
     pl = scenes.plummer(300, seed=3).replace(h=np.full(300, 0.05))
     _, diag = fmmjax.simulate(pl, 2.0, theta=0.3, order=4, steps_per_chunk=32, progress=False)

@@ -54,11 +54,22 @@ def _batch_programs():
 def test_new_theta_values_do_not_recompile(phantom_batch):
     stars, _, _, _ = phantom_batch
     before = len(integrator.BATCHED_PROGRAMS)
-    integrator.simulate_batch(stars, 2.0, theta=[0.45, 0.35], walk="phantom",
-                              kernel="stepwise", steps_per_chunk=STEPS, progress=False)
+    saved = ([], [])  # per member: (index, t, x) of each snapshot
+
+    def writer(member):
+        return lambda index, t, x, v, h: saved[member].append((index, t, np.array(x)))
+
+    state, _ = integrator.simulate_batch(stars, 2.0, theta=[0.45, 0.35], walk="phantom",
+                                         kernel="stepwise", steps_per_chunk=STEPS,
+                                         progress=False, save_times=[1.0],
+                                         dumps=[writer(0), writer(1)])
     assert len(integrator.BATCHED_PROGRAMS) == before
     for program in _batch_programs():
-        assert program._cache_size() == 1  # compiled once; theta and t_end are traced
+        # compiled once: theta, t_end and the save times (the chunk's stop time) are traced
+        assert program._cache_size() == 1
+    for member in range(2):
+        assert [(i, t) for i, t, _ in saved[member]] == [(0, 1.0), (1, 2.0)]
+        np.testing.assert_array_equal(saved[member][1][2], np.asarray(state.x[member]))
 
 
 @pytest.mark.slow

@@ -2,7 +2,8 @@
 (:mod:`fmmjax.io.ev`), so that a PHANTOM star can be run by fmmjax and the runs compared.
 
 - :func:`read_phantom` a dump -> :class:`fmmjax.scenes.Scene`; :func:`write_phantom` particle
-  arrays -> a dump that sarracen (and PHANTOM) read;
+  arrays -> a dump that sarracen (and PHANTOM) read; :class:`PhantomDumps` the snapshots of a
+  run (``simulate(..., save_times=..., dumps=prefix)``) as numbered dumps;
 - :func:`read_ev`, :func:`write_ev` PHANTOM's ``.ev`` text files (:data:`EV_COLUMNS`);
   :func:`ev_table_from_diagnostics` maps :func:`fmmjax.integrator.simulate`'s diagnostics to them;
 - ``python -m fmmjax compare A.ev B.ev ...`` draws them on one figure (:mod:`fmmjax.lab.compare`).
@@ -11,7 +12,7 @@ The dump functions need the ``phantom`` extra (``pip install "fmmjax[phantom]"``
 scikit-learn), imported only when they are called.
 """
 from .ev import EV_COLUMNS, ev_table_from_diagnostics, read_ev, write_ev
-from .phantom import read_phantom, write_phantom
+from .phantom import PhantomDumps, read_phantom, write_phantom
 
-__all__ = ["read_phantom", "write_phantom", "read_ev", "write_ev", "ev_table_from_diagnostics",
+__all__ = ["read_phantom", "write_phantom", "PhantomDumps", "read_ev", "write_ev", "ev_table_from_diagnostics",
            "EV_COLUMNS"]

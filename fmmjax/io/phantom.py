@@ -28,7 +28,8 @@ import numpy as np
 from ..scenes import Scene
 from ..sph import SPHParams
 
-__all__ = ["G_CGS", "G_TOLERANCE", "read_phantom", "write_phantom", "utime_for_g1"]
+__all__ = ["G_CGS", "G_TOLERANCE", "PhantomDumps", "read_phantom", "write_phantom", "utime_for_g1",
+           "UDIST_KM", "UMASS_SOLAR"]
 
 G_CGS = 6.672041e-8
 """Newton's constant in cm^3 g^-1 s^-2 as PHANTOM's physical constants have it: with it,
@@ -368,3 +369,71 @@ def write_phantom(path: str | os.PathLike, positions, velocities, masses, h, *, 
     data.update(extra_cols)
     sdf = sarracen.SarracenDataFrame(pd.DataFrame(data), params=params)
     sarracen.write_phantom(str(path), sdf)
+
+
+UDIST_KM = 1.0e5
+"""cm per code length unit of fmmjax's star scenes (1 km)."""
+UMASS_SOLAR = 1.9891e33
+"""g per code mass unit of fmmjax's star scenes (1 M_sun as PHANTOM's physical constants have
+it)."""
+
+
+class PhantomDumps:
+    """Writes the snapshots of a run as PHANTOM full dumps ``<prefix>_00000``,
+    ``<prefix>_00001``, ... (PHANTOM's own naming), the callable that
+    :func:`fmmjax.integrator.simulate` calls for ``save_times`` and the final state.
+
+    ``scene`` gives the masses, the EOS (P = K rho^gamma) and the units: ``scene.meta["units"]``
+    (udist, umass from :func:`read_phantom`) or, for fmmjax's own scenes, udist = 1 km,
+    umass = 1 M_sun (:data:`UDIST_KM`, :data:`UMASS_SOLAR`; G = 1 gives utime = 2.745e-6 s).
+    fmmjax's loop is barotropic, so a gamma > 1 scene is written as ieos = 2 with the specific
+    internal energy of its EOS, u = K rho^(gamma - 1) / (gamma - 1), rho = m (h_fact / h)^3
+    (computed from h rounded to the dump's 4-byte reals, so that :func:`read_phantom` gets K back
+    to round-off); gamma = 1 as ieos = 1 with polyk = K. Only SPH scenes (hydro) are written.
+
+    ``dumps(index, t, x, v, h)`` writes ``<prefix>_{index:05d}`` (x, v (N, 3); h (N,); t in
+    code units) atomically (a temporary name, then ``os.replace``) and returns its path;
+    ``paths`` lists what was written. Raises ValueError (not an SPH scene, unequal masses) or
+    FileNotFoundError (no such directory) at construction, before a run starts."""
+
+    def __init__(self, prefix: str | os.PathLike, scene: Scene):
+        self.prefix = Path(prefix)
+        if not self.prefix.parent.is_dir():
+            raise FileNotFoundError(f"PhantomDumps: the directory of prefix {str(self.prefix)!r}"
+                                    f" does not exist")
+        if not self.prefix.name:
+            raise ValueError(f"PhantomDumps: prefix {str(prefix)!r} has no file name part")
+        if not scene.hydro:
+            raise ValueError(f"PhantomDumps: scene {scene.name!r} is not an SPH scene; PHANTOM "
+                             f"dumps hold gas particles with h from the density")
+        masses = np.asarray(scene.masses, np.float64)
+        if not np.all(masses == masses[0]):
+            raise ValueError("PhantomDumps: a PHANTOM dump keeps one mass per particle type; "
+                             f"scene {scene.name!r} has unequal masses")
+        _sarracen()  # the phantom extra, checked before any work
+        units = scene.meta.get("units") or {}
+        self.udist = float(units.get("udist") or UDIST_KM)
+        self.umass = float(units.get("umass") or UMASS_SOLAR)
+        self.mass = float(masses[0])
+        self.params = scene.params
+        self.paths: list[Path] = []
+
+    def path(self, index: int) -> Path:
+        return self.prefix.with_name(f"{self.prefix.name}_{index:05d}")
+
+    def __call__(self, index: int, t: float, x, v, h) -> Path:
+        p = self.params
+        gamma, K, hfact = float(p.gamma), float(p.K), float(p.h_fact)
+        h32 = np.asarray(h, np.float64).astype(np.float32).astype(np.float64)
+        kwargs = dict(gamma=gamma, hfact=hfact, udist=self.udist, umass=self.umass)
+        if gamma > 1.0:
+            rho = self.mass * (hfact / h32) ** 3
+            kwargs.update(ieos=2, u=K * rho ** (gamma - 1.0) / (gamma - 1.0))
+        else:
+            kwargs.update(ieos=1, polyk=K)
+        path = self.path(index)
+        tmp = path.with_name(path.name + ".tmp")
+        write_phantom(tmp, np.asarray(x), np.asarray(v), self.mass, h32, time=float(t), **kwargs)
+        os.replace(tmp, path)
+        self.paths.append(path)
+        return path
