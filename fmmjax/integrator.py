@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import sph
+from ._provenance import source_sha256
 from .capacity import CapacityCache, Problems
 from .kernels import Kernel, get_kernel
 from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity
@@ -341,7 +342,8 @@ def _state_from_arrays(get, has) -> State:
 
 def run_identity(label: str, start_cfg: RunConfig, thetas, arrays, save_times=()) -> dict:
     """What a checkpoint must match to be resumed: the program, the starting configuration,
-    theta per member, the float type, the fmmjax version, a SHA-256 digest of the initial
+    theta per member, the float type, the fmmjax version and source digest
+    (:func:`fmmjax._provenance.source_sha256`), a SHA-256 digest of the initial
     arrays (positions, velocities, masses, h, SPH parameters, damping) and the save times (they
     shorten steps). t_end is not part of it: a finished run may be continued to a later
     time."""
@@ -359,7 +361,8 @@ def run_identity(label: str, start_cfg: RunConfig, thetas, arrays, save_times=()
     return dict(program=label, config=repr(start_cfg),
                 theta=[float(t) for t in np.atleast_1d(np.asarray(thetas))],
                 dtype=str(np.asarray(jax.tree.leaves(arrays)[0]).dtype),
-                fmmjax_version=version, initial_state_sha256=digest.hexdigest(),
+                fmmjax_version=version, fmmjax_source_sha256=source_sha256(),
+                initial_state_sha256=digest.hexdigest(),
                 save_times=[float(t) for t in np.asarray(save_times, float).reshape(-1)])
 
 

@@ -77,7 +77,7 @@ def test_phantom_walk_moves_the_centre_of_mass(mutual_run):
 
 
 @pytest.mark.slow
-def test_checkpoint_resume_gives_the_same_run(mutual_run, tmp_path):
+def test_checkpoint_resume_gives_the_same_run(mutual_run, tmp_path, monkeypatch):
     star, (state, diag) = mutual_run
     path = tmp_path / "run.npz"
     fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
@@ -95,6 +95,13 @@ def test_checkpoint_resume_gives_the_same_run(mutual_run, tmp_path):
     with pytest.raises(ValueError, match="initial_state_sha256"):
         fmmjax.simulate(star.replace(positions=star.positions * 1.001), T_SHORT, theta=0.5,
                         steps_per_chunk=8, progress=False, checkpoint=path)
+    # nor a checkpoint written by other fmmjax source code of the same version number
+    from fmmjax import integrator
+
+    monkeypatch.setattr(integrator, "source_sha256", lambda: "0" * 64)
+    with pytest.raises(ValueError, match="fmmjax_source_sha256"):
+        fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
+                        checkpoint=path)
 
 
 @pytest.mark.slow

@@ -165,6 +165,15 @@ def test_another_version_or_float_type_is_not_reused(written, tmp_path, monkeypa
     key_other = drift._checkpoint(GROUP, tmp_path, "float64")
     monkeypatch.setattr(fmmjax, "__version__", mine)
     assert drift._checkpoint(GROUP, tmp_path, "float64") != key_other
+    # the same version with edited code (a development checkout) is not reused either
+    from fmmjax import _provenance
+
+    assert ds.attrs["fmmjax_source_sha256"] == _provenance.source_sha256()
+    key_mine = drift._checkpoint(GROUP, tmp_path, "float64")
+    real = drift.versions
+    monkeypatch.setattr(drift, "versions", lambda: dict(real(), fmmjax_source="0" * 64))
+    assert "other fmmjax source code" in drift.stale_reason(ds, GROUP)
+    assert drift._checkpoint(GROUP, tmp_path, "float64") != key_mine
 
 
 def test_an_unreadable_file_or_an_old_npz_is_not_reused(tmp_path):

@@ -236,8 +236,10 @@ class RunGroup:
 
 def versions() -> dict:
     """The versions a group file records: fmmjax (``fmmjax.__version__``, else the installed
-    distribution's), jax, jaxlib."""
+    distribution's), the SHA-256 of fmmjax's source (``fmmjax_source``: a development
+    checkout's code changes without its version), jax, jaxlib."""
     import fmmjax
+    from .._provenance import source_sha256
 
     version = getattr(fmmjax, "__version__", None)
     if version is None:
@@ -249,7 +251,8 @@ def versions() -> dict:
             "jaxlib")
     except ImportError:  # jax without a separate jaxlib
         jaxlib_version = "-"
-    return dict(fmmjax=str(version), jax=jax.__version__, jaxlib=str(jaxlib_version))
+    return dict(fmmjax=str(version), fmmjax_source=source_sha256(), jax=jax.__version__,
+                jaxlib=str(jaxlib_version))
 
 
 def _run_dtype() -> str:
@@ -335,7 +338,7 @@ def group_dataset(group: RunGroup, diags, scenes, wall_s: float, *, dtype: str |
     v = versions()
     attrs = dict(title=f"fmmjax drift run group {group.tag}", fmmjax_run_file=FILE_FORMAT,
                  tag=group.tag, config=json.dumps(group.config()), fmmjax_version=v["fmmjax"],
-                 jax_version=v["jax"], jaxlib_version=v["jaxlib"],
+                 fmmjax_source_sha256=v["fmmjax_source"], jax_version=v["jax"], jaxlib_version=v["jaxlib"],
                  created=datetime.datetime.now(datetime.timezone.utc).isoformat(
                      timespec="seconds"),
                  dtype=dtype or str(np.asarray(diags[0]["t"]).dtype),
@@ -431,9 +434,14 @@ def stale_reason(ds, group: RunGroup, dtype: str | None = None) -> str | None:
                            + ", ".join(f"{k}: {a!r} != {b!r}" for k, (a, b) in diff.items()))
         else:
             reasons.append("no readable configuration")
-    mine = versions()["fmmjax"]
-    if ds.attrs.get("fmmjax_version") != mine:
-        reasons.append(f"written by fmmjax {ds.attrs.get('fmmjax_version')}, this is {mine}")
+    mine = versions()
+    if ds.attrs.get("fmmjax_version") != mine["fmmjax"]:
+        reasons.append(f"written by fmmjax {ds.attrs.get('fmmjax_version')}, this is "
+                       f"{mine['fmmjax']}")
+    elif ds.attrs.get("fmmjax_source_sha256") != mine["fmmjax_source"]:
+        reasons.append(f"written by other fmmjax source code (SHA-256 "
+                       f"{str(ds.attrs.get('fmmjax_source_sha256'))[:12]}, this is "
+                       f"{mine['fmmjax_source'][:12]})")
     if ds.attrs.get("dtype") != dtype:
         reasons.append(f"float type {ds.attrs.get('dtype')}, a run now would be {dtype}")
     return "; ".join(reasons) or None
@@ -441,8 +449,9 @@ def stale_reason(ds, group: RunGroup, dtype: str | None = None) -> str | None:
 
 def _checkpoint(group: RunGroup, out: Path, dtype: str) -> Path:
     """The checkpoint of an unfinished group, keyed by its configuration, fmmjax version and
-    float type (a checkpoint of another is never resumed)."""
-    key = json.dumps([group.config(), versions()["fmmjax"], dtype], sort_keys=True)
+    source digest and float type (a checkpoint of another is never resumed)."""
+    v = versions()
+    key = json.dumps([group.config(), v["fmmjax"], v["fmmjax_source"], dtype], sort_keys=True)
     return out / f"{group.tag}.partial-{hashlib.sha1(key.encode()).hexdigest()[:10]}.npz"
 
 
