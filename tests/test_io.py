@@ -118,6 +118,13 @@ def test_read_phantom_warns_when_g_is_not_one(tmp_path):
 def test_read_phantom_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="read_phantom: path"):
         fio.read_phantom(tmp_path / "missing_00000")
+    data = DUMP0.read_bytes()
+    cuts = dict(empty=b"", header=data[:300], half=data[:len(data) // 2],
+                last_bytes=data[:-8], foreign=b"# not a dump\n" * 40)
+    for name, content in cuts.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ValueError, match=f"read_phantom: .*{name} is not a readable PHANTOM"):
+            fio.read_phantom(tmp_path / name)
 
 
 # --- writing PHANTOM dumps ------------------------------------------------------------------------

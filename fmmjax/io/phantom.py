@@ -114,13 +114,19 @@ def read_phantom(path: str | os.PathLike, *, name: str | None = None,
     header (every header entry as sarracen names it, for :func:`write_phantom`), n_inactive
     (particles with h <= 0, accreted or killed, that were dropped with a UserWarning).
 
-    FileNotFoundError for a missing file; ValueError for a dump with sink particles or particle
+    FileNotFoundError for a missing file; ValueError naming the file for one that is truncated
+    or not a PHANTOM dump, for a dump with sink particles or particle
     types other than gas, without velocities (a small dump), or an ieos without a K."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"read_phantom: path {str(path)!r} is not a file")
     sarracen = _sarracen()
-    frames = sarracen.read_phantom(str(path), separate_types="sinks", ignore_inactive=False)
+    try:
+        frames = sarracen.read_phantom(str(path), separate_types="sinks", ignore_inactive=False)
+    except (AssertionError, ValueError, EOFError, IndexError, KeyError, OSError) as err:
+        # sarracen reports a cut or foreign file as a failed assertion or a short buffer
+        raise ValueError(f"read_phantom: {path} is not a readable PHANTOM dump (truncated, or "
+                         f"another format): {type(err).__name__}: {err}") from err
     if isinstance(frames, list):
         raise ValueError(f"read_phantom: {path} has {len(frames[1])} sink particles; fmmjax "
                          f"scenes hold SPH gas particles only")
