@@ -52,9 +52,9 @@ from .validation import (check_options, check_scene, check_step_factors, check_t
 from .walks import WalkCapacity
 
 __all__ = ["RunConfig", "State", "Derivs", "DIAGNOSTIC_NAMES", "derivatives", "initial_state",
-           "relax", "run_chunk", "run_config", "learned_config", "simulate", "simulate_batch",
-           "batch_mesh", "batched_programs", "stack_scenes", "LEARNED_RUN_CONFIGS",
-           "BATCHED_PROGRAMS"]
+           "unstarted_state", "batched_unstarted_state", "relax", "run_chunk", "run_config",
+           "learned_config", "simulate", "simulate_batch", "batch_mesh", "batched_programs",
+           "stack_scenes", "LEARNED_RUN_CONFIGS", "BATCHED_PROGRAMS"]
 
 DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "angular_momentum",
                     "net_force", "net_force_gravity", "e_kin", "e_therm", "e_pot", "rho_max",
@@ -199,30 +199,59 @@ def initial_state(x, v, m, h, theta, params, cfg: RunConfig):
                                                          cfg.hydro), d.problems
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "steps"))
-def run_chunk(state: State, m, theta, params, damping, t_end, *, cfg: RunConfig, steps: int):
-    """``steps`` leapfrog steps in one ``lax.scan`` (steps past t_end have dt = 0 and change
-    nothing). Returns (final State, per-step diagnostics (steps, ...), Problems of any active
-    step)."""
+def unstarted_state(x, v, h, cfg: RunConfig) -> State:
+    """The state at t = 0 before any force is known: positions x (N, 3), velocities v (N, 3),
+    h (N,) the smoothing-length guess (or the softening), acc = 0, dt = 0 and an empty
+    neighbour cache (hydro). :func:`run_chunk` with ``start=True`` turns it into
+    :func:`initial_state`'s state in its first step, inside the same compiled program as the
+    steps that follow (one program per run configuration instead of two)."""
+    x = jnp.asarray(x)
+    dtype = x.dtype
+    neighbours = (sph.empty_neighbour_cache(x.shape[0], cfg.leaf_size, cfg.neighbour_capacity,
+                                            dtype) if cfg.hydro else None)
+    return State(jnp.zeros((), dtype), x, jnp.asarray(v, dtype), jnp.asarray(h, dtype),
+                 jnp.zeros_like(x), jnp.zeros((), dtype), neighbours)
 
-    def step(carry, _):
+
+@functools.partial(jax.jit, static_argnames=("cfg", "steps"))
+def run_chunk(state: State, m, theta, params, damping, t_end, start=False, *, cfg: RunConfig,
+              steps: int):
+    """``steps`` leapfrog steps in one ``lax.scan`` (a step past t_end has dt = 0, changes
+    nothing and, outside ``vmap``, computes nothing: a ``lax.cond``). With ``start`` (traced) the first step is the start of the run instead: from
+    :func:`unstarted_state`, the forces, h and first dt at t (dt = 0: nothing moves), its
+    diagnostics row that of t = 0 (with dt the first step's, as :func:`initial_state`'s).
+    Returns (final State, per-step diagnostics (steps, ...), Problems of any active step)."""
+
+    def step(carry, i):
         st, bad = carry
-        dt = jnp.clip(jnp.minimum(st.dt, t_end - st.t), 0.0, None)
-        v_half = st.v + 0.5 * dt * st.acc
-        x_new = st.x + dt * v_half
-        v_pred = v_half + 0.5 * dt * st.acc
-        d = derivatives(x_new, v_pred, m, st.h, theta, params, cfg, st.neighbours)
-        v_new = (v_half + 0.5 * dt * d.acc) * jnp.exp(-damping * dt)
-        active = dt > 0
-        new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg), d.neighbours)
-        new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, st)
-        diag = _diagnostics(new.t, dt, new.x, new.v, m, d, params, cfg.hydro)
-        return (new, bad.merge(d.problems, where=active)), diag
+        starting = jnp.logical_and(start, i == 0)
+        dt = jnp.where(starting, 0.0, jnp.clip(jnp.minimum(st.dt, t_end - st.t), 0.0, None))
+        dt = dt.astype(st.t.dtype)
+
+        def advance(st):
+            v_half = st.v + 0.5 * dt * st.acc
+            x_new = st.x + dt * v_half
+            v_pred = v_half + 0.5 * dt * st.acc
+            d = derivatives(x_new, v_pred, m, st.h, theta, params, cfg, st.neighbours)
+            v_new = (v_half + 0.5 * dt * d.acc) * jnp.exp(-damping * dt)
+            new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg), d.neighbours)
+            diag = _diagnostics(new.t, jnp.where(starting, new.dt, dt), new.x, new.v, m, d,
+                                params, cfg.hydro)
+            return new, diag, d.problems
+
+        shapes = jax.eval_shape(advance, st)
+
+        def hold(st):  # a step past t_end: nothing computed (under vmap both branches run)
+            zeros = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+            return st, zeros[1], zeros[2]
+
+        new, diag, problems = jax.lax.cond((dt > 0) | starting, advance, hold, st)
+        return (new, bad.merge(problems)), diag
 
     if cfg.hydro:  # a cache of another capacity (a redo with more room) is dropped
         state = state._replace(neighbours=_usable_cache(state.neighbours, state.x.shape[-2],
                                                         cfg, state.x.dtype))
-    (final, bad), diags = jax.lax.scan(step, (state, Problems.none()), None, length=steps)
+    (final, bad), diags = jax.lax.scan(step, (state, Problems.none()), jnp.arange(steps))
     return final, diags, bad
 
 
@@ -397,17 +426,18 @@ def _check_identity(path, saved, identity: dict | None) -> None:
 
 
 def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, t_end: float,
-           initial, chunk, *, batched: bool, checkpoint, progress: bool, max_chunks,
+           start_state, chunk, *, batched: bool, checkpoint, progress: bool, max_chunks,
            on_problem, check_state=None, identity: dict | None = None,
            save_times=np.zeros(0), writers=None):
     """The one chunk driver of :func:`simulate` and :func:`simulate_batch`.
 
-    ``initial(cfg)`` -> (State, diagnostics of t = 0, Problems) and ``chunk(cfg, state)`` ->
-    (State, per-step diagnostics, Problems) are the jitted programs for a configuration; with
-    ``batched`` every array has a leading axis of the padded batch, of which the first
-    ``n_members`` are real. The driver starts from the configuration learned for (N,
-    start_cfg), sizes the first step, then runs chunks until every member reached t_end (or
-    ``max_chunks``): a chunk with any problem flag is redone from its start with
+    ``start_state(cfg)`` -> the :func:`unstarted_state` and ``chunk(cfg, state, t_stop,
+    start)`` -> (State, per-step diagnostics, Problems) is the jitted :func:`run_chunk` for a
+    configuration (the first chunk starts the run: forces and first dt at t = 0 in its first
+    step); with ``batched`` every array has a leading axis of the padded batch, of which the
+    first ``n_members`` are real. The driver starts from the configuration learned for (N,
+    start_cfg) and runs chunks until every member reached t_end (or ``max_chunks``): a chunk
+    with any problem flag is redone from its start with
     ``cfg.grown(problems)`` (``on_problem(problems, grown_cfg)`` is told), at most MAX_REDOS
     times. Each chunk must advance t with finite values; with ``checkpoint`` the run is saved
     after each chunk and resumed from an existing file (``check_state`` vets its shape).
@@ -440,6 +470,7 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
         return jax.tree.map(lambda a: a[:n_members], st) if batched else st
 
     cfg = learned_config(start_cfg, n)
+    started = True
     if checkpoint is not None and os.path.exists(checkpoint):
         saved = np.load(checkpoint, allow_pickle=False)
         _check_identity(checkpoint, saved, identity)
@@ -449,9 +480,8 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
             state = check_state(state)
         diags = [{k: saved[f"diag_{k}_{i}"] for k in DIAGNOSTIC_NAMES} for i in range(n_members)]
     else:
-        (state, diag0), cfg = sized(initial, cfg, "could not size the lists for the first step")
-        diags = [{k: np.asarray(v)[None] for k, v in d.items()}
-                 for d in members(_to_numpy(diag0))]
+        state, started = start_state(cfg), False
+        diags = [None] * n_members  # row 0 (t = 0) comes from the first chunk's start step
 
     def t_min(st):
         return float(np.min(np.asarray(real(st).t)))
@@ -478,23 +508,30 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
             write(st, next_save)
             next_save += 1
 
-    write_reached(state)
+    if started:
+        write_reached(state)
 
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=float(t_end), initial=t_min(state), unit="t", desc=desc)
     chunks = 0
-    while t_min(state) < t_end * (1 - 1e-12) and (max_chunks is None or chunks < max_chunks):
+    while (not started or t_min(state) < t_end * (1 - 1e-12)) and (
+            max_chunks is None or chunks < max_chunks):
         t_stop = float(save_times[next_save]) if next_save < len(save_times) else t_end
-        (new_state, chunk_diag), cfg = sized(lambda c: chunk(c, state, t_stop), cfg,
-                                             "lists kept overflowing")
+        (new_state, chunk_diag), cfg = sized(
+            lambda c: chunk(c, state, t_stop, not started), cfg,
+            "lists kept overflowing" if started else "could not size the lists for the first "
+                                                     "step")
+        started = True
         if cfg != start_cfg:
             LEARNED_RUN_CONFIGS.remember((n, start_cfg), cfg)
         _check_progress(real(state), real(new_state), t_stop, label)
         for i, d in enumerate(members(_to_numpy(chunk_diag))):
             keep = d["dt"] > 0
-            diags[i] = {k: np.concatenate([diags[i][k], d[k][keep]]) for k in DIAGNOSTIC_NAMES}
+            kept = {k: d[k][keep] for k in DIAGNOSTIC_NAMES}
+            diags[i] = kept if diags[i] is None else {
+                k: np.concatenate([diags[i][k], kept[k]]) for k in DIAGNOSTIC_NAMES}
         if bar is not None:
             bar.update(t_min(new_state) - t_min(state))
         state = new_state
@@ -552,10 +589,10 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     h0 = jnp.asarray(scene.h, dtype)
     state, diags = _drive(
         "simulate", scene.name, scene.n, 1, start_cfg, t_end,
-        lambda c: initial_state(x0, v0, m, h0, theta, params, c),
-        lambda c, st, t_stop: run_chunk(st, m, theta, params, damping,
-                                        jnp.asarray(t_stop, dtype), cfg=c,
-                                        steps=steps_per_chunk),
+        lambda c: unstarted_state(x0, v0, h0, c),
+        lambda c, st, t_stop, start: run_chunk(st, m, theta, params, damping,
+                                               jnp.asarray(t_stop, dtype), jnp.asarray(start),
+                                               cfg=c, steps=steps_per_chunk),
         batched=False, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
         on_problem=on_problem, save_times=save_times, writers=writers,
         identity=run_identity("simulate", start_cfg, theta, (x0, v0, m, h0, params, damping),
@@ -596,14 +633,16 @@ def batch_mesh(devices=None):
     return jax.sharding.Mesh(np.asarray(devices), ("batch",))
 
 
-BATCHED_PROGRAMS = CapacityCache("vmapped (initial, chunk) programs per (RunConfig, steps, mesh)")
+BATCHED_PROGRAMS = CapacityCache("vmapped chunk programs per (RunConfig, steps, mesh)")
 
 
 def batched_programs(cfg: RunConfig, steps: int, mesh=None):
-    """(initial, chunk) jitted programs vmapped over a leading batch axis of every argument but
-    t_end; with a mesh, each device runs the vmapped program on its slice (``jax.shard_map``):
-    the members never communicate, so the split changes nothing but where they run. Built once
-    per (cfg, steps, mesh) and kept in :data:`BATCHED_PROGRAMS`."""
+    """The jitted chunk program ``chunk(state, m, theta, params, damping, t_end, start)``:
+    :func:`run_chunk` vmapped over a leading batch axis of every argument but t_end and start
+    (the first chunk starts from :func:`batched_unstarted_state`); with a mesh, each device runs
+    the vmapped program on its slice (``jax.shard_map``): the members never communicate, so the
+    split changes nothing but where they run. Built once per (cfg, steps, mesh) and kept in
+    :data:`BATCHED_PROGRAMS`."""
     key = (cfg, steps, mesh)
     programs = BATCHED_PROGRAMS.get(key, None)
     if programs is None:
@@ -614,22 +653,21 @@ def batched_programs(cfg: RunConfig, steps: int, mesh=None):
 
 def _build_batched_programs(cfg: RunConfig, steps: int, mesh):
 
-    def initial(x, v, m, h, theta, params):
-        return jax.vmap(functools.partial(initial_state, cfg=cfg))(x, v, m, h, theta, params)
-
-    def chunk(state, m, theta, params, damping, t_end):
+    def chunk(state, m, theta, params, damping, t_end, start):
         member = functools.partial(run_chunk, cfg=cfg, steps=steps)
-        return jax.vmap(member, in_axes=(0, 0, 0, 0, 0, None))(state, m, theta, params,
-                                                               damping, t_end)
+        return jax.vmap(member, in_axes=(0, 0, 0, 0, 0, None, None))(
+            state, m, theta, params, damping, t_end, start)
 
     if mesh is not None and mesh.size > 1:
-        spec = jax.sharding.PartitionSpec("batch")
-        initial = jax.shard_map(initial, mesh=mesh, in_specs=spec, out_specs=spec,
-                                check_vma=False)
-        chunk = jax.shard_map(chunk, mesh=mesh, in_specs=(spec,) * 5
-                              + (jax.sharding.PartitionSpec(),), out_specs=spec,
-                              check_vma=False)
-    return jax.jit(initial), jax.jit(chunk)
+        spec, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
+        chunk = jax.shard_map(chunk, mesh=mesh, in_specs=(spec,) * 5 + (whole, whole),
+                              out_specs=spec, check_vma=False)
+    return jax.jit(chunk)
+
+
+def batched_unstarted_state(x, v, h, cfg: RunConfig) -> State:
+    """:func:`unstarted_state` of each member, stacked: x, v (B, N, 3), h (B, N)."""
+    return jax.vmap(lambda xi, vi, hi: unstarted_state(xi, vi, hi, cfg))(x, v, h)
 
 
 def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
@@ -680,6 +718,10 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
                            c_force=c_force)
 
+    def start_state(cfg):
+        state = batched_unstarted_state(x0, v0, h0, cfg)
+        return jax.device_put(state, sharding) if sharded else state
+
     def check_state(state):
         if state.x.shape != (b_pad,) + x0.shape[1:]:
             raise ValueError(f"checkpoint {checkpoint} holds another batch shape")
@@ -687,10 +729,9 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
 
     state, diags = _drive(
         "simulate_batch", f"batch of {b} x {first.name}", first.n, b, start_cfg, t_end,
-        lambda c: batched_programs(c, steps_per_chunk, mesh)[0](x0, v0, m, h0, theta_arr,
-                                                                params),
-        lambda c, st, t_stop: batched_programs(c, steps_per_chunk, mesh)[1](
-            st, m, theta_arr, params, damping, jnp.asarray(t_stop, dtype)),
+        start_state,
+        lambda c, st, t_stop, start: batched_programs(c, steps_per_chunk, mesh)(
+            st, m, theta_arr, params, damping, jnp.asarray(t_stop, dtype), jnp.asarray(start)),
         batched=True, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
         on_problem=on_problem, check_state=check_state, save_times=save_times, writers=writers,
         identity=run_identity("simulate_batch", start_cfg, thetas[:b],

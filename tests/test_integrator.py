@@ -130,7 +130,8 @@ def test_save_times_write_phantom_dumps_and_survive_a_resume(mutual_run, tmp_pat
     prefix = tmp_path / "star"
     path = tmp_path / "run.npz"
     fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
-                    save_times=times, dumps=prefix, checkpoint=path, max_chunks=1)
+                    save_times=times, dumps=prefix, checkpoint=path, max_chunks=2)
+    # chunk 1 starts the run and stops at the save time t = 0; chunk 2 runs to t = 2
     assert sorted(p.name for p in tmp_path.glob("star_*")) == ["star_00000", "star_00001"]
     with pytest.raises(ValueError, match="save_times"):  # they are part of the run's identity
         fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
@@ -263,20 +264,17 @@ def test_a_chunk_that_breaks_or_stalls_raises(monkeypatch, failure):
 
     star = scenes.neutron_star(50)
 
-    def fake_initial(x, v, m, h, theta, params, cfg):
-        st = integrator.State(jnp.zeros(()), x, v, h, jnp.zeros_like(x), jnp.ones(()))
-        diag = {k: jnp.zeros((3,) if k in ("com", "com_velocity", "momentum", "net_force")
-                             else ()) for k in DIAGNOSTIC_NAMES}
-        return st, diag, Problems.none()
-
-    def fake_chunk(state, m, theta, params, damping, t_end, *, cfg, steps):
-        if failure == "nan":
+    def fake_chunk(state, m, theta, params, damping, t_end, start=False, *, cfg, steps):
+        # the first chunk starts the run and advances; the next one fails
+        state = state._replace(dt=jnp.ones(()))
+        if bool(start):
+            state = state._replace(t=state.t + 1.0)
+        elif failure == "nan":
             state = state._replace(t=state.t + 1.0, x=state.x * jnp.nan)
         diag = {k: jnp.zeros((steps, 3) if k in ("com", "com_velocity", "momentum", "net_force")
                              else (steps,)) for k in DIAGNOSTIC_NAMES}
         return state, diag, Problems.none()
 
-    monkeypatch.setattr(integrator, "initial_state", fake_initial)
     monkeypatch.setattr(integrator, "run_chunk", fake_chunk)
     with pytest.raises(RuntimeError, match="non-finite" if failure == "nan" else "did not advance"):
         integrator.simulate(star, 10.0, steps_per_chunk=4, progress=False)

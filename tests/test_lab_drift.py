@@ -44,10 +44,10 @@ def test_batch_members_equal_single_runs(phantom_batch):
 
 
 def _batch_programs():
-    """The (initial, chunk) jitted programs that the phantom_batch fixture compiled (a cache
-    hit of integrator.batched_programs for its configuration)."""
+    """The jitted chunk program that the phantom_batch fixture compiled (a cache hit of
+    integrator.batched_programs for its configuration), in a tuple."""
     cfg = integrator.run_config(hydro=True, gravity=True, walk="phantom", kernel="stepwise")
-    return integrator.batched_programs(integrator.learned_config(cfg, N_BATCH), STEPS, None)
+    return (integrator.batched_programs(integrator.learned_config(cfg, N_BATCH), STEPS, None),)
 
 
 @pytest.mark.slow

@@ -43,15 +43,17 @@ def _chunk_timing(scenes, walk, kernel, theta, steps, repeats):
     cfg = integrator.run_config(hydro=scenes[0].hydro, gravity=scenes[0].gravity, walk=walk,
                                 kernel=kernel)
     cfg = integrator.learned_config(cfg, scenes[0].n)
-    initial, chunk = integrator.batched_programs(cfg, steps, None)
+    chunk = integrator.batched_programs(cfg, steps, None)
     b = len(scenes)
     x, v, m, h, params, _ = integrator.stack_scenes(scenes)
     th = jnp.full((b,), theta)
-    state, _, _ = initial(x, v, m, h, th, params)
     damping = jnp.zeros((b,))
     t_end = jnp.asarray(1e9)
+    start = jnp.asarray(False)
+    state, _, _ = chunk(integrator.batched_unstarted_state(x, v, h, cfg), m, th, params,
+                        damping, t_end, jnp.asarray(True))
     jax.clear_caches()  # a true compile, not a hit of the program simulate_batch just ran
-    t = time_call(chunk, state, m, th, params, damping, t_end, repeats=repeats)
+    t = time_call(chunk, state, m, th, params, damping, t_end, start, repeats=repeats)
     return t.compile_s, t.run_s / steps
 
 
