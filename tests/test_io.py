@@ -39,8 +39,9 @@ def _write_kwargs(scene):
 # --- reading PHANTOM dumps ------------------------------------------------------------------------
 
 def test_public_face():
-    assert sorted(fio.__all__) == sorted(["read_phantom", "write_phantom", "read_ev", "write_ev",
-                                          "ev_table_from_diagnostics", "EV_COLUMNS"])
+    assert sorted(fio.__all__) == sorted(["read_phantom", "write_phantom", "PhantomDumps",
+                                          "read_ev", "write_ev", "ev_table_from_diagnostics",
+                                          "EV_COLUMNS"])
 
 
 def test_read_phantom_gives_a_scene_of_the_dump(star):
