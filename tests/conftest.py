@@ -20,6 +20,16 @@ from pathlib import Path
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(__file__).resolve().parent.parent / ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# The suite is compile-bound (hundreds of small programs, each run a few times). XLA's CPU
+# backend without its MLIR fusion emitters (the LLVM loop emitters instead) compiles them much
+# faster and runs them somewhat slower; measured on the 2-core CPU, fresh compilation cache:
+# whole suite 708 -> 430 s (1377 -> 814 CPU-s); gravity N = 200 compile 4.6 -> 2.7 s, its
+# gradient 13.1 -> 9.0 s; run time at N = 2e4 0.80 -> 1.15 s (mutual), SPH step +17%. A test
+# compares results within one run, so both settings test the same code; unset by passing
+# XLA_FLAGS with another value of the flag.
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_cpu_use_fusion_emitters=false").strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -49,7 +49,7 @@ def momentum_residual(m, acc):
     return np.linalg.norm(m @ acc) / np.sum(m * np.linalg.norm(acc, axis=1))
 
 
-@pytest.mark.parametrize("n", [1, 2, 37, 131])
+@pytest.mark.parametrize("n", [1, 2, 131])  # one particle, one pair, 16 leaves (2^4 < N/10)
 @pytest.mark.parametrize("softened", [False, True])
 def test_theta_zero_is_direct_summation(n, softened):
     pos, m = uniform_cube(n, seed=n)

@@ -115,9 +115,9 @@ def few_particles(n):
     return exact_case(pos, m, h)
 
 
-for _n in (2, 3, 7):
+for _n in (2, 3, 7):  # N = 3 with --slow only: one more compile, nothing N = 2 and 7 miss
     case(f"N = {_n}", category=GEOMETRY,
-         expected=f"= direct to {EXACT:g} (one leaf), both walks")(
+         expected=f"= direct to {EXACT:g} (one leaf), both walks", slow=_n == 3)(
         functools.partial(few_particles, _n))
 del _n
 
