@@ -41,7 +41,7 @@ def _write_kwargs(scene):
 def test_public_face():
     assert sorted(fio.__all__) == sorted(["read_phantom", "write_phantom", "PhantomDumps",
                                           "read_ev", "write_ev", "ev_table_from_diagnostics",
-                                          "EV_COLUMNS"])
+                                          "self_potential_energy", "EV_COLUMNS"])
 
 
 def test_read_phantom_gives_a_scene_of_the_dump(star):
@@ -104,6 +104,23 @@ def test_fmmjax_density_reproduces_phantom_h():
         rel = np.abs(h - s.h) / s.h
         assert rel.max() < 2e-5 < s.meta["tolh"], (path.name, rel.max())
         np.testing.assert_allclose(np.asarray(rho), s.meta["rho"], rtol=6e-5)
+
+
+def test_phantom_epot_is_the_direct_sum_plus_the_self_energy(star):
+    """PHANTOM's epot at t = 0 (its .ev file) against fmmjax's direct sum over the dump's
+    particles with the dump's h: equal once the softened self-energy is added (measured 2e-5
+    apart, PHANTOM's tree error; 0.55% without it)."""
+    from fmmjax import direct_gravity
+
+    ev = fio.read_ev(EVFILE)
+    _, phi = direct_gravity(star.positions, star.masses, star.h)
+    e_pot = 0.5 * float(np.sum(star.masses * np.asarray(phi)))
+    e_self = fio.self_potential_energy(star.masses, star.h)
+    np.testing.assert_allclose(e_self, -0.7 * np.sum(star.masses**2 / star.h), rtol=1e-14)
+    assert abs(e_pot + e_self - ev["epot"][0]) < 1e-4 * abs(ev["epot"][0])
+    assert abs(e_pot - ev["epot"][0]) > 4e-3 * abs(ev["epot"][0])
+    with pytest.raises(ValueError, match="h must be > 0"):
+        fio.self_potential_energy(star.masses, -star.h)
 
 
 def test_read_phantom_warns_when_g_is_not_one(tmp_path):

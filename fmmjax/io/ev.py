@@ -12,6 +12,13 @@ digits drops its ``E`` (``1.0000000000-100``) and non-finite values read ``NaN``
 The columns fmmjax writes are those of PHANTOM's hydro + self-gravity build with the viscosity
 switch (:data:`EV_COLUMNS`). All quantities are in code units (G = 1; the paper's star:
 u_dist = 1 km, u_mass = 1 M_sun, u_time = 2.745e-6 s).
+
+PHANTOM's ``epot`` counts each particle's softened self-energy, fmmjax's ``e_pot`` does not:
+PHANTOM's is 1/2 sum_i m_i phi_i + :func:`self_potential_energy` (1/2 sum_i m_i^2 phi~(0) / h_i,
+phi~(0) = -7/5 for the M4 kernel). Measured on the PHANTOM dump of the paper's star in
+``tests/data`` (N = 1002, t = 0): fmmjax's direct sum with the dump's h gives -0.073532, the
+self-energy -0.000409, their sum -0.073941 against the ``.ev`` file's -0.073940 (2e-5 apart:
+PHANTOM's tree at tree_accuracy 0.5); without it the two differ by 0.55%.
 """
 from __future__ import annotations
 
@@ -24,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["EV_COLUMNS", "ZERO_COLUMNS", "read_ev", "write_ev", "ev_table_from_diagnostics",
-           "format_ev_header", "format_ev_value"]
+           "self_potential_energy", "format_ev_header", "format_ev_value"]
 
 EV_COLUMNS = ("time", "ekin", "etherm", "emag", "epot", "etot", "erad", "totmom", "angtot",
               "rho max", "rho ave", "dt", "totentrop", "rmsmach", "vrms", "xcom", "ycom", "zcom",
@@ -188,6 +195,24 @@ def _series(diag, key, shape_tail, steps=None):
     return a
 
 
+def self_potential_energy(masses, h) -> float:
+    """The softened self-energy 1/2 sum_i m_i^2 phi~(0) / h_i of particles of masses (N,) and
+    smoothing lengths h (N,) (M4 kernel, phi~(0) = -7/5, :func:`fmmjax.green.spline_potential_kernel`),
+    in code units: what PHANTOM's ``epot`` adds to 1/2 sum_i m_i phi_i (the potential from the
+    other particles, fmmjax's ``e_pot``). ValueError for unequal shapes or h <= 0."""
+    from ..green import spline_potential_kernel
+
+    m = np.asarray(masses, dtype=np.float64)
+    h = np.asarray(h, dtype=np.float64)
+    if m.ndim != 1 or m.shape != h.shape:
+        raise ValueError(f"self_potential_energy: masses and h must be (N,) of one N, got "
+                         f"{m.shape} and {h.shape}")
+    if not np.all(h > 0):
+        raise ValueError("self_potential_energy: h must be > 0")
+    phi0 = float(spline_potential_kernel(np.zeros(())))
+    return float(0.5 * np.sum(m * m * phi0 / h))
+
+
 def ev_table_from_diagnostics(diag: Mapping, masses=None, rho=None) -> dict[str, np.ndarray]:
     """The ``.ev`` columns of fmmjax's per-step diagnostics (:func:`fmmjax.integrator.simulate`'s
     dict, S rows): a dict for :func:`write_ev` holding only the columns computed here.
@@ -196,7 +221,8 @@ def ev_table_from_diagnostics(diag: Mapping, masses=None, rho=None) -> dict[str,
     angular_momentum (S, 3), rho_max, rho_mean (S,). ``masses`` (N,), optional, the particle
     masses; ``rho`` (S, N), optional, the particle densities of every row.
 
-    time = t, dt = dt, ekin, etherm, epot = e_kin, e_therm, e_pot, etot = ekin + etherm + epot
+    time = t, dt = dt, ekin, etherm, epot = e_kin, e_therm, e_pot (without the self-energy that
+    PHANTOM's epot includes: :func:`self_potential_energy`), etot = ekin + etherm + epot
     (PHANTOM adds emag and erad, 0 here), totmom = |momentum|, xcom, ycom, zcom = com (the
     mass-weighted centre), angtot = |angular_momentum|, rho max, rho ave = rho_max, rho_mean or
     the max and the mean over particles of ``rho`` (PHANTOM's are over particles, unweighted),
