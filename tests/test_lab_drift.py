@@ -142,6 +142,27 @@ def test_fit_power_law_recovers_exponent_and_error():
 
 
 @pytest.mark.slow
+def test_growth_exponents_of_known_power_laws():
+    """d ~ t^1.5, |P| ~ t^0.5, |dE/E| ~ t over the late window; the early rows (t < T/10),
+    which follow another law, do not enter."""
+    t = np.linspace(0.0, 100.0, 401)
+    early = t < 10.0
+    d = np.where(early, 1e-3 * t**3, 1e-3 * 10.0**1.5 * t**1.5)
+    com = np.stack([d, np.zeros_like(t), np.zeros_like(t)], axis=1)
+    p = np.stack([np.zeros_like(t), 2e-5 * np.sqrt(t), np.zeros_like(t)], axis=1)
+    e0 = -2.0
+    run = dict(t=t, com=com, momentum=p, e_kin=np.zeros_like(t), e_therm=np.zeros_like(t),
+               e_pot=e0 * (1 + 1e-6 * t))
+    g = drift.growth_exponents(run)
+    assert g["t_from"] == 10.0
+    np.testing.assert_allclose([g["d"], g["P"], g["dE"]], [1.5, 0.5, 1.0], atol=1e-9)
+    assert g["d_err"] < 1e-9 and g["d_T"] == d[-1]
+    np.testing.assert_allclose(g["dE_T"], 1e-4, rtol=1e-9)
+    # a series that is 0 (momentum at exactly 0) has no exponent, not a made-up one
+    g0 = drift.growth_exponents(dict(run, momentum=np.zeros_like(p)))
+    assert np.isnan(g0["P"]) and g0["P_T"] == 0.0
+
+
 def test_drift_group_runs_saves_and_reloads(tmp_path, phantom_batch):
     """run_group: phantom theta 0.5 drifts, theta 0 (direct sum) stays at round-off; the saved
     group is reloaded, not rerun."""

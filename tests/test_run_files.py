@@ -215,6 +215,8 @@ def test_the_command_gathers_every_group_file(written, tmp_path, capsys):
         (str(s), th, t + ".nc") for s, t in zip((1, 2), tags) for th in ("0.0", "0.5"))
     report = (tmp_path / "report.md").read_text()
     assert all(t + ".nc" in report for t in tags) and "4 runs in 2 group files" in report
+    growth = report.split("### Growth over the late window")[1].split("###")[0]
+    assert sum(line.startswith("| neutron_star |") for line in growth.splitlines()) == 4
     assert (tmp_path / "drift.png").stat().st_size > 1000
 
 

@@ -52,7 +52,7 @@ from ..validation import check_options, check_step_factors, check_t_end, check_t
 __all__ = ["RunGroup", "run_group", "load", "load_runs", "read_group", "group_runs",
            "group_dataset", "write_group", "stale_reason", "versions", "StaleRunFile",
            "RunFileError", "RunFileWarning", "UNITS", "FILE_FORMAT", "displacement",
-           "net_force", "run_summary", "list_census", "fit_power_law",
+           "net_force", "run_summary", "growth_exponents", "list_census", "fit_power_law",
            "random_walk_prediction", "synthetic_kicks", "SCENES"]
 
 SCENES = {"neutron_star": scene_lib.neutron_star, "white_dwarf": scene_lib.white_dwarf}
@@ -617,6 +617,30 @@ def run_summary(run: dict) -> dict:
                 "fmmjax_version", "file"):
         row[key] = run.get(key)
     return row
+
+
+def growth_exponents(run: dict, late_fraction: float = 0.1) -> dict:
+    """How the drift grows over a run's late window t >= late_fraction T (T the last t): the
+    power-law exponent a (y ~ t^a, least squares in log-log, :func:`fit_power_law`, with its
+    standard error) of the displacement d(t) = |X_com(t) - X_com(0)| (km), the momentum |P(t)|
+    (M_sun km / u_time) and the energy error |E(t) - E(0)| / |E(0)|, E = e_kin + e_therm +
+    e_pot. Keys: t_from, then d, d_err, P, P_err, dE, dE_err (NaN where fewer than three rows
+    of the window are > 0), and the values at T: d_T, P_T, dE_T. A ballistic drift has a = 1
+    for d, a random walk of independent kicks 3/2 (eq. 37) and 1/2 for P (eq. 38); round-off
+    is a random walk of its own."""
+    t = np.asarray(run["t"], float)
+    e = np.asarray(run["e_kin"]) + np.asarray(run["e_therm"]) + np.asarray(run["e_pot"])
+    series = dict(d=displacement(run), P=np.linalg.norm(np.asarray(run["momentum"]), axis=1),
+                  dE=np.abs(e - e[0]) / max(abs(float(e[0])), 1e-300))
+    t_from = late_fraction * float(t[-1])
+    window = t >= t_from
+    out = dict(t_from=t_from)
+    for name, y in series.items():
+        keep = window & (y > 0) & (t > 0)
+        a, err = (fit_power_law(t[keep], y[keep])[:2] if np.count_nonzero(keep) >= 3
+                  else (float("nan"), float("nan")))
+        out.update({name: a, f"{name}_err": err, f"{name}_T": float(y[-1])})
+    return out
 
 
 def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):

@@ -36,7 +36,7 @@ import numpy as np
 from ..integrator import C_COUR, C_FORCE
 from ..scenes import U_TIME_S
 from .drift import (ON_MISMATCH, SCENES, RunFileError, RunGroup, StaleRunFile, displacement,
-                    fit_power_law, group_runs, list_census, load, net_force,
+                    fit_power_law, group_runs, growth_exponents, list_census, load, net_force,
                     random_walk_prediction, read_group, run_group, run_summary, stale_reason,
                     synthetic_kicks)
 from .tables import markdown_table
@@ -233,6 +233,11 @@ def power_laws_across_n(rows) -> list[dict]:
     return fits
 
 
+GROWTH_COLUMNS = [("scene", "scene"), ("N", "n"), ("walk", "walk"), ("kernel", "kernel"),
+                  ("theta", "theta", DIGITS), ("seed", "seed"), ("T", "T", DIGITS),
+                  ("d(T) [km]", "d_T", DIGITS), ("a_d", "d", ".3f"), ("+-", "d_err", ".2g"),
+                  ("|P|(T)", "P_T", DIGITS), ("a_P", "P", ".3f"), ("+-", "P_err", ".2g"),
+                  ("dE(T)", "dE_T", DIGITS), ("a_dE", "dE", ".3f"), ("+-", "dE_err", ".2g")]
 FILE_COLUMNS = [("file", "file"), ("runs", "runs"), ("fmmjax", "fmmjax_version"),
                 ("JAX", "jax_version"), ("float", "dtype"), ("platform", "platform"),
                 ("created (UTC)", "created")]
@@ -251,6 +256,12 @@ def folder_report(datasets, out: Path) -> str:
     lines = [f"### Every run in {out}/ ({len(rows)} runs in {len(datasets)} group files)", "",
              "Units: km, u_time = {:g} s, M_sun; f in M_sun km / u_time^2.".format(U_TIME_S),
              "", markdown_table(rows, RUN_COLUMNS), ""]
+    growth = [dict(scene=r["scene"], n=int(r["n"]), walk=r["walk"], kernel=r["kernel"],
+                   theta=float(r["theta"]), seed=int(r["seed"]), T=float(r["t"][-1]),
+                   **growth_exponents(r)) for r in runs]
+    lines += ["### Growth over the late window t >= T/10 (y ~ t^a, least squares in log-log; "
+              "d = |X_com(t) - X_com(0)| km, |P| M_sun km / u_time, dE = |E - E(0)| / |E(0)|)",
+              "", markdown_table(growth, GROWTH_COLUMNS), ""]
     fits = power_laws_across_n(rows)
     if fits:
         lines += ["### Power laws across N (least squares in log-log; error from the residuals, "
