@@ -317,7 +317,7 @@ def paper_report(results: dict, out: Path) -> str:
         return fig
 
     _figure(out / "fig4_theta.png", draw4)
-    lines += [f"### Fig. 4 (scaled): theta = 0 against 0.5, and the mutual walk", "",
+    lines += ["### Fig. 4 (scaled): theta = 0 against 0.5, and the mutual walk", "",
               markdown_table([run_summary(r) for r in fig4], RUN_COLUMNS), ""]
 
     # Fig. 5 and sigma
