@@ -217,9 +217,10 @@ def unstarted_state(x, v, h, cfg: RunConfig) -> State:
 def run_chunk(state: State, m, theta, params, damping, t_end, start=False, *, cfg: RunConfig,
               steps: int):
     """``steps`` leapfrog steps in one ``lax.scan`` (a step past t_end has dt = 0, changes
-    nothing and, outside ``vmap``, computes nothing: a ``lax.cond``). With ``start`` (traced) the first step is the start of the run instead: from
-    :func:`unstarted_state`, the forces, h and first dt at t (dt = 0: nothing moves), its
-    diagnostics row that of t = 0 (with dt the first step's, as :func:`initial_state`'s).
+    nothing and, outside ``vmap``, computes nothing: a ``lax.cond``). With ``start`` (traced)
+    the first step is the start of the run instead: from :func:`unstarted_state`, the forces,
+    h and first dt at t (dt = 0: nothing moves), its diagnostics row that of t = 0 (with dt
+    the first step's, as :func:`initial_state`'s).
     Returns (final State, per-step diagnostics (steps, ...), Problems of any active step)."""
 
     def step(carry, i):
@@ -280,7 +281,7 @@ def _save_plan(save_times, dumps, t_end: float, scenes, label: str):
     """Validated (sorted save times (S,), one writer per member or None) for ``save_times`` and
     ``dumps``. A writer is called ``writer(index, t, x, v, h)``: a path prefix becomes
     :class:`fmmjax.io.PhantomDumps` (PHANTOM full dumps ``<prefix>_00000``, ...); a callable is
-    used as it is. Raises ValueError (save times not finite, not in (0, t_end], repeated; save
+    used as it is. Raises ValueError (save times not finite, not in [0, t_end], repeated; save
     times without dumps; not one writer per member) before any work."""
     times = np.zeros(0)
     if save_times is not None:
@@ -297,11 +298,11 @@ def _save_plan(save_times, dumps, t_end: float, scenes, label: str):
     if dumps is None:
         return times, None
     if label == "simulate_batch":
-        if isinstance(dumps, (str, os.PathLike)) or callable(dumps) \
-                or len(list(dumps)) != len(scenes):
+        one = isinstance(dumps, (str, os.PathLike)) or callable(dumps)
+        dumps = None if one else list(dumps)  # a generator is read once
+        if dumps is None or len(dumps) != len(scenes):
             raise ValueError(f"{label}: dumps must be a sequence of {len(scenes)} path prefixes "
                              f"or callables, one per scene")
-        dumps = list(dumps)
     else:
         dumps = [dumps]
 

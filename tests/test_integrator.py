@@ -168,6 +168,11 @@ def test_bad_save_times_raise_before_any_work(tmp_path):
                         dumps=tmp_path / "s")
     with pytest.raises(ValueError, match="one per scene"):
         fmmjax.integrator.simulate_batch([star, star], 10.0, dumps=tmp_path / "s")
+    # one writer per scene, also from a generator (read once)
+    writers = [lambda *a: None, lambda *a: None]
+    times, got = fmmjax.integrator._save_plan([2.0, 1.0], (w for w in writers), 10.0,
+                                              [star, star], "simulate_batch")
+    assert times.tolist() == [1.0, 2.0] and got == writers
     assert not list(tmp_path.iterdir())
 
 
