@@ -197,8 +197,8 @@ def _series(diag, key, shape_tail, steps=None):
 
 def self_potential_energy(masses, h) -> float:
     """The softened self-energy 1/2 sum_i m_i^2 phi~(0) / h_i of particles of masses (N,) and
-    smoothing lengths h (N,) (M4 kernel, phi~(0) = -7/5, :func:`fmmjax.green.spline_potential_kernel`),
-    in code units: what PHANTOM's ``epot`` adds to 1/2 sum_i m_i phi_i (the potential from the
+    smoothing lengths h (N,) (M4 kernel, phi~(0) = -7/5,
+    :func:`fmmjax.green.spline_potential_kernel`), in code units: what PHANTOM's ``epot`` adds to 1/2 sum_i m_i phi_i (the potential from the
     other particles, fmmjax's ``e_pot``). ValueError for unequal shapes or h <= 0."""
     from ..green import spline_potential_kernel
 

@@ -338,7 +338,8 @@ def group_dataset(group: RunGroup, diags, scenes, wall_s: float, *, dtype: str |
     v = versions()
     attrs = dict(title=f"fmmjax drift run group {group.tag}", fmmjax_run_file=FILE_FORMAT,
                  tag=group.tag, config=json.dumps(group.config()), fmmjax_version=v["fmmjax"],
-                 fmmjax_source_sha256=v["fmmjax_source"], jax_version=v["jax"], jaxlib_version=v["jaxlib"],
+                 fmmjax_source_sha256=v["fmmjax_source"], jax_version=v["jax"],
+                 jaxlib_version=v["jaxlib"],
                  created=datetime.datetime.now(datetime.timezone.utc).isoformat(
                      timespec="seconds"),
                  dtype=dtype or str(np.asarray(diags[0]["t"]).dtype),

@@ -256,9 +256,8 @@ def folder_report(datasets, out: Path) -> str:
     lines = [f"### Every run in {out}/ ({len(rows)} runs in {len(datasets)} group files)", "",
              "Units: km, u_time = {:g} s, M_sun; f in M_sun km / u_time^2.".format(U_TIME_S),
              "", markdown_table(rows, RUN_COLUMNS), ""]
-    growth = [dict(scene=r["scene"], n=int(r["n"]), walk=r["walk"], kernel=r["kernel"],
-                   theta=float(r["theta"]), seed=int(r["seed"]), T=float(r["t"][-1]),
-                   **growth_exponents(r)) for r in runs]
+    growth = [dict({k: row[k] for k in ("scene", "n", "walk", "kernel", "theta", "seed", "T")},
+                   **growth_exponents(r)) for row, r in zip(rows, runs)]
     lines += ["### Growth over the late window t >= T/10 (y ~ t^a, least squares in log-log; "
               "d = |X_com(t) - X_com(0)| km, |P| M_sun km / u_time, dE = |E - E(0)| / |E(0)|)",
               "", markdown_table(growth, GROWTH_COLUMNS), ""]
