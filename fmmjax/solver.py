@@ -36,7 +36,7 @@ from .kernels import Kernel, get_kernel
 from .multiindex import sum_of_products
 from .tree import DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, to_slots, tree_layout
 from .validation import check_options, check_particles
-from .walks import WalkCapacity, dual_walk, phantom_walk
+from .walks import WIDE_LEAVES, WalkCapacity, dual_walk, phantom_walk
 
 __all__ = ["gravity", "checked_gravity", "tree_gravity", "GravityResult", "DEFAULT_CAPACITY",
            "LEARNED_CAPACITIES", "Slots", "slot_arrays", "to_particle_order", "walk_tree",
@@ -66,27 +66,40 @@ def _chunked(arrays, chunk: int):
     return tuple(out)
 
 
-def _far_locals(kernel: Kernel, com, moments, receiver, source, valid, mutual: bool, chunk: int,
-                local=None, cell_body: bool = False):
-    """Local coefficients (n_nodes, num_locals) of every node from the far pairs, added to
-    ``local`` (zeros when None).
+def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, mutual: bool,
+                chunk: int, local=None, cell_body: bool = False):
+    """Reduced local coefficients (n_nodes, (K + 1)^2) of every node from the far pairs, added
+    to ``local`` (zeros when None); :func:`far_field_locals` folds the moments and expands the
+    result (:func:`fmmjax.expansion.harmonic_fold`: the far field is Newtonian, so each
+    (|k|, |m|) block of the M2L needs only the (2|k| + 1)(2|m| + 1) components with k_z, m_z
+    <= 1). The dipole terms are kept: about a centre of mass computed far from the origin the
+    dipole is round-off of the coordinates, not of the cell (measured: dropping it gave
+    |sum m a| / sum m |a| = 4e-10 for a 1e-4 cluster at 1e4), and Newton's third law needs the
+    same terms on both sides.
 
-    receiver, source, valid: (C,) global node indices (level offsets added) and validity. With
-    ``mutual`` each pair is one mutual M2L (both nodes receive, eq. 20); otherwise the receiver
-    only gets the one-sided M2L about its own centre. ``cell_body``: mutual pairs whose source
-    is a single particle (its moments a monopole, its local expansion needed at its own position
-    only): the cell's local from the particle's mass (P2L, source order 0) and the particle's
-    orders |k| <= 1 from the cell's moments (M2P), the terms of the full mutual M2L that are not
-    zero, so Newton's third law holds as for any pair (measured 2x cheaper at p = 5). The pairs
-    are processed ``chunk`` at a time in a ``lax.scan`` so memory is O(chunk * num_derivatives),
-    not O(C * num_derivatives)."""
+    reduced_moments: (n_nodes, (P + 1)^2) moments M F. receiver, source, valid: (C,) global node
+    indices (level offsets added) and validity. With ``mutual`` each pair is one mutual M2L
+    (both nodes receive, eq. 20); otherwise the receiver only gets the one-sided M2L about its
+    own centre. ``cell_body``: mutual pairs whose source is a single particle (its moments a
+    monopole, its local expansion needed at its own position only): the cell's local from the
+    particle's mass (P2L, source order 0) and the particle's orders |k| <= 1 from the cell's
+    moments (M2P), the terms of the full mutual M2L that are not zero, so Newton's third law
+    holds as for any pair. The pairs are processed ``chunk`` at a time in a ``lax.scan`` so
+    memory is O(chunk * num_derivatives), not O(C * num_derivatives)."""
     dtype = com.dtype
     unit = jnp.array([1.0, 0.0, 0.0], dtype)
-    n_locals = kernel.num_locals()
+    order_k, order_m = kernel.local_order, kernel.multipole_order
+    n_locals = (order_k + 1) ** 2
     if cell_body:
-        cell_side = kernel.restricted(kernel.local_order - 1, 0)    # P2L from a point mass
-        body_side = kernel.restricted(0, kernel.multipole_order)    # M2P: orders |k| <= 1
-        p2l_is_scaled_copy = all((k, 0) in kernel.allowed for k in range(kernel.local_order + 1))
+        cell_side = kernel.restricted(order_k - 1, 0)    # P2L from a point mass
+        body_side = kernel.restricted(0, order_m)        # M2P: orders |k| <= 1
+        p2l_is_scaled_copy = all((k, 0) in kernel.allowed for k in range(order_k + 1))
+        cell_plan = expansion.reduced_m2l_plan(cell_side.local_order, 0, cell_side.allowed)[0]
+        body_plan = expansion.reduced_m2l_plan(body_side.local_order, order_m,
+                                               body_side.allowed)[1]
+        red_k = jnp.asarray(expansion.reduced_positions(order_k))
+    else:
+        plan_a, plan_b = expansion.reduced_m2l_plan(order_k, order_m, kernel.allowed)
 
     def pairs(local, xs):
         a, b, v = xs
@@ -95,20 +108,19 @@ def _far_locals(kernel: Kernel, com, moments, receiver, source, valid, mutual: b
         derivs = jax.vmap(kernel.derivatives)(sep)
         w = v[:, None].astype(dtype)
         if cell_body:
+            mass_b = reduced_moments[b][:, :1]
             if p2l_is_scaled_copy:  # L_k = m d^k G(r) for every local k (eq. 27, m = 0)
-                la = moments[b][:, :1] * derivs[:, :n_locals]
+                la = mass_b * derivs[:, red_k]
             else:
-                la = jax.vmap(lambda d, mb: expansion.m2l(d, mb, cell_side.plan, 0))(
-                    derivs, moments[b][:, :1])
-            lb = jax.vmap(lambda d, ma: sum_of_products(body_side.plan[1], ma, d))(
-                derivs, moments[a])
-            lb = jnp.concatenate([lb, jnp.zeros((lb.shape[0], n_locals - lb.shape[1]), dtype)],
-                                 axis=1)
-            return local.at[a].add(la * w).at[b].add(lb * w), None
+                la = jax.vmap(lambda d, mb: sum_of_products(cell_plan, mb, d))(derivs, mass_b)
+            lb = jax.vmap(lambda d, ma: sum_of_products(body_plan, ma, d))(
+                derivs, reduced_moments[a])
+            return local.at[a].add(la * w).at[b, :lb.shape[1]].add(lb * w), None
+        mb = reduced_moments[b]
+        la = jax.vmap(lambda d, m: sum_of_products(plan_a, m, d))(derivs, mb)
         if mutual:
-            la, lb = jax.vmap(kernel.m2l_mutual)(derivs, moments[a], moments[b])
+            lb = jax.vmap(lambda d, m: sum_of_products(plan_b, m, d))(derivs, reduced_moments[a])
             return local.at[a].add(la * w).at[b].add(lb * w), None
-        la = jax.vmap(kernel.m2l)(derivs, moments[b])
         return local.at[a].add(la * w), None
 
     def body(local, xs):  # lists are compacted: chunks without a valid pair are skipped
@@ -325,45 +337,66 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
     level l at offset 2^l - 1). Mutual walk: one mutual M2L per far pair, both nodes receive;
     phantom walk: one-sided M2L, only the leaves receive."""
     com, moments = jnp.concatenate(tree.com), jnp.concatenate(tree.moments)
+    dtype = com.dtype
+    fold = jnp.asarray(expansion.harmonic_fold(kernel.multipole_order), dtype)
+    expand = jnp.asarray(expansion.harmonic_fold(kernel.local_order).T, dtype)
+    reduced = moments @ fold
     if walk == "mutual":
-        local = _far_locals(kernel, com, moments, lists.far[:, 0], lists.far[:, 1],
+        local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
                             lists.far_valid, True, FAR_CHUNK)
-        return _far_locals(kernel, com, moments, lists.far[:, 0], lists.far[:, 1],
-                           lists.far_body_valid, True, FAR_CHUNK, local, cell_body=True)
+        local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
+                            lists.far_body_valid, True, FAR_CHUNK, local, cell_body=True)
+        return local @ expand
     offsets = _level_offsets(layout)
     receiver = jnp.concatenate([f[:, 0] + offsets[layout.depth] for f in lists.far])
     source = jnp.concatenate([f[:, 1] + o for f, o in zip(lists.far, offsets)])
-    return _far_locals(kernel, com, moments, receiver, source, jnp.concatenate(lists.far_valid),
-                       False, FAR_CHUNK)
+    return _far_locals(kernel, com, reduced, receiver, source, jnp.concatenate(lists.far_valid),
+                       False, FAR_CHUNK) @ expand
 
 
 def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel: Kernel,
-                    walk: str):
+                    walk: str, leaf_size: int = DEFAULT_LEAF_SIZE):
     """The L2P stage: far-field accelerations (L, 3) and potentials (L,) in slots' order.
 
-    Mutual walk: the expansion of every ancestor of the particle's slot (equivalent to an L2L
-    pass), one level per scan step so memory stays O(N num_locals). Phantom walk: the leaf's
-    own expansion."""
+    Mutual walk: a down-pass (Dehnen 2002, Algorithm 2) from the root to the near-field leaves
+    (the level D of ``leaf_size`` leaves), one level per scan step on a (2^D, num_locals) carry
+    (each leaf's copy of its level-l ancestor's expansion, shifted by the exact L2L and added
+    to), then one L2P per particle from its leaf's expansion. Below the leaves only single
+    particles receive (cell-body pairs; nodes of 2-9 particles are never far partners,
+    :func:`fmmjax.walks.dual_walk`), at their own centre: their orders 0 and 1 are the
+    potential and minus the acceleration. Memory O(2^D num_locals + N). Phantom walk: the
+    leaf's own expansion (no L2L)."""
     offsets = _level_offsets(layout)
     depth = layout.depth
     com_all = jnp.concatenate(tree.com)
 
-    def l2p_from(node):
-        return jax.vmap(kernel.l2p)(local[node], slots.x - com_all[node])
+    def l2p(coeffs, offset):
+        return jax.vmap(kernel.l2p)(coeffs, offset)
 
-    leaf = slots.slot // layout.leaf_slots
     if walk != "mutual":
-        return l2p_from(offsets[depth] + leaf)
-    nodes = jnp.stack([offsets[lv] + (leaf >> (depth - lv)) for lv in range(depth + 1)])
+        node = offsets[depth] + slots.slot // layout.leaf_slots
+        return l2p(local[node], slots.x - com_all[node])
+    top = min(tree_layout(layout.n, leaf_size).depth, depth)  # the near-field leaves' level
+    lane = jnp.arange(1 << top)
 
-    def level_step(carry, node):
-        acc_l, phi_l = l2p_from(node)
-        return (carry[0] + acc_l, carry[1] + phi_l), None
+    def down(carry, level):
+        coeffs, centre = carry
+        node = (1 << level) - 1 + (lane >> (top - level))
+        new_centre = com_all[node]
+        coeffs = jax.vmap(kernel.l2l)(coeffs, new_centre - centre) + local[node]
+        return (coeffs, new_centre), None
 
-    dtype = slots.x.dtype
-    n = slots.x.shape[0]
-    init = (jnp.zeros((n, 3), dtype), jnp.zeros((n,), dtype))
-    (acc, phi), _ = jax.lax.scan(level_step, init, nodes)
+    n_locals = local.shape[1]
+    init = (jnp.zeros((1 << top, n_locals), local.dtype),
+            jnp.broadcast_to(com_all[0], (1 << top, 3)))
+    (coeffs, centre), _ = jax.lax.scan(down, init, jnp.arange(top + 1))
+    leaf = slots.slot >> (depth - top)
+    acc, phi = l2p(coeffs[leaf], slots.x - centre[leaf])
+    if depth > top:  # single particles below the leaves: L2P at offset 0
+        below = jnp.stack([offsets[lv] + (slots.slot >> (depth - lv))
+                           for lv in range(top + 1, depth + 1)])
+        low = jnp.sum(local[below][:, :, :4], axis=0)
+        acc, phi = acc - low[:, 1:], phi + low[:, 0]
     return acc, phi
 
 
@@ -377,6 +410,9 @@ def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
                                 near_chunk(block))
         out = _near_field_nodes(*args, lists.near_body_valid, slots.start, slots.count, block,
                                 near_chunk(block) * block, block_b=1, out=out)
+        out = _near_field_nodes(*args[:3], lists.near_wide, lists.near_wide_valid, slots.start,
+                                slots.count, block, max(1, near_chunk(block) // WIDE_LEAVES),
+                                block_b=WIDE_LEAVES * block, out=out)
         return out[:, :3], out[:, 3]
     return _near_field(slots.x, slots.m, slots.h, slots.valid, lists.near, lists.near_valid,
                        layout.leaf_slots, near_chunk(layout.leaf_slots))
@@ -424,7 +460,7 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     lists = interaction_lists(tree, layout, theta, walk, capacity, mac, leaf_size)
     slots = slot_arrays(positions, masses, h, tree, layout, walk)
     local = far_field_locals(tree, layout, lists, kernel, walk)
-    acc_far, phi_far = evaluate_locals(local, tree, layout, slots, kernel, walk)
+    acc_far, phi_far = evaluate_locals(local, tree, layout, slots, kernel, walk, leaf_size)
     acc_near, phi_near = near_field(slots, layout, lists, walk, leaf_size)
     acc = to_particle_order(acc_far + acc_near, slots, n)
     phi = to_particle_order(phi_far + phi_near, slots, n)

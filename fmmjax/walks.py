@@ -42,7 +42,7 @@ from .tree import Tree, TreeLayout, tree_layout
 
 __all__ = ["WalkCapacity", "InteractionLists", "DualLists", "MutualRules", "PhantomRules",
            "level_walk", "dual_walk", "mutual_walk", "phantom_walk", "WALKS", "MACS", "R_KERN",
-           "compact", "WALK_CHUNK"]
+           "compact", "WALK_CHUNK", "WIDE_LEAVES"]
 
 WALKS = ("mutual", "phantom")  # the two walks: Dehnen's mutual dual walk, PHANTOM's leaf <- node
 R_KERN = 2.0  # support radius of the M4 cubic spline in units of h
@@ -274,8 +274,11 @@ class DualLists(NamedTuple):
     from the back (``far_body_valid``). near: (P, 2) pairs of nodes of at most a leaf's
     particles, summed directly once (a == b: a node's own pairs); node-node pairs from the
     front (``near_valid``), node-body pairs (the body second) from the back
-    (``near_body_valid``). needed: (3,) requested / capacity of the far, near and candidate
-    lists (> 1 means overflow); overflow: bool; examined: candidate pairs classified."""
+    (``near_body_valid``). near_wide: (P, 2) near pairs of a node of at most a leaf's particles
+    (first) and a node of at most ``WIDE_LEAVES`` leaves' particles (second), valid where
+    ``near_wide_valid``; the three near kinds share the near capacity P. needed: (3,) requested
+    / capacity of the far, near (all three kinds together) and candidate lists (> 1 means
+    overflow); overflow: bool; examined: candidate pairs classified."""
 
     far: jax.Array
     far_valid: jax.Array
@@ -283,6 +286,8 @@ class DualLists(NamedTuple):
     near: jax.Array
     near_valid: jax.Array
     near_body_valid: jax.Array
+    near_wide: jax.Array
+    near_wide_valid: jax.Array
     needed: jax.Array
     overflow: jax.Array
     examined: jax.Array
@@ -307,10 +312,16 @@ def _append_back(buf, count, items, mask):
 
 
 WALK_CHUNK = 8192
+# a failing pair of a leaf-sized node and a node of at most WIDE_LEAVES leaves' particles is
+# summed directly (one leaf x WIDE_LEAVES-leaf tile) instead of taking the leaf apart into
+# cell-body pairs. Measured (Plummer, p = 5, theta 0.4, leaf size 10): N = 2e4 p99 3.7e-4 in
+# 1.46 s -> 2.1e-4 in 1.06 s; N = 1e5 6.6e-4 in 8.2 s -> 6.6e-4 in 6.9 s (ARCHITECTURE.md)
+WIDE_LEAVES = 4
 
 
 def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, leaf_size: int,
-              r_kern: float = R_KERN, chunk: int = WALK_CHUNK) -> DualLists:
+              r_kern: float = R_KERN, chunk: int = WALK_CHUNK,
+              wide_leaves: int = WIDE_LEAVES) -> DualLists:
     """falcON's mutual interactor (Dehnen 2002, sect. 3.2) on a full-depth tree (one particle
     per leaf slot, ``layout.leaf_size == 1``), as one rolled ``lax.while_loop``.
 
@@ -321,9 +332,12 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
 
     the symmetric MAC and PHANTOM's smoothing-overlap test (5). A pair that fails is summed
     directly when both nodes hold at most ceil(N / 2^D) particles, the slots of a leaf of the
-    ``leaf_size`` tree (:func:`fmmjax.tree.tree_layout`); otherwise the larger node (by size s;
-    a single particle is never split) is replaced by its two children, and a self pair by its
-    children's self pairs and their cross pair. Nodes below the leaf level holding 2 or more
+    ``leaf_size`` tree (:func:`fmmjax.tree.tree_layout`), or when one of two distinct nodes (no
+    single particle) does and the other holds at most ``wide_leaves`` times that (a "wide"
+    near tile: exact, and cheaper than taking the leaf apart into one cell-body pair per
+    particle; 0 switches it off); otherwise the larger node (by size s; a single particle is
+    never split) is replaced by its two children, and a self pair by its children's self pairs
+    and their cross pair. Nodes below the leaf level holding 2 or more
     particles are never far partners and are always the one split (their particles sit at
     their edge, the worst place for a local expansion), so a leaf that must be split is taken
     apart into its particles, which meet cells through cell-body pairs (a P2L for the cell, an
@@ -344,6 +358,8 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     cap_far = capacity.far_per_node * n_leaves
     cap_near = capacity.near_per_leaf * n_leaves
     cap_cand = max(capacity.candidates_per_node * n_leaves, 8 * chunk)  # the stack
+    if wide_leaves < 0:
+        raise ValueError(f"wide_leaves must be >= 0, got {wide_leaves}")
     sg = jax.lax.stop_gradient
     com = sg(jnp.concatenate(tree.com))
     dtype = com.dtype
@@ -363,12 +379,14 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     may_accept = (level <= leaves.depth) | (count == 1)
     below = ~may_accept  # a part of a taken-apart leaf: split on, down to its particles
     is_body = count == 1
+    fits_wide = count <= wide_leaves * block
     left_ok, right_ok = kids_count[0::2] > 0, kids_count[1::2] > 0
     theta = sg(jnp.asarray(theta, dtype))
     lane = jnp.arange(chunk, dtype=jnp.int32)
 
     def body(state):
-        stack, top, far, n_far, n_far_b, near, n_near, n_near_b, most, examined = state
+        (stack, top, far, n_far, n_far_b, near, n_near, n_near_b, wide, n_wide, most,
+         examined) = state
         low = jnp.maximum(top - chunk, 0)  # pop the top chunk (depth first)
         live = low + lane < top
         cand = stack[jnp.minimum(low + lane, cap_cand - 1)]
@@ -391,7 +409,12 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         far, n_far_b = _append_back(far, n_far_b, flipped, accept & with_body)
         near, n_near = _append(near, n_near, cand, to_near & ~with_body)
         near, n_near_b = _append_back(near, n_near_b, flipped, to_near & with_body)
-        split = failed & ~small
+        small_a = small_node[a]
+        to_wide = (failed & ~small & ~same & ~with_body
+                   & ((small_a & fits_wide[b]) | (small_node[b] & fits_wide[a])))
+        ordered = jnp.where(small_a[:, None], cand, cand[:, ::-1])  # the leaf-sized node first
+        wide, n_wide = _append(wide, n_wide, ordered, to_wide)
+        split = failed & ~small & ~to_wide
         # which node of a pair to split: the larger one that can be split (not one particle)
         can_a, can_b = can_split[a], can_split[b]
         split_a = can_a & ((size_a >= size_b) | ~can_b | below[a]) & ~below[b]
@@ -407,8 +430,8 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         left, right = left_ok[split_node], right_ok[split_node]
         kid_ok = jnp.concatenate([split & left, split & right, split & same & left & right])
         stack, top = _append(stack, low, kids, kid_ok)
-        return (stack, top, far, n_far, n_far_b, near, n_near, n_near_b, jnp.maximum(most, top),
-                examined + jnp.sum(live, dtype=jnp.int32))
+        return (stack, top, far, n_far, n_far_b, near, n_near, n_near_b, wide, n_wide,
+                jnp.maximum(most, top), examined + jnp.sum(live, dtype=jnp.int32))
 
     def more(state):  # stop when the stack is empty, or has overrun (flagged below)
         stack, top, *_, most, _ = state
@@ -417,13 +440,15 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     zero = jnp.zeros((), jnp.int32)
     state = (jnp.zeros((cap_cand, 2), jnp.int32), jnp.ones((), jnp.int32),
              jnp.zeros((cap_far, 2), jnp.int32), zero, zero,
-             jnp.zeros((cap_near, 2), jnp.int32), zero, zero, jnp.ones((), jnp.int32), zero)
-    (_, _, far, n_far, n_far_b, near, n_near, n_near_b, most,
+             jnp.zeros((cap_near, 2), jnp.int32), zero, zero,
+             jnp.zeros((cap_near, 2), jnp.int32), zero, jnp.ones((), jnp.int32), zero)
+    (_, _, far, n_far, n_far_b, near, n_near, n_near_b, wide, n_wide, most,
      examined) = jax.lax.while_loop(more, body, state)
-    # an overrun stack stops the walk: what it did not examine is reported as missing
-    needed = jnp.stack([(n_far + n_far_b) / cap_far, (n_near + n_near_b) / cap_near,
+    # an overrun stack stops the walk: what it did not examine is reported as missing. The
+    # near kinds share one capacity (the wide tiles have a buffer of their own of that size)
+    needed = jnp.stack([(n_far + n_far_b) / cap_far, (n_near + n_near_b + n_wide) / cap_near,
                         most / cap_cand])
     far_slot, near_slot = jnp.arange(cap_far), jnp.arange(cap_near)
     return DualLists(far, far_slot < n_far, far_slot >= cap_far - n_far_b, near,
-                     near_slot < n_near, near_slot >= cap_near - n_near_b, needed,
-                     jnp.any(needed > 1), examined)
+                     near_slot < n_near, near_slot >= cap_near - n_near_b, wide,
+                     near_slot < n_wide, needed, jnp.any(needed > 1), examined)

@@ -7,7 +7,7 @@ import pytest
 
 from fmmjax import expansion
 from fmmjax.green import green_derivatives, monomials
-from fmmjax.kernels import symmetric_kernel
+from fmmjax.kernels import stepwise_kernel, symmetric_kernel
 
 RNG = np.random.default_rng(11)
 POS = jnp.asarray(RNG.normal(size=(9, 3)) * 0.4)
@@ -72,3 +72,44 @@ def test_multipole_series_converges():
         sign = np.where(tables(p).degree % 2 == 0, 1.0, -1.0)
         errs.append(abs(float(jnp.sum(sign * m * d) - exact)))
     assert all(b < a for a, b in zip(errs[1:-1], errs[3:])) and errs[-1] < 1e-7 * abs(exact)
+
+
+@pytest.mark.parametrize("kernel", [symmetric_kernel(p) for p in (1, 2, 3, 5, 6)]
+                         + [stepwise_kernel()], ids=lambda k: f"{k.name}-{k.local_order}")
+def test_reduced_m2l_equals_full_m2l(kernel):
+    """The harmonic (reduced) M2L -- moments folded to the components with m_z <= 1, locals
+    computed for k_z <= 1 and expanded by the trace identity -- gives the full M2L of a
+    Newtonian d^n G to round-off, both directions of a mutual pair, for any kept set; and it
+    uses fewer products (462 -> 301 per direction at p = 5)."""
+    from fmmjax.multiindex import num_components, sum_of_products
+
+    k_order, m_order = kernel.local_order, kernel.multipole_order
+    fold = jnp.asarray(expansion.harmonic_fold(m_order))
+    expand = jnp.asarray(expansion.harmonic_fold(k_order)).T
+    assert fold.shape == (num_components(m_order), (m_order + 1) ** 2)
+    plan_a, plan_b = expansion.reduced_m2l_plan(k_order, m_order, kernel.allowed)
+    for _ in range(3):
+        r = jnp.asarray(RNG.normal(size=3) * 3.0)
+        derivs = kernel.derivatives(r)
+        ma = jnp.asarray(RNG.normal(size=num_components(m_order)))
+        mb = jnp.asarray(RNG.normal(size=num_components(m_order)))
+        la, lb = kernel.m2l_mutual(derivs, ma, mb)
+        ra = sum_of_products(plan_a, mb @ fold, derivs) @ expand
+        rb = sum_of_products(plan_b, ma @ fold, derivs) @ expand
+        np.testing.assert_allclose(ra, la, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(la))))
+        np.testing.assert_allclose(rb, lb, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(lb))))
+    full = sum(len(t) for t in kernel.plan[0])
+    assert sum(len(t) for t in plan_a) <= full
+    if kernel == symmetric_kernel(5):
+        assert (full, sum(len(t) for t in plan_a)) == (462, 301)
+
+
+def test_harmonic_fold_is_the_trace_identity():
+    """F maps a traceless tensor set's reduced components back to all of them (T = T_r F^T),
+    and leaves the reduced components themselves alone."""
+    order = 4
+    fold = expansion.harmonic_fold(order)
+    red = expansion.reduced_positions(order)
+    np.testing.assert_array_equal(fold[red], np.eye(len(red)))
+    derivs = np.asarray(green_derivatives(jnp.array([0.7, -1.1, 0.4]), order))
+    np.testing.assert_allclose(derivs[red] @ fold.T, derivs, rtol=1e-12, atol=1e-14)

@@ -9,7 +9,7 @@ import pytest
 
 from fmmjax import scenes
 from fmmjax.tree import build_tree, tree_layout
-from fmmjax.walks import WalkCapacity, dual_walk
+from fmmjax.walks import WIDE_LEAVES, WalkCapacity, dual_walk
 
 # one jitted walk for every test (theta traced), so equal N, leaf size and capacity share a
 # compiled program
@@ -42,8 +42,11 @@ def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta):
     met = np.zeros((n, n), int)
     kinds = {}
     for name, mask in [("far", lists.far_valid), ("far_body", lists.far_body_valid),
-                       ("near", lists.near_valid), ("near_body", lists.near_body_valid)]:
-        pairs = np.asarray(lists.far if name.startswith("far") else lists.near)[np.asarray(mask)]
+                       ("near", lists.near_valid), ("near_body", lists.near_body_valid),
+                       ("near_wide", lists.near_wide_valid)]:
+        buffer = {"far": lists.far, "near": lists.near, "near_wide": lists.near_wide}[
+            name if name == "near_wide" else name.split("_")[0]]
+        pairs = np.asarray(buffer)[np.asarray(mask)]
         kinds[name] = pairs
         for a, b in pairs:
             if a == b:
@@ -61,6 +64,13 @@ def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta):
     for name in ("near", "near_body"):
         assert np.all(count[kinds[name]] <= block)
     assert np.all(kinds["far"][:, 0] != kinds["far"][:, 1])
+    # wide near tiles: a leaf-sized node first, a node of <= WIDE_LEAVES leaves second, no
+    # single particles, no self pairs; the Plummer case must actually make some
+    wide = kinds["near_wide"]
+    assert np.all(count[wide[:, 0]] <= block) and np.all(count[wide[:, 1]] <= WIDE_LEAVES * block)
+    assert np.all(count[wide] > 1) and np.all(wide[:, 0] != wide[:, 1])
+    if leaf_size > 1:
+        assert len(wide) > 0
     # the flags and the counts agree with the buffers
     assert int(lists.examined) > 0
     assert not np.any(np.asarray(lists.far_valid) & np.asarray(lists.far_body_valid))
@@ -80,5 +90,6 @@ def test_dual_walk_flags_every_overflow():
         # what the roomy walk found is what the cut walk asked for
         n_leaves = 1 << tree_layout(n, 10).depth
         found = (roomy.far_valid.sum() + roomy.far_body_valid.sum() if kind == 0
-                 else roomy.near_valid.sum() + roomy.near_body_valid.sum())
+                 else roomy.near_valid.sum() + roomy.near_body_valid.sum()
+                 + roomy.near_wide_valid.sum())
         assert round(float(lists.needed[kind]) * n_leaves) == int(found)

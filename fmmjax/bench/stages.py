@@ -65,7 +65,8 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
     slots = grav.slot_arrays(positions, masses, h, tree, layout, walk)
     local = timed("M2L (far pairs)", lambda tr, li: grav.far_field_locals(
         tr, layout, li, k, walk), tree, lists)
-    timed("L2P", lambda lo, tr, sl: grav.evaluate_locals(lo, tr, layout, sl, k, walk),
+    timed("L2P", lambda lo, tr, sl: grav.evaluate_locals(lo, tr, layout, sl, k, walk,
+                                                        leaf_size),
           local, tree, slots)
     timed("P2P (near pairs)", lambda sl, li: grav.near_field(sl, layout, li, walk, leaf_size),
           slots, lists)
@@ -84,6 +85,7 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
                      "far cell-body pairs": int(lists.far_body_valid.sum()),
                      "near node pairs": int(lists.near_valid.sum()),
                      "near node-body pairs": int(lists.near_body_valid.sum()),
+                     "near wide pairs": int(lists.near_wide_valid.sum()),
                      "direct particle pairs": _direct_pairs(lists, slots.count)})
         p2p = [r for r in rows if r[0].startswith("P2P")][0][1]
         info["P2P ns per particle pair"] = round(p2p / info["direct particle pairs"] * 1e9, 1)
@@ -97,7 +99,8 @@ def _direct_pairs(lists, count) -> int:
     """Particle pairs the mutual walk's near field sums (each unordered pair once)."""
     count = np.asarray(count)
     pairs = np.concatenate([np.asarray(lists.near)[np.asarray(lists.near_valid)],
-                            np.asarray(lists.near)[np.asarray(lists.near_body_valid)]])
+                            np.asarray(lists.near)[np.asarray(lists.near_body_valid)],
+                            np.asarray(lists.near_wide)[np.asarray(lists.near_wide_valid)]])
     ca, cb = count[pairs[:, 0]], count[pairs[:, 1]]
     return int(np.where(pairs[:, 0] == pairs[:, 1], ca * (ca - 1) // 2, ca * cb).sum())
 

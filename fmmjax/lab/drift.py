@@ -666,9 +666,10 @@ def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):
         tree, layout = solver.walk_tree(x, m, h, walk=walk, kernel=None, leaf_size=leaf_size)
         lists = solver.interaction_lists(tree, layout, theta, walk, capacity,
                                          leaf_size=leaf_size)
-        if walk == "mutual":  # cell-cell and cell-body far pairs, node and node-body near pairs
+        if walk == "mutual":  # cell-cell and cell-body far pairs; node, node-body, wide near
             return (jnp.sum(lists.far_valid) + jnp.sum(lists.far_body_valid),
-                    jnp.sum(lists.near_valid) + jnp.sum(lists.near_body_valid), lists.overflow)
+                    jnp.sum(lists.near_valid) + jnp.sum(lists.near_body_valid)
+                    + jnp.sum(lists.near_wide_valid), lists.overflow)
         return (jnp.sum(jnp.concatenate(lists.far_valid)), jnp.sum(lists.near_valid),
                 lists.overflow)
 
