@@ -107,6 +107,25 @@ def test_gravity_table_uses_the_table_writer():
     assert markdown_table([dict(a=1)], ["a", "b"]).splitlines()[-1] == "| 1 | - |"
 
 
+def test_gravity_rows_per_leaf_size():
+    """--leaf-sizes: the mutual rows once per leaf size (tagged and labelled with it), the
+    phantom and pytreegrav rows once; a leaf-size row's table cell names its leaf size."""
+    have = {"pytreegrav": True, "jaxfmm": True}
+    rows = gravity._rows_for(["phantom", "mutual", "pytreegrav"], [0.5], [0.5], [5], [], 128,
+                             2, 1, have, leaf_sizes=(None, 16))
+    mutual = [r for r in rows if r["walk"] == "mutual"]
+    assert [(r["kernel"], r["leaf_size"]) for r in mutual] == [
+        ("stepwise", None), ("stepwise", 16), ("symmetric", None), ("symmetric", 16)]
+    assert sum(r["walk"] == "phantom" for r in rows) == 1
+    assert sum(r["method"] == "pytreegrav" for r in rows) == 1
+    tags = [gravity._row_tag("plummer", 100, r) for r in mutual]
+    assert len(set(tags)) == 4 and tags[1].endswith("_L16")
+    row = dict(mutual[3], n=100, dist="plummer", status="ok", med_err=1e-4, p99_err=2e-4,
+               max_err=3e-4, rms_err=1e-4, pot_err=1e-5, momentum=1e-17, run_s=0.1,
+               compile_s=1.0)
+    assert "| mutual, leaf 16 | symmetric p=5 |" in gravity._table([row], 100, "plummer", "")
+
+
 # --- the gravity benchmark's row process and one benchmark main ---------------------------------
 
 def test_gravity_child_without_jax_loads_no_jax():

@@ -136,6 +136,8 @@ def _run_fmmjax(spec, pos, m):
     P, M = jnp.asarray(pos), jnp.asarray(m)
     base = _rss_mib()
     kw = dict(theta=spec["theta"], walk=spec["walk"], kernel=spec["kernel"])
+    if spec.get("leaf_size") is not None:
+        kw["leaf_size"] = spec["leaf_size"]
     if spec["kernel"] == "symmetric":
         kw["order"] = spec["order"]
     # the first call is the user's first call (default list capacities, overflow retries and
@@ -298,8 +300,9 @@ def _run_row(spec, out_dir, tag, timeout):
 # --- the benchmark --------------------------------------------------------------------------
 
 def _rows_for(groups, thetas, tree_thetas, orders, rungs, n_max, repeats, direct_repeats,
-              have):
-    """The row specs of one (N, distribution), without the scene paths."""
+              have, leaf_sizes=(None,)):
+    """The row specs of one (N, distribution), without the scene paths; the mutual rows once
+    per leaf size in ``leaf_sizes`` (None: fmmjax.gravity's default)."""
     rows = []
     if "direct" in groups:
         rows.append(dict(method="direct", family="direct", label="fmmjax.direct_gravity",
@@ -309,10 +312,11 @@ def _rows_for(groups, thetas, tree_thetas, orders, rungs, n_max, repeats, direct
             continue
         for kernel, order in [("stepwise", None)] + ([("symmetric", p) for p in orders]
                                                      if walk == "mutual" else []):
-            for th in thetas:
-                rows.append(dict(method="fmmjax", family=f"fmmjax {walk} {kernel}",
-                                 label="fmmjax.gravity", walk=walk, kernel=kernel, order=order,
-                                 theta=th, repeats=repeats))
+            for leaf in (leaf_sizes if walk == "mutual" else (None,)):
+                for th in thetas:
+                    rows.append(dict(method="fmmjax", family=f"fmmjax {walk} {kernel}",
+                                     label="fmmjax.gravity", walk=walk, kernel=kernel,
+                                     order=order, theta=th, repeats=repeats, leaf_size=leaf))
     for name, tag_thetas, extra in (("pytreegrav", tree_thetas, {}),
                                     ("jaxfmm", None, {"n_max": n_max})):
         if name not in groups:
@@ -338,6 +342,8 @@ def _row_tag(dist, n, row):
         parts.append(f"p{row['order']}")
     if row.get("theta") is not None:
         parts.append(f"t{row['theta']}")
+    if row.get("leaf_size") is not None:
+        parts.append(f"L{row['leaf_size']}")
     return "_".join(str(p) for p in parts).replace(" ", "-")
 
 
@@ -349,7 +355,7 @@ def _kernel_label(row):
     return row["kernel"]
 
 
-COLUMNS = ["n", "dist", "method", "walk", "kernel", "order", "theta", "status", "med_err",
+COLUMNS = ["n", "dist", "method", "walk", "kernel", "order", "theta", "leaf_size", "status", "med_err",
            "p99_err", "max_err", "rms_err", "pot_err", "momentum", "run_s", "acc_s", "compile_s",
            "first_s", "peak_MiB", "base_MiB", "device_peak_MiB", "repeats", "device", "note",
            "family"]
@@ -378,7 +384,8 @@ def _table(rows, n, dist, header):
         note = r.get("note") or ""
         if not ok:
             note = r["status"] + (": " + note if note else "")
-        cell = dict(method=r["method"], walk=r["walk"], kernel_order=_kernel_label(r),
+        walk = r["walk"] + (f", leaf {r['leaf_size']}" if r.get("leaf_size") else "")
+        cell = dict(method=r["method"], walk=walk, kernel_order=_kernel_label(r),
                     theta=_number(r.get("theta")), notes=note)
         if ok:
             cell.update({k: _number(r.get(k)) for k in ("med_err", "p99_err", "max_err",
@@ -414,7 +421,8 @@ def _plot(rows, combos, path):
             ax.scatter([r["run_s"] for r in pts], [max(r["p99_err"], 1e-17) for r in pts],
                        c=colour, marker=marker, label=fam, s=28)
             for r in pts:
-                lab = (f"{r['theta']:g}" + (f"/p{r['order']}" if r.get("order") else ""))
+                lab = (f"{r['theta']:g}" + (f"/p{r['order']}" if r.get("order") else "")
+                       + (f"/L{r['leaf_size']}" if r.get("leaf_size") else ""))
                 ax.annotate(lab, (r["run_s"], max(r["p99_err"], 1e-17)), fontsize=6,
                             xytext=(3, 2), textcoords="offset points", color=colour)
         for r in sel:
@@ -424,7 +432,7 @@ def _plot(rows, combos, path):
         ax.set_yscale("log")
         ax.set_xlabel("run time per call [s]")
         ax.set_ylabel("99th percentile |Δa|/|a|")
-        ax.set_title(f"{dist}, N = {n}  (labels: θ/p)")
+        ax.set_title(f"{dist}, N = {n}  (labels: θ/p[/leaf size])")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -442,7 +450,7 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
                       out_dir="bench_out/gravity", thetas=FMMJAX_THETAS, tree_thetas=TREE_THETAS,
                       orders=SYMMETRIC_ORDERS, jaxfmm_rungs=JAXFMM_RUNGS,
                       jaxfmm_nmax=JAXFMM_N_MAX, methods=METHOD_GROUPS, seed=0,
-                      direct_repeats=None, timeout=7200.0) -> str:
+                      direct_repeats=None, timeout=7200.0, leaf_sizes=(None,)) -> str:
     """Run every row of the benchmark (each in its own process) and return the markdown tables;
     also writes gravity.csv, gravity.md and gravity.png into ``out_dir``."""
     os.makedirs(out_dir, exist_ok=True)
@@ -461,7 +469,7 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
                 with np.load(exact) as ex:
                     cached = str(ex["pos_sha1"]) == sha
             rows = _rows_for(methods, thetas, tree_thetas, orders, jaxfmm_rungs, jaxfmm_nmax,
-                             repeats, direct_repeats, have)
+                             repeats, direct_repeats, have, leaf_sizes)
             if not cached and "direct" not in methods:  # the reference, untimed
                 rows.insert(0, dict(method="direct", family="direct",
                                     label="fmmjax.direct_gravity", walk="direct",
@@ -557,6 +565,9 @@ def main(argv=None) -> int:
                         help="jaxFMM leaf size N_max (plan's is 128)")
     parser.add_argument("--jaxfmm-rungs", nargs="+", default=None, metavar="P,THETA",
                         help="jaxFMM (p, theta) rungs, e.g. 3,0.85 5,0.7 (default: the ladder)")
+    parser.add_argument("--leaf-sizes", type=int, nargs="+", default=None,
+                        help="leaf sizes of the mutual-walk rows (default: fmmjax.gravity's, "
+                             "10); one row per leaf size")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the particle sample (default: 0)")
     parser.add_argument("--timeout", type=float, default=7200.0, help="seconds per row")
@@ -578,7 +589,8 @@ def main(argv=None) -> int:
                             thetas=args.thetas, tree_thetas=args.tree_thetas, orders=args.orders,
                             jaxfmm_rungs=rungs, jaxfmm_nmax=args.jaxfmm_nmax,
                             methods=args.methods, seed=args.seed,
-                            direct_repeats=args.direct_repeats, timeout=args.timeout))
+                            direct_repeats=args.direct_repeats, timeout=args.timeout,
+                            leaf_sizes=tuple(args.leaf_sizes or (None,))))
     return 0
 
 
