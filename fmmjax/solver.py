@@ -39,8 +39,9 @@ from .validation import check_options, check_particles
 from .walks import WIDE_LEAVES, WalkCapacity, dual_walk, phantom_walk
 
 __all__ = ["gravity", "checked_gravity", "tree_gravity", "GravityResult", "DEFAULT_CAPACITY",
-           "LEARNED_CAPACITIES", "Slots", "slot_arrays", "to_particle_order", "walk_tree",
-           "interaction_lists", "far_field_locals", "evaluate_locals", "near_field", "near_chunk"]
+           "default_capacity", "LEARNED_CAPACITIES", "Slots", "slot_arrays", "to_particle_order",
+           "walk_tree", "interaction_lists", "far_field_locals", "evaluate_locals", "near_field",
+           "near_chunk"]
 
 # starting capacities; sized from N = 1e4 cube/Plummer/polytrope needs at theta = 0.5 (the
 # mutual walk's per near-field leaf: Plummer N = 2e4 needed 255 far, 77 near, 95 candidates)
@@ -50,6 +51,20 @@ DEFAULT_CAPACITY = {"mutual": WalkCapacity(256, 80, 96), "phantom": WalkCapacity
 LEARNED_CAPACITIES = CapacityCache("gravity list capacities per (walk, N, leaf_size, kernel, mac)")
 
 MAX_RETRIES = 6
+
+
+def default_capacity(walk: str, n: int, leaf_size: int = DEFAULT_LEAF_SIZE) -> WalkCapacity:
+    """The starting list capacities of ``walk`` for N particles: DEFAULT_CAPACITY, and for the
+    mutual walk with leaves of more than 10 particles (ceil(N / 2^D) slots) its far and near
+    capacities per leaf scaled by slots / 10, as the pairs per leaf grow with the particles in
+    it (measured, Plummer N = 1e5, p 5, theta 0.5: 230 far pairs per leaf of 7 particles, 317
+    per leaf of 13, which overflowed the 256 and cost a second compile)."""
+    base = DEFAULT_CAPACITY[walk]
+    slots = tree_layout(n, leaf_size).leaf_slots
+    if walk != "mutual" or slots <= 10:
+        return base
+    return WalkCapacity(-(-base.far_per_node * slots // 10), -(-base.near_per_leaf * slots // 10),
+                        base.candidates_per_node)
 
 
 def _chunked(arrays, chunk: int):
@@ -497,7 +512,8 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
     key = (walk, positions.shape[0], leaf_size, k, mac)
     if capacity is None:
-        capacity = LEARNED_CAPACITIES.get(key, DEFAULT_CAPACITY[walk])
+        capacity = LEARNED_CAPACITIES.get(key, default_capacity(walk, positions.shape[0],
+                                                                leaf_size))
     for _ in range(MAX_RETRIES + 1):
         acc, phi, needed, overflow = tree_gravity(positions, masses, h, theta, walk=walk,
                                                   kernel=k, leaf_size=leaf_size,

@@ -217,3 +217,17 @@ def test_phantom_gradient_and_outer_jit():
     g = jax.grad(lambda x: 0.5 * m @ run(x)[1])(pos)
     ref, _ = direct_gravity(pos, m)
     assert np.median(rel_errors(-g / m[:, None], np.asarray(ref))) < 1e-2
+
+
+def test_default_capacity_grows_with_the_particles_per_leaf():
+    """Leaves of <= 10 particles start from DEFAULT_CAPACITY; larger mutual-walk leaves get far
+    and near room per leaf in proportion (13 particles per leaf at N = 1e5, leaf size 16:
+    256 -> 333 far, 80 -> 104 near); the phantom walk keeps its defaults."""
+    from fmmjax.solver import DEFAULT_CAPACITY, default_capacity
+
+    assert default_capacity("mutual", 2000, 10) == DEFAULT_CAPACITY["mutual"]
+    assert default_capacity("mutual", 100000, 10) == DEFAULT_CAPACITY["mutual"]
+    grown = default_capacity("mutual", 100000, 16)
+    assert (grown.far_per_node, grown.near_per_leaf) == (333, 104)
+    assert grown.candidates_per_node == DEFAULT_CAPACITY["mutual"].candidates_per_node
+    assert default_capacity("phantom", 100000, 16) == DEFAULT_CAPACITY["phantom"]

@@ -355,10 +355,10 @@ def _kernel_label(row):
     return row["kernel"]
 
 
-COLUMNS = ["n", "dist", "method", "walk", "kernel", "order", "theta", "leaf_size", "status", "med_err",
-           "p99_err", "max_err", "rms_err", "pot_err", "momentum", "run_s", "acc_s", "compile_s",
-           "first_s", "peak_MiB", "base_MiB", "device_peak_MiB", "repeats", "device", "note",
-           "family"]
+COLUMNS = ["n", "dist", "method", "walk", "kernel", "order", "theta", "leaf_size", "status",
+           "med_err", "p99_err", "max_err", "rms_err", "pot_err", "momentum", "run_s", "acc_s",
+           "compile_s", "first_s", "peak_MiB", "base_MiB", "device_peak_MiB", "repeats", "device",
+           "note", "family"]
 
 TABLE_COLUMNS = [("method", "method"), ("walk", "walk"), ("kernel/order", "kernel_order"),
                  ("θ", "theta", "g"), ("median e", "med_err", ".2e"), ("p99 e", "p99_err", ".2e"),
