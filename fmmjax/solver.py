@@ -333,8 +333,11 @@ def walk_tree(positions, masses, h, *, walk: str, kernel: Kernel | None, leaf_si
     of at most ``leaf_size`` particles are the near field's leaves (the same median splits, so
     its first levels are the phantom walk's tree)."""
     layout = tree_layout(positions.shape[0], 1 if walk == "mutual" else leaf_size)
+    # below the near-field leaves only single particles are far partners: their mass suffices
+    moment_depth = tree_layout(positions.shape[0], leaf_size).depth if walk == "mutual" else None
     tree = build_tree(positions, masses, h, leaf_size=layout.leaf_size,
-                      multipole_order=None if kernel is None else kernel.multipole_order)
+                      multipole_order=None if kernel is None else kernel.multipole_order,
+                      moment_depth=moment_depth)
     return tree, layout
 
 

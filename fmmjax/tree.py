@@ -186,38 +186,48 @@ def from_slots(values, tree: Tree, n: int):
     return permute_from_slots(values, tree.perm, n)
 
 
-def _level_moments(x_slots, m_slots, com, layout: TreeLayout, order: int) -> tuple:
-    """Moments of every node about its centre of mass, by direct P2M at every level.
+def _level_moments(x_slots, m_slots, com, mass, layout: TreeLayout, order: int,
+                   moment_depth: int | None = None) -> tuple:
+    """Moments of every node about its centre of mass, by direct P2M at every level down to
+    ``moment_depth`` (None: all levels); the nodes below it get their monopole (mass) only.
 
     One ``lax.scan`` over the levels with the same traced body (monomials of the offsets of
-    all slots from their node's centre, summed per node with a sorted segment sum), so compile
-    time does not grow with the depth; the D + 1 unrolled M2M passes it replaces took 5.5 s of
-    compile at N = 1e4, p = 3. Work O(D N M), exact (no re-expansion round-off)."""
+    all slots from their node's centre, added per node into the scan's carry by a sorted
+    scatter), so compile time does not grow with the depth; the D + 1 unrolled M2M passes it
+    replaces took 5.5 s of compile at N = 1e4, p = 3. Work O(D N M), exact (no re-expansion
+    round-off). Measured at N = 1e5, p = 5: a per-level segment sum added to the carry 0.52 s,
+    the scatter into the carry 0.45 s."""
     offsets = [(1 << level) - 1 for level in range(layout.depth + 1)]
     com_all = jnp.concatenate(com)
     n_nodes = com_all.shape[0]
     slot = jnp.arange(layout.n_pad)
-    levels = jnp.arange(layout.depth + 1)
+    last = layout.depth if moment_depth is None else max(0, min(moment_depth, layout.depth))
 
     def one_level(carry, level):
         node = (jnp.left_shift(1, level) - 1) + slot // jnp.right_shift(layout.n_pad, level)
         y = x_slots - com_all[node]
         mono = jax.vmap(lambda v: monomials(v, order, scaled=True))(y) * m_slots[:, None]
-        part = jax.ops.segment_sum(mono, node, num_segments=n_nodes, indices_are_sorted=True)
-        return carry + part, None
+        return carry.at[node].add(mono, indices_are_sorted=True), None
 
     init = jnp.zeros((n_nodes, num_components(order)), x_slots.dtype)
-    moments_all, _ = jax.lax.scan(one_level, init, levels)
+    moments_all, _ = jax.lax.scan(one_level, init, jnp.arange(last + 1))
+    if last < layout.depth:  # below: the monopole only
+        deep = offsets[last + 1]
+        moments_all = moments_all.at[deep:, 0].set(jnp.concatenate(mass)[deep:])
     return tuple(moments_all[o:o + layout.nodes(lv)] for lv, o in enumerate(offsets))
 
 
 def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
-               multipole_order: int | None = None) -> Tree:
+               multipole_order: int | None = None, moment_depth: int | None = None) -> Tree:
     """Build the balanced kd-tree of (N, 3) ``positions`` with (N,) ``masses`` (and (N,) h).
 
-    jit-able (``leaf_size`` and ``multipole_order`` static) and vmap-able over a leading batch
-    axis. ``multipole_order`` adds the moments M_m = sum m y^m / m! about each node's centre of
-    mass for |m| <= order (direct P2M at every level), as used by the kernels.
+    jit-able (``leaf_size``, ``multipole_order`` and ``moment_depth`` static) and vmap-able
+    over a leading batch axis. ``multipole_order`` adds the moments M_m = sum m y^m / m! about
+    each node's centre of mass for |m| <= order (direct P2M at every level), as used by the
+    kernels. ``moment_depth`` (None: every level) limits them to the levels <= moment_depth:
+    deeper nodes get their mass as M_0 and zeros above (exact for single particles; the
+    mutual walk's gravity asks for the near-field leaf level, below which only single
+    particles are far partners).
     """
     n = positions.shape[0]
     layout = tree_layout(n, leaf_size)
@@ -252,5 +262,6 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     axes = tuple(axes[lv, :layout.nodes(lv)] for lv in range(layout.depth))
     moments = ()
     if multipole_order is not None:
-        moments = _level_moments(x_s, jnp.where(valid, m_s, 0.0), com, layout, multipole_order)
+        moments = _level_moments(x_s, jnp.where(valid, m_s, 0.0), com, mass, layout,
+                                 multipole_order, moment_depth)
     return Tree(perm, valid, count, mass, com, size, hmax, tuple(axes), moments)

@@ -115,3 +115,18 @@ def test_degenerate_positions():
     t = fn(line, jnp.ones(16))
     assert np.all(np.asarray(t.split_axis[0]) == 0)
     np.testing.assert_allclose(t.size[0][0], 7.5)
+
+
+def test_moment_depth_keeps_the_monopole_below():
+    """moment_depth: the levels down to it have the full moments (the same as without it, up
+    to the summation order); the deeper nodes their mass as M_0 and zeros above."""
+    from fmmjax import scenes
+    x, m = (jnp.asarray(a) for a in scenes.plummer_positions(300, 5))
+    full = build_tree(x, m, leaf_size=1, multipole_order=3)
+    cut = build_tree(x, m, leaf_size=1, multipole_order=3, moment_depth=4)
+    for level, (a, b) in enumerate(zip(full.moments, cut.moments)):
+        if level <= 4:
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-15)
+        else:
+            np.testing.assert_allclose(b[:, 0], full.mass[level], rtol=1e-14)
+            assert np.all(np.asarray(b[:, 1:]) == 0.0)
