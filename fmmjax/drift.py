@@ -12,11 +12,10 @@ diagnostics trimmed to their real rows), what ``displacement``, ``net_force`` an
 """
 from .lab.drift import (FILE_FORMAT, UNITS, RunFileError, RunFileWarning, RunGroup,
                         StaleRunFile, displacement, group_dataset, group_runs, growth_exponents,
-                        load, load_runs,
-                        net_force, read_group, run_group, run_summary, stale_reason, versions,
-                        write_group)
+                        load, load_runs, net_force, read_group, run_group, run_summary,
+                        stale_reason, versions, write_group)
 
 __all__ = ["load", "load_runs", "read_group", "group_runs", "run_group", "RunGroup",
            "group_dataset", "write_group", "stale_reason", "versions", "displacement",
-           "net_force", "run_summary", "growth_exponents", "StaleRunFile", "RunFileError", "RunFileWarning",
-           "UNITS", "FILE_FORMAT"]
+           "net_force", "run_summary", "growth_exponents", "StaleRunFile", "RunFileError",
+           "RunFileWarning", "UNITS", "FILE_FORMAT"]

@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .green import monomials
-from .multiindex import group_terms, multi_indices, num_components, sum_of_products, tables
+from .multiindex import (group_terms, index_of, multi_indices, num_components, sum_of_products,
+                         tables)
 
 __all__ = [
     "centre_of_mass",
@@ -162,7 +163,7 @@ def local_potential(local, x, order: int):
 # "reduced" ones (m_z <= 1); applied to the receiver index k, the local coefficients with
 # k_z >= 2 follow from those with k_z <= 1 (each (|k|, |m|) block of an M2L is traceless in k
 # on its own, so this holds for any kernel's kept set). An order pair (i, j) then costs
-# (2i + 1)(2j + 1) products instead of (i+1)(i+2)(j+1)(j+2)/4: at p = 5, 301 instead of 924
+# (2i + 1)(2j + 1) products instead of (i+1)(i+2)(j+1)(j+2)/4: at p = 5, 301 instead of 462
 # per direction (Dehnen 2014 reduces to the same 2n + 1 components per order).
 
 
@@ -171,25 +172,19 @@ def harmonic_fold(order: int) -> np.ndarray:
     """(num_components(order), (order+1)^2) matrix F with sum_m M_m T_m = sum_r (M F)_r T_r
     for every tensor set T traceless in its index (reduced positions r: the multi-indices with
     n_z <= 1, in layout order), and T_full = T_reduced F^T. Entries are small integers."""
-    idx = multi_indices(order)
-    reduced = [i for i, n in enumerate(idx) if n[2] <= 1]
-    column = {i: c for c, i in enumerate(reduced)}
-    imap = _index_map_of(order)
+    reduced = reduced_positions(order)
+    column = {int(i): c for c, i in enumerate(reduced)}
 
     @functools.lru_cache(maxsize=None)
     def coefficients(n):
         if n[2] <= 1:
             out = np.zeros(len(reduced))
-            out[column[imap[n]]] = 1.0
+            out[column[index_of(n)]] = 1.0
             return out
         return -(coefficients((n[0] + 2, n[1], n[2] - 2))
                  + coefficients((n[0], n[1] + 2, n[2] - 2)))
 
-    return np.stack([coefficients(n) for n in idx])
-
-
-def _index_map_of(order: int):
-    return {n: i for i, n in enumerate(multi_indices(order))}
+    return np.stack([coefficients(n) for n in multi_indices(order)])
 
 
 @functools.lru_cache(maxsize=None)
@@ -200,25 +195,23 @@ def reduced_positions(order: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=None)
 def reduced_m2l_plan(local_order: int, multipole_order: int,
-                     allowed: frozenset[tuple[int, int]], drop_dipole: bool = False) -> tuple:
+                     allowed: frozenset[tuple[int, int]]) -> tuple:
     """:func:`m2l_plan` in reduced coordinates: terms per reduced local position over
     (reduced moments M F, derivatives), (one-sided, mutual second side). Valid for a Newtonian
-    d^n G only (the trace identity). ``drop_dipole`` leaves out the source order |m| = 1, zero
-    for moments about an exact centre of mass (the solver keeps it: see
-    :func:`fmmjax.solver._far_locals`)."""
+    d^n G only (the trace identity). The dipole terms are kept even though the dipole about a
+    centre of mass is zero (see :func:`fmmjax.solver._far_locals`)."""
     red_k, red_m = reduced_positions(local_order), reduced_positions(multipole_order)
     idx = multi_indices(local_order + multipole_order)
-    imap = _index_map_of(local_order + multipole_order)
     out_k, in_m, in_d, sign_m, sign_k = [], [], [], [], []
     for ck, ik in enumerate(red_k):
         k = idx[ik]
         for cm, im in enumerate(red_m):
             m = idx[im]
-            if (sum(k), sum(m)) not in allowed or (drop_dipole and sum(m) == 1):
+            if (sum(k), sum(m)) not in allowed:
                 continue
             out_k.append(ck)
             in_m.append(cm)
-            in_d.append(imap[(k[0] + m[0], k[1] + m[1], k[2] + m[2])])
+            in_d.append(index_of((k[0] + m[0], k[1] + m[1], k[2] + m[2])))
             sign_m.append(1.0 if sum(m) % 2 == 0 else -1.0)
             sign_k.append(1.0 if sum(k) % 2 == 0 else -1.0)
     n = len(red_k)

@@ -320,8 +320,7 @@ WIDE_LEAVES = 4
 
 
 def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, leaf_size: int,
-              r_kern: float = R_KERN, chunk: int = WALK_CHUNK,
-              wide_leaves: int = WIDE_LEAVES) -> DualLists:
+              r_kern: float = R_KERN, chunk: int = WALK_CHUNK) -> DualLists:
     """falcON's mutual interactor (Dehnen 2002, sect. 3.2) on a full-depth tree (one particle
     per leaf slot, ``layout.leaf_size == 1``), as one rolled ``lax.while_loop``.
 
@@ -333,12 +332,12 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     the symmetric MAC and PHANTOM's smoothing-overlap test (5). A pair that fails is summed
     directly when both nodes hold at most ceil(N / 2^D) particles, the slots of a leaf of the
     ``leaf_size`` tree (:func:`fmmjax.tree.tree_layout`), or when one of two distinct nodes (no
-    single particle) does and the other holds at most ``wide_leaves`` times that (a "wide"
-    near tile: exact, and cheaper than taking the leaf apart into one cell-body pair per
-    particle; 0 switches it off); otherwise the larger node (by size s; a single particle is
-    never split) is replaced by its two children, and a self pair by its children's self pairs
-    and their cross pair. Nodes below the leaf level holding 2 or more
-    particles are never far partners and are always the one split (their particles sit at
+    single particle) does and the other holds at most ``WIDE_LEAVES`` times that (a "wide"
+    near tile, of the width :func:`fmmjax.solver.near_field` sums: exact, and cheaper than
+    taking the leaf apart into one cell-body pair per particle); otherwise the larger node (by
+    size s; a single particle is never split) is replaced by its two children, and a self pair
+    by its children's self pairs and their cross pair. Nodes below the leaf level holding 2 or
+    more particles are never far partners and are always the one split (their particles sit at
     their edge, the worst place for a local expansion), so a leaf that must be split is taken
     apart into its particles, which meet cells through cell-body pairs (a P2L for the cell, an
     M2P for the particle: :func:`fmmjax.solver.far_field_locals`).
@@ -358,8 +357,6 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     cap_far = capacity.far_per_node * n_leaves
     cap_near = capacity.near_per_leaf * n_leaves
     cap_cand = max(capacity.candidates_per_node * n_leaves, 8 * chunk)  # the stack
-    if wide_leaves < 0:
-        raise ValueError(f"wide_leaves must be >= 0, got {wide_leaves}")
     sg = jax.lax.stop_gradient
     com = sg(jnp.concatenate(tree.com))
     dtype = com.dtype
@@ -379,7 +376,7 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     may_accept = (level <= leaves.depth) | (count == 1)
     below = ~may_accept  # a part of a taken-apart leaf: split on, down to its particles
     is_body = count == 1
-    fits_wide = count <= wide_leaves * block
+    fits_wide = count <= WIDE_LEAVES * block
     left_ok, right_ok = kids_count[0::2] > 0, kids_count[1::2] > 0
     theta = sg(jnp.asarray(theta, dtype))
     lane = jnp.arange(chunk, dtype=jnp.int32)
