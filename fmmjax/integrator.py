@@ -123,8 +123,9 @@ class Derivs(NamedTuple):
 def _usable_cache(cache, n: int, cfg: RunConfig, dtype):
     """``cache`` if it fits the configuration's capacity and leaf size, else an empty one."""
     layout = tree_layout(n, cfg.leaf_size)
-    k = cfg.neighbour_capacity.sizes(layout)[0]
+    k, _, _, r_spill, k_spill = cfg.neighbour_capacity.sizes(layout)
     if (cache is not None and cache.index.shape[-1] == k
+            and cache.spill_index.shape[-2:] == (r_spill, k_spill)
             and cache.perm.shape[-1] == layout.n_pad):
         return cache
     return sph.empty_neighbour_cache(n, cfg.leaf_size, cfg.neighbour_capacity, dtype)

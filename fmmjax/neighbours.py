@@ -19,7 +19,8 @@ r > s_a + s_b + R_kern max(h_max^a, h_max^b)) gives the unordered leaf pairs who
 can be that close. They are turned receiver-major (a table of source leaves per leaf, both
 directions of every pair), and each receiver leaf tests its particles against the candidate
 slots of its source leaves, in batches of leaves (``lax.map``) so the candidate blocks never
-exceed a fixed memory. Each particle's hits are compacted into its row of K entries.
+exceed a fixed memory. Each particle's hits are compacted into its row of K entries, and the
+hits past K of the few longer lists into spill rows (:class:`NeighbourCapacity`).
 
 Everything is in the tree's slot order (rows and entries are slot indices; padding slots have
 empty rows). Capacities are static (:class:`NeighbourCapacity`); what each list needed is
@@ -45,58 +46,87 @@ LEAVES_PER_BATCH = 256  # receiver leaves tested at once (bounds the candidate b
 
 @dataclasses.dataclass(frozen=True)
 class NeighbourCapacity:
-    """Static capacities of a neighbour search: ``per_particle`` neighbours per particle (K),
-    ``trial_per_leaf`` trial neighbours per leaf (T), ``leaves_per_leaf`` source leaves per
-    receiver leaf (both directions, the leaf itself included), and the leaf-pair walk's :class:`~fmmjax.walks.WalkCapacity` (its near list
-    holds the unordered leaf pairs)."""
+    """Static capacities of a neighbour search.
 
-    per_particle: int = 224
+    A particle's list is two-tier (sliced ELLPACK with one spill slice): its first
+    ``per_particle`` neighbours (K) in a dense (n_pad, K) block, and, only for the few
+    particles with more, the next ``spill_per_row`` (K_x) in one of ``spill_fraction * n_pad``
+    spill rows (R). The counts are ragged at the edge of a star, where a particle's 2h sphere
+    reaches into the dense interior (N = 1e4 neutron star: median 98, p99.9 128, max 271), so
+    one dense block as wide as the largest list would be mostly padding for every sum.
+    ``trial_per_leaf``: trial neighbours per leaf (T); ``leaves_per_leaf``: source leaves per
+    receiver leaf (both directions, the leaf itself included); ``walk``: the leaf-pair walk's
+    :class:`~fmmjax.walks.WalkCapacity` (its near list holds the unordered leaf pairs)."""
+
+    per_particle: int = 128
     trial_per_leaf: int = 1920
     leaves_per_leaf: int = 320
     walk: WalkCapacity = WalkCapacity(64, 80, 128)
+    spill_per_row: int = 256
+    spill_fraction: float = 1.0 / 16.0
 
     def grown(self, factor: int = 2) -> "NeighbourCapacity":
-        """Every capacity multiplied by ``factor``."""
-        return NeighbourCapacity(self.per_particle * factor, self.trial_per_leaf * factor,
-                                 self.leaves_per_leaf * factor, self.walk.grown(factor))
+        """Every capacity multiplied by ``factor`` except the dense block's width K: a list
+        longer than K + K_x needs a wider spill row, more long lists need more spill rows,
+        neither needs every particle's block widened."""
+        return NeighbourCapacity(self.per_particle, self.trial_per_leaf * factor,
+                                 self.leaves_per_leaf * factor, self.walk.grown(factor),
+                                 self.spill_per_row * factor,
+                                 min(1.0, self.spill_fraction * factor))
 
     def grown_to(self, needed, margin: float = 1.25) -> "NeighbourCapacity":
         """The capacities that overflowed grown to ``margin`` times what was requested, from
-        ``needed`` (6,): the walk's (far, near, candidates), source leaves per leaf, trial
-        neighbours per leaf, neighbours per particle. A truncated list hides what the lists
-        after it would need, so a retry may overflow again."""
+        ``needed`` (7,): the walk's (far, near, candidates), source leaves per leaf, trial
+        neighbours per leaf, neighbours per particle (of K + K_x), spill rows. A truncated list
+        hides what the lists after it would need, so a retry may overflow again."""
         def grow(cap, ratio):
             ratio = float(ratio)
             return cap if ratio <= 1 else max(cap + 1, int(cap * ratio * margin + 1))
-        return NeighbourCapacity(grow(self.per_particle, needed[5]),
+        total = self.per_particle + self.spill_per_row
+        spill_ratio = float(needed[6])
+        fraction = (self.spill_fraction if spill_ratio <= 1
+                    else min(1.0, self.spill_fraction * spill_ratio * margin))
+        return NeighbourCapacity(self.per_particle,
                                  grow(self.trial_per_leaf, needed[4]),
                                  grow(self.leaves_per_leaf, needed[3]),
-                                 self.walk.grown_to(needed[:3], margin))
+                                 self.walk.grown_to(needed[:3], margin),
+                                 grow(total, needed[5]) - self.per_particle, fraction)
 
-
-    def sizes(self, layout: TreeLayout) -> tuple[int, int, int]:
-        """The list sizes used for a tree of this layout: (K, T, C), each capped by what the
-        tree can hold (a particle has at most n_pad - 1 neighbours, a leaf at most n_pad trial
-        neighbours and 2^D source leaves), so small N pays for no padding beyond N."""
+    def sizes(self, layout: TreeLayout) -> tuple[int, int, int, int, int]:
+        """The list sizes used for a tree of this layout: (K, T, C, R, K_x), each capped by
+        what the tree can hold (a particle has at most n_pad - 1 neighbours, a leaf at most
+        n_pad trial neighbours and 2^D source leaves), so small N pays for no padding beyond
+        N; R = ceil(spill_fraction n_pad) >= 1."""
         n_leaves = layout.nodes(layout.depth)
-        return (min(self.per_particle, layout.n_pad), min(self.trial_per_leaf, layout.n_pad),
-                min(self.leaves_per_leaf, n_leaves))
+        k = min(self.per_particle, layout.n_pad)
+        return (k, min(self.trial_per_leaf, layout.n_pad), min(self.leaves_per_leaf, n_leaves),
+                max(1, min(layout.n_pad, -(-int(self.spill_fraction * layout.n_pad * 1024)
+                                           // 1024))),
+                max(1, min(self.spill_per_row, layout.n_pad - k)))
 
 
 DEFAULT_NEIGHBOUR_CAPACITY = NeighbourCapacity()
 
 
 class NeighbourList(NamedTuple):
-    """Neighbours in slot order. index: (n_pad, K) int32 slot of each neighbour (entries past
-    ``count`` point at the row's own slot); valid: (n_pad, K) bool; count: (n_pad,) int32 real
-    neighbours of each slot (0 for padding); needed: (6,) requested / capacity (walk far, near,
-    candidates; leaves per leaf; trial neighbours per leaf; neighbours per particle); overflow: bool."""
+    """Neighbours in slot order, two-tier (:class:`NeighbourCapacity`).
+
+    index: (n_pad, K) int32 slot of each of a slot's first K neighbours (entries past the
+    count point at the row's own slot); valid: (n_pad, K) bool; spill_rows: (R,) int32 the
+    slots whose lists are longer than K (unused spill rows: slot 0 with nothing valid);
+    spill_index, spill_valid: (R, K_x) their neighbours K+1..K+K_x; count: (n_pad,) int32 real
+    neighbours of each slot (0 for padding); needed: (7,) requested / capacity (walk far,
+    near, candidates; leaves per leaf; trial neighbours per leaf; neighbours per particle of
+    K + K_x; spill rows); overflow: bool."""
 
     index: jax.Array
     valid: jax.Array
-    count: jax.Array
-    needed: jax.Array
-    overflow: jax.Array
+    spill_rows: jax.Array
+    spill_index: jax.Array
+    spill_valid: jax.Array
+    count: jax.Array = None
+    needed: jax.Array = None
+    overflow: jax.Array = None
 
 
 def _source_table(near, near_valid, n_leaves: int, cap: int):
@@ -150,7 +180,7 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     walk = mutual_walk(tree, layout, 1.0, capacity.walk, r_kern)
     depth = layout.depth
     n_leaves, s = layout.nodes(depth), layout.leaf_slots
-    k, t, c = capacity.sizes(layout)
+    k, t, c, r_spill, k_spill = capacity.sizes(layout)
     table, leaf_counts, leaf_ratio = _source_table(walk.near, walk.near_valid, n_leaves, c)
     valid_slots = tree.valid
     com, size, hmax = tree.com[depth], tree.size[depth], tree.hmax[depth]
@@ -173,18 +203,27 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
         reach = r_kern * jnp.maximum(hs_slots[own][:, None], hs_slots[trial][None, :])
         hit = (trial_ok[None, :] & valid_slots[own][:, None] & (r2 < reach * reach)
                & (trial[None, :] != own[:, None]))
-        index, count = _first_hits(hit, trial[None, :], k, own[:, None])
+        index, count = _first_hits(hit, trial[None, :], k + k_spill, own[:, None])
         return index, count, n_trial
 
     leaves = jnp.arange(n_leaves, dtype=jnp.int32)
     index, count, n_trial = jax.lax.map(one_leaf, (leaves, table, jnp.minimum(leaf_counts, c)),
                                         batch_size=min(LEAVES_PER_BATCH, n_leaves))
-    index = index.reshape(n_leaves * s, k)
+    index = index.reshape(n_leaves * s, k + k_spill)
     count = count.reshape(n_leaves * s)
     valid = jnp.arange(k)[None, :] < jnp.minimum(count, k)[:, None]
-    needed = jnp.concatenate([walk.needed, jnp.stack([leaf_ratio, jnp.max(n_trial) / t,
-                                                      jnp.max(count) / k])]).astype(jnp.float32)
-    return NeighbourList(index.astype(jnp.int32), valid, count, needed, jnp.any(needed > 1))
+    # the lists longer than K go on in spill rows
+    spilling = count > k
+    n_spilling = jnp.sum(spilling)
+    spill_rows = jnp.nonzero(spilling, size=r_spill, fill_value=0)[0].astype(jnp.int32)
+    spill_valid = ((jnp.arange(r_spill) < n_spilling)[:, None]
+                   & (k + jnp.arange(k_spill)[None, :] < count[spill_rows][:, None]))
+    needed = jnp.concatenate([walk.needed, jnp.stack([
+        leaf_ratio, jnp.max(n_trial) / t, jnp.max(count) / (k + k_spill),
+        n_spilling / r_spill])]).astype(jnp.float32)
+    return NeighbourList(index[:, :k].astype(jnp.int32), valid, spill_rows,
+                         index[spill_rows, k:].astype(jnp.int32), spill_valid, count, needed,
+                         jnp.any(needed > 1))
 
 
 def neighbour_lists(positions, masses, h_search, *, leaf_size: int,

@@ -85,25 +85,49 @@ def sound_speed(rho, params: SPHParams):
     return jnp.sqrt(params.gamma * params.K * rho ** (params.gamma - 1.0))
 
 
-def _density_sums(h, r, m_neighbours, m_self):
+class NeighbourDistances(NamedTuple):
+    """The distances to each listed neighbour and its mass, 0 for unused entries, in the two
+    tiers of a :class:`~fmmjax.neighbours.NeighbourList`: r, m (n_pad, K) and, for the spill
+    rows spill_rows (R,), spill_r, spill_m (R, K_x)."""
+
+    r: jax.Array
+    m: jax.Array
+    spill_rows: jax.Array
+    spill_r: jax.Array
+    spill_m: jax.Array
+
+
+def _row_sums(h, r, m_neighbours):
+    """Per row: sum_j m_j w(q) and sum_j m_j (3 w + q w') with q = r / h (row's h)."""
+    q = r / h[:, None]
+    w, dw = kernel_w(q), kernel_dw(q)
+    return jnp.sum(m_neighbours * w, axis=1), jnp.sum(m_neighbours * (3.0 * w + q * dw), axis=1)
+
+
+def _density_sums(h, dist: NeighbourDistances, m_self):
     """Per slot: rho(h) = sum_j m_j W(r_ij, h_i) (self term m_i W(0, h_i) included) and its
     h-derivative sum_j m_j dW/dh with dW/dh = -(3 w + q w') / (pi h^4), from the cached
-    neighbour distances r (n_pad, K) and masses (n_pad, K) (0 for unused entries)."""
-    hh = h[:, None]
-    q = r / hh
-    w, dw = kernel_w(q), kernel_dw(q)
-    rho = (m_self + jnp.sum(m_neighbours * w, axis=1)) / (jnp.pi * h**3)
-    drho = -(3.0 * m_self + jnp.sum(m_neighbours * (3.0 * w + q * dw), axis=1)) / (jnp.pi * h**4)
+    neighbour distances and masses (both tiers; the spill rows' sums added to their slots)."""
+    w_sum, dw_sum = _row_sums(h, dist.r, dist.m)
+    w_spill, dw_spill = _row_sums(h[dist.spill_rows], dist.spill_r, dist.spill_m)
+    w_sum = w_sum.at[dist.spill_rows].add(w_spill)
+    dw_sum = dw_sum.at[dist.spill_rows].add(dw_spill)
+    rho = (m_self + w_sum) / (jnp.pi * h**3)
+    drho = -(3.0 * m_self + dw_sum) / (jnp.pi * h**4)
     return rho, drho
 
 
-def neighbour_distances(x, m, lists: NeighbourList):
-    """The distances r (n_pad, K) to each listed neighbour and its mass (n_pad, K), 0 for
-    unused entries: computed once per neighbour list, reused by every Newton iteration."""
-    idx = lists.index
-    d = x[:, None, :] - x[idx]
-    r = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    return jnp.where(lists.valid, r, 0.0), jnp.where(lists.valid, m[idx], 0.0)
+def neighbour_distances(x, m, lists: NeighbourList) -> NeighbourDistances:
+    """The distances to each listed neighbour and its mass, 0 for unused entries, for both
+    tiers of the lists: computed once per neighbour list, reused by every Newton iteration."""
+    def block(xi, idx, ok):
+        d = xi[:, None, :] - x[idx]
+        r = jnp.sqrt(jnp.sum(d * d, axis=-1))
+        return jnp.where(ok, r, 0.0), jnp.where(ok, m[idx], 0.0)
+
+    r, mm = block(x, lists.index, lists.valid)
+    r_spill, m_spill = block(x[lists.spill_rows], lists.spill_index, lists.spill_valid)
+    return NeighbourDistances(r, mm, lists.spill_rows, r_spill, m_spill)
 
 
 class DensityResult(NamedTuple):
@@ -126,15 +150,16 @@ def solve_density(x, m, slot_valid, h_guess, h_search, lists: NeighbourList, h_f
     h_fact (m/rho_sum)^(1/3) where f' <= 0); a step is limited to a factor in [0.8, 1.2] (PHANTOM's
     safeguard); the iteration stops early once an h leaves its search radius and stops when
     |dh| / h < tol for every real particle. The distances to the listed neighbours are computed
-    once (:func:`neighbour_distances`); an iteration is one elementwise pass over (n_pad, K).
+    once (:func:`neighbour_distances`); an iteration is one elementwise pass over (n_pad, K)
+    and the spill rows (R, K_x).
     Padding slots keep h = 1 and rho = 1."""
     mm = jnp.where(slot_valid, m, 1.0)
     m_self = jnp.where(slot_valid, m, 0.0)
-    r, m_nb = neighbour_distances(x, m, lists)
+    dist = neighbour_distances(x, m, lists)
 
     def step(state):
         h, _, it, _ = state
-        rho, drho = _density_sums(h, r, m_nb, m_self)
+        rho, drho = _density_sums(h, dist, m_self)
         f = rho - mm * (h_fact / h) ** 3
         df = drho + 3.0 * mm * h_fact**3 / h**4
         # Newton where f' > 0 (always so near the root); where f' <= 0 (a guess far too large
@@ -159,7 +184,7 @@ def solve_density(x, m, slot_valid, h_guess, h_search, lists: NeighbourList, h_f
     init = (h0, jnp.asarray(jnp.inf, x.dtype), jnp.asarray(0, jnp.int32),
             jnp.zeros((), bool))
     h, change, iterations, _ = jax.lax.while_loop(cond, step, init)
-    rho, drho = _density_sums(h, r, m_nb, m_self)
+    rho, drho = _density_sums(h, dist, m_self)
     rho = jnp.where(slot_valid, rho, 1.0)
     # dh/drho = -h / (3 rho) for h = h_fact (m/rho)^(1/3)
     omega = 1.0 + h / (3.0 * rho) * drho
@@ -178,41 +203,49 @@ def _hydro_side(p, q, omega, rho, dw):
 def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: NeighbourList,
                              params: SPHParams):
     """Pressure + viscosity accelerations (n_pad, 3) and signal speeds max_j v_sig,ij (n_pad,)
-    per slot, gathered receiver by receiver over the neighbour lists (every pair is evaluated
-    in both particles' rows from bitwise-identical operands, so a_ij m_i = -a_ji m_j up to the
-    rounding of the row sums). The equation of state and the sound speed are evaluated per
-    particle and gathered."""
-    idx, ok = lists.index, lists.valid
+    per slot, gathered receiver by receiver over the neighbour lists (both tiers; every pair
+    is evaluated in both particles' rows from the same operands by the same arithmetic, so
+    a_ij m_i = -a_ji m_j up to the rounding of the row sums). The equation of state and the
+    sound speed are evaluated per particle and gathered."""
     p_all, c_all = pressure(rho, params), sound_speed(rho, params)
-    dxs = [x[:, None, k] - x[idx, k] for k in range(3)]
-    r = jnp.sqrt(dxs[0] ** 2 + dxs[1] ** 2 + dxs[2] ** 2)
-    live = ok & (r > 0)
-    ra = jnp.where(live, r, 1.0)
-    dvs = [v[:, None, k] - v[idx, k] for k in range(3)]
-    vr = (dvs[0] * dxs[0] + dvs[1] * dxs[1] + dvs[2] * dxs[2]) / ra  # v_ij . r_hat
-    approaching = vr < 0
 
-    def side(p, c, rho_, om, hh):
-        vsig = params.alpha_av * c + params.beta_av * jnp.abs(vr)
-        q = jnp.where(approaching, -0.5 * rho_ * vsig * vr, 0.0)
-        dw = kernel_dw(ra / hh) / (jnp.pi * hh**4)
-        return _hydro_side(p, q, om, rho_, dw), vsig
+    def block(rows, idx, ok):
+        """(acc (B, 3), vsig (B,)) of the rows ``rows`` (B,) from their entries (B, W)."""
+        def mine(f):
+            return f[:, None] if rows is None else f[rows][:, None]
+        dxs = [mine(x[:, k]) - x[idx, k] for k in range(3)]
+        r = jnp.sqrt(dxs[0] ** 2 + dxs[1] ** 2 + dxs[2] ** 2)
+        live = ok & (r > 0)
+        ra = jnp.where(live, r, 1.0)
+        dvs = [mine(v[:, k]) - v[idx, k] for k in range(3)]
+        vr = (dvs[0] * dxs[0] + dvs[1] * dxs[1] + dvs[2] * dxs[2]) / ra  # v_ij . r_hat
+        approaching = vr < 0
 
-    mine, vsig_i = side(p_all[:, None], c_all[:, None], rho[:, None], omega[:, None],
-                        h[:, None])
-    theirs, _ = side(p_all[idx], c_all[idx], rho[idx], omega[idx], h[idx])
-    coeff = jnp.where(live, (mine + theirs) / ra, 0.0)  # times r_ij gives the gradient
-    mj = m[idx]
-    acc = jnp.stack([-jnp.sum(mj * coeff * d, axis=1) for d in dxs], -1)
-    # signal speed for the Courant condition (39): max over the neighbours within 2 h_i
-    vsig = jnp.max(jnp.where(live & (r < 2.0 * h[:, None]), vsig_i, 0.0), axis=1)
-    vsig = jnp.maximum(vsig, c_all)
+        def side(p, c, rho_, om, hh):
+            vsig = params.alpha_av * c + params.beta_av * jnp.abs(vr)
+            q = jnp.where(approaching, -0.5 * rho_ * vsig * vr, 0.0)
+            dw = kernel_dw(ra / hh) / (jnp.pi * hh**4)
+            return _hydro_side(p, q, om, rho_, dw), vsig
+
+        h_i = mine(h)
+        coeff_i, vsig_i = side(mine(p_all), mine(c_all), mine(rho), mine(omega), h_i)
+        coeff_j, _ = side(p_all[idx], c_all[idx], rho[idx], omega[idx], h[idx])
+        coeff = jnp.where(live, (coeff_i + coeff_j) / ra, 0.0)  # times r_ij: the gradient
+        mj = m[idx]
+        acc = jnp.stack([-jnp.sum(mj * coeff * d, axis=1) for d in dxs], -1)
+        # signal speed for the Courant condition (39): max over the neighbours within 2 h_i
+        return acc, jnp.max(jnp.where(live & (r < 2.0 * h_i), vsig_i, 0.0), axis=1)
+
+    acc, vsig = block(None, lists.index, lists.valid)
+    acc_spill, vsig_spill = block(lists.spill_rows, lists.spill_index, lists.spill_valid)
+    acc = acc.at[lists.spill_rows].add(acc_spill)
+    vsig = jnp.maximum(vsig.at[lists.spill_rows].max(vsig_spill), c_all)
     return jnp.where(slot_valid[:, None], acc, 0.0), vsig
 
 
 class TreeDensity(NamedTuple):
     """What :func:`density_on_tree` returns: the :class:`DensityResult` in particle order
-    (rho, h, omega (N,), converged, list_ok, iterations), and the neighbour lists' needed (6,)
+    (rho, h, omega (N,), converged, list_ok, iterations), and the neighbour lists' needed (7,)
     and overflow. Unless converged & list_ok & ~overflow, the result is incomplete and must be
     redone."""
 
@@ -308,7 +341,7 @@ def hydro_accelerations(positions, velocities, masses, rho, h, omega, params: SP
 
 class TreeHydro(NamedTuple):
     """What :func:`hydro_on_tree` returns: accelerations (N, 3), signal speeds (N,), and the
-    neighbour lists' needed (6,) and overflow (if set, the result is incomplete)."""
+    neighbour lists' needed (7,) and overflow (if set, the result is incomplete)."""
 
     acc: jax.Array
     vsig: jax.Array
@@ -348,7 +381,7 @@ def hydro_on_tree(positions, velocities, masses, rho, h, omega, params, *, leaf_
 class SPHForces(NamedTuple):
     """What :func:`sph_forces` returns, in particle order: accelerations (N, 3), signal speeds
     (N,), rho, h, omega (N,); converged (the h iteration met its tolerance), list_ok (every
-    solved h inside its search radius), the neighbour lists' needed (6,) and overflow, and the
+    solved h inside its search radius), the neighbour lists' needed (7,) and overflow, and the
     number of neighbour searches used (1 unless an h outgrew its radius)."""
 
     acc: jax.Array
@@ -396,18 +429,29 @@ class NeighbourCache(NamedTuple):
     slot_valid: jax.Array
     index: jax.Array
     valid: jax.Array
+    spill_rows: jax.Array
+    spill_index: jax.Array
+    spill_valid: jax.Array
     h_search: jax.Array
     x_ref: jax.Array
+
+    def lists(self, needed=None, overflow=None) -> NeighbourList:
+        """The cached lists as a :class:`~fmmjax.neighbours.NeighbourList`."""
+        return NeighbourList(self.index, self.valid, self.spill_rows, self.spill_index,
+                             self.spill_valid, None, needed, overflow)
 
 
 def empty_neighbour_cache(n: int, leaf_size: int, capacity: NeighbourCapacity,
                           dtype=jnp.float64) -> NeighbourCache:
     """A cache that holds no lists (radii 0): the first evaluation searches."""
     layout = tree_layout(n, leaf_size)
-    n_pad, k = layout.n_pad, capacity.sizes(layout)[0]
+    k, _, _, r_spill, k_spill = capacity.sizes(layout)
+    n_pad = layout.n_pad
     perm = jnp.arange(n_pad, dtype=jnp.int32)
     return NeighbourCache(perm, perm < n, jnp.zeros((n_pad, k), jnp.int32),
-                          jnp.zeros((n_pad, k), bool), jnp.zeros((n,), dtype),
+                          jnp.zeros((n_pad, k), bool), jnp.zeros((r_spill,), jnp.int32),
+                          jnp.zeros((r_spill, k_spill), jnp.int32),
+                          jnp.zeros((r_spill, k_spill), bool), jnp.zeros((n,), dtype),
                           jnp.zeros((n, 3), dtype))
 
 
@@ -429,7 +473,7 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
     h_reach = cache.h_search - 0.5 * (d + jnp.max(d))
 
     def solve(c: NeighbourCache, h_start, h_search):
-        lists = NeighbourList(c.index, c.valid, None, None, None)  # the solve reads the lists
+        lists = c.lists()  # the solve reads only the lists
         x, m = permute_to_slots(positions, c.perm), permute_to_slots(masses, c.perm)
         return solve_density(x, m, c.slot_valid, permute_to_slots(h_start, c.perm, 1.0),
                              permute_to_slots(h_search, c.perm, 1.0), lists, h_fact=h_fact)
@@ -437,10 +481,22 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
     first = solve(cache, h_guess, h_reach)
 
     empty = jnp.all(cache.h_search == 0)  # no lists yet: the solve above had no neighbours
-    k = capacity.sizes(tree_layout(n, leaf_size))[0]
+    sizes = capacity.sizes(tree_layout(n, leaf_size))
+    # what a crowded particle's radius shrinks to hold: 0.8 k with k = 7/4 of the dense tier
+    # (a typical list is ~0.75 K). Measured on the unrelaxed N = 1e4 star from its first guess
+    # of h: k = K put 0.8 k at the median count (every step then shrank and regrew radii: 6
+    # searches per step); k = 2 K made the trial table (T) overflow; 7/4 K settles in 5
+    # searches, as the single-tier K = 224 did before
+    k = min((7 * sizes[0]) // 4, sizes[0] + sizes[4])
+
+    def radii_fixable(needed):
+        """An overflow that other radii may cure: everything but the spill rows alone (more
+        long lists than spill rows needs a larger capacity, not another search)."""
+        return jnp.any(needed[:6] > 1)
 
     def search(carry):
-        searches, h_search, c, res, _, overflow, count = carry
+        searches, h_search, c, res, needed, _, count = carry
+        overflow = radii_fixable(needed)
         h_stop = permute_from_slots(res.h, c.perm, n)
         # the first search of an empty cache starts from the guess (the solve without
         # neighbours only ran h up to its 1.2 step limit); later ones from where h stopped
@@ -451,28 +507,29 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
                           jnp.where(h_stop >= h_search, search_factor * h_stop, h_search))
         # after an overflowing search (radii too large for the capacity, e.g. a first guess of
         # h far too large) the radii of the particles with too many neighbours shrink to hold
-        # 0.8 K, and the solve restarts from the guess; what still overflows is reported
+        # 0.8 k, and the solve restarts from the guess; what still overflows is reported
         shrunk = h_search * jnp.minimum(1.0, 0.8 * k / jnp.maximum(count, 1)) ** (1.0 / 3.0)
         h_search = jnp.where(overflow, shrunk, grown)
         h_start = jnp.where(overflow, jnp.minimum(h_guess, h_search), h_stop)
         tree, lists = neighbour_lists(positions, masses, h_search, leaf_size=leaf_size,
                                       capacity=capacity)
         new = NeighbourCache(tree.perm.astype(jnp.int32), tree.valid, lists.index, lists.valid,
-                             h_search, positions)
+                             lists.spill_rows, lists.spill_index, lists.spill_valid, h_search,
+                             positions)
         return (searches + 1, h_search, new, solve(new, h_start, h_search), lists.needed,
                 lists.overflow, permute_from_slots(lists.count, new.perm, n))
 
     def unsettled(carry):
-        searches, _, _, res, _, overflow, _ = carry
-        return (searches < max_searches) & (~res.list_ok | overflow)
+        searches, _, _, res, needed, _, _ = carry
+        return (searches < max_searches) & (~res.list_ok | radii_fixable(needed))
 
-    init = (jnp.asarray(0, jnp.int32), h_reach, cache, first, jnp.zeros(6, jnp.float32),
+    init = (jnp.asarray(0, jnp.int32), h_reach, cache, first, jnp.zeros(7, jnp.float32),
             jnp.zeros((), bool), jnp.zeros((n,), jnp.int32))
     searches, _, cache, res, needed, overflow, _ = jax.lax.while_loop(unsettled, search, init)
     perm = cache.perm
     dens = _in_particle_order(res, perm, n)
     acc, vsig = _hydro_in_slots(perm, cache.slot_valid,
-                                NeighbourList(cache.index, cache.valid, None, needed, overflow),
+                                cache.lists(needed, overflow),
                                 positions, velocities, masses, dens.rho, dens.h, dens.omega,
                                 params)
     out = SPHForces(permute_from_slots(acc, perm, n), permute_from_slots(vsig, perm, n),

@@ -33,21 +33,34 @@ def brute_sets(x, hs):
 
 
 def lists_as_sets(tree, lists, n):
+    """Both tiers of the lists as one set of particle indices per particle."""
     perm = np.asarray(tree.perm)
     index, valid = np.asarray(lists.index), np.asarray(lists.valid)
+    slot_sets = [set(index[slot][valid[slot]].tolist()) for slot in range(len(perm))]
+    spill_rows = np.asarray(lists.spill_rows)
+    spill_index, spill_valid = np.asarray(lists.spill_index), np.asarray(lists.spill_valid)
+    for row, slot in enumerate(spill_rows):
+        extra = set(spill_index[row][spill_valid[row]].tolist())
+        assert not extra & slot_sets[slot]  # a neighbour is in one tier only
+        slot_sets[slot] |= extra
     out = [set() for _ in range(n)]
     for slot in range(len(perm)):
         if perm[slot] < n:
-            out[perm[slot]] = {int(perm[j]) for j in index[slot][valid[slot]]}
+            out[perm[slot]] = {int(perm[j]) for j in slot_sets[slot]}
     return out
 
 
-def test_lists_are_exactly_the_pairs_within_reach(star):
+@pytest.mark.parametrize("capacity", [NeighbourCapacity(), NeighbourCapacity(
+    per_particle=48, spill_fraction=1.0)], ids=["default", "most-lists-spill"])
+def test_lists_are_exactly_the_pairs_within_reach(star, capacity):
     _, x, m, h = star
     hs = 1.2 * np.asarray(h)
-    tree, lists = jax.jit(lambda x, m, hs: neighbour_lists(x, m, hs, leaf_size=LEAF))(
+    tree, lists = jax.jit(lambda x, m, hs: neighbour_lists(x, m, hs, leaf_size=LEAF,
+                                                           capacity=capacity))(
         x, m, jnp.asarray(hs))
     assert not bool(lists.overflow)
+    if capacity.per_particle == 48:  # the spill tier is exercised
+        assert np.sum(np.asarray(lists.spill_valid).any(1)) > N // 4
     got, want = lists_as_sets(tree, lists, N), brute_sets(x, hs)
     assert got == want
     assert all(i in got[j] for i in range(N) for j in got[i])  # symmetric membership
@@ -59,7 +72,8 @@ def test_lists_are_exactly_the_pairs_within_reach(star):
 def test_short_lists_overflow_and_say_what_they_needed(star):
     _, x, m, h = star
     capacity = NeighbourCapacity(per_particle=16, trial_per_leaf=40, leaves_per_leaf=4,
-                                 walk=WalkCapacity(64, 2, 128))
+                                 walk=WalkCapacity(64, 2, 128), spill_per_row=8,
+                                 spill_fraction=1 / 64)
     _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
     needed = np.asarray(lists.needed)
     # the walk's near list (first in the chain) is too short; a truncated list hides what
@@ -73,7 +87,8 @@ def test_short_lists_overflow_and_say_what_they_needed(star):
         _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
         seen |= set(np.flatnonzero(np.asarray(lists.needed) > 1))
     assert not bool(lists.overflow)
-    assert {3, 4, 5} <= seen  # source leaves, trial and particle lists each overflowed
+    # source leaves, trial lists, particle lists and spill rows each overflowed
+    assert {3, 4, 5, 6} <= seen
 
 
 def test_cached_lists_give_the_fresh_result_and_search_only_when_needed(star):
@@ -99,3 +114,23 @@ def test_cached_lists_give_the_fresh_result_and_search_only_when_needed(star):
         # the SPH forces conserve momentum at round-off (each pair from identical operands)
         ma = np.asarray(m)[:, None] * np.asarray(cached.acc)
         assert np.linalg.norm(ma.sum(0)) / np.abs(ma).sum() < 1e-15
+
+
+def test_spill_rows_give_the_single_tier_forces(star):
+    """Density, h and forces with most lists spilling past a narrow dense tier equal those of
+    a dense tier wide enough for every list (only the order of the row sums differs), and the
+    forces still conserve momentum at round-off."""
+    s, x, m, h = star
+    params = jax.tree.map(jnp.asarray, s.params)
+    v = jnp.asarray(np.random.default_rng(1).normal(scale=0.05, size=(N, 3)))
+    wide = NeighbourCapacity(per_particle=N, spill_fraction=1 / N)
+    narrow = NeighbourCapacity(per_particle=32, spill_fraction=1.0)
+    a = sph.sph_forces(x, v, m, h, params, 1.1, leaf_size=LEAF, capacity=wide)
+    b = sph.sph_forces(x, v, m, h, params, 1.1, leaf_size=LEAF, capacity=narrow)
+    for f in (a, b):
+        assert bool(f.converged) and bool(f.list_ok) and not bool(f.overflow)
+    for u, w in ((a.rho, b.rho), (a.h, b.h), (a.acc, b.acc), (a.vsig, b.vsig)):
+        u, w = np.asarray(u), np.asarray(w)
+        assert np.max(np.abs(u - w)) <= 1e-12 * np.max(np.abs(u))
+    ma = np.asarray(m)[:, None] * np.asarray(b.acc)
+    assert np.linalg.norm(ma.sum(0)) / np.abs(ma).sum() < 1e-15
