@@ -13,7 +13,9 @@ theta'(0) = 0 is integrated by diffrax (Dopri8, tight tolerances) to its first z
 the solution is sin(xi)/xi with xi_1 = pi (a test). Particles are placed uniformly and
 isotropically in the unit ball (random points in +-x pairs, so the centre of mass is exactly at
 the origin, as PHANTOM's ``set_sphere_mc``) and stretch-mapped radially so that the enclosed mass
-fraction of the new radius equals that of the uniform ball (Herant 1994), at rest.
+fraction of the new radius equals that of the uniform ball (Herant 1994), at rest. Or, with
+``lattice="closepacked"``, PHANTOM's own setup (:mod:`fmmjax.phantom_lattice`: a close-packed
+lattice stretch-mapped to PHANTOM's Lane-Emden table; the positions of a real PHANTOM dump).
 
 Bare samplers (positions (N, 3) and equal masses (N,), numpy float64, no Scene, no JAX) for
 force benchmarks: :func:`plummer_positions` (the positions of :func:`plummer`) and
@@ -107,39 +109,57 @@ def uniform_ball_pairs(n: int, seed: int = 0) -> np.ndarray:
 
 def polytrope(n_particles: int, index: float, *, mass: float = 1.0, radius: float = 10.0,
               gamma: float | None = None, seed: int = 0, name: str | None = None,
-              alpha_av: float = 1.0, beta_av: float = 2.0) -> Scene:
+              alpha_av: float = 1.0, beta_av: float = 2.0, lattice: str = "random") -> Scene:
     """An SPH polytrope of index n (P = K rho^(1+1/n) unless ``gamma`` is given), mass M and
     radius R, equal-mass particles stretch-mapped to the Lane-Emden profile, at rest.
 
-    K follows from R and M: R = a xi_1, a^2 = (n+1) K rho_c^(1/n - 1) / (4 pi), and
-    M = 4 pi rho_c a^3 mass(xi_1)."""
+    ``lattice``: "random" (uniform random points in +-x pairs, then the stretch map; exactly
+    ``n_particles``) or "closepacked" (PHANTOM's setup: a close-packed lattice cut to a sphere,
+    stretch-mapped to PHANTOM's own Lane-Emden table and recentred,
+    :func:`fmmjax.phantom_lattice.phantom_star_positions`; it has the fewest particles not
+    below ``n_particles`` that a lattice gives, e.g. 1000 -> 1002, 10000 -> 10659, and no
+    seed). K follows from R and M: R = a xi_1, a^2 = (n+1) K rho_c^(1/n - 1) / (4 pi), and
+    M = 4 pi rho_c a^3 mass(xi_1). h is the guess h_fact (m / rho(r))^(1/3) from the profile
+    (the density solve of a run replaces it)."""
     xi, theta, m_le = lane_emden(float(index))
     xi1 = xi[-1]
     a = radius / xi1
     rho_c = mass / (4 * np.pi * a**3 * m_le[-1])
     K = 4 * np.pi * a**2 / ((index + 1) * rho_c ** (1 / index - 1))
     gamma = 1 + 1 / index if gamma is None else gamma
-    unit = uniform_ball_pairs(n_particles, seed)
-    r_old = np.linalg.norm(unit, axis=1)
-    frac = np.interp(r_old**3, m_le / m_le[-1], xi) / xi1  # new radius / R, same mass fraction
-    scale = np.where(r_old > 0, frac / np.where(r_old > 0, r_old, 1.0), 0.0)
-    pos = unit * scale[:, None] * radius
-    m = np.full(n_particles, mass / n_particles)
+    meta = dict(index=index, mass=mass, radius=radius, rho_c=rho_c, K=K, a=a, lattice=lattice)
+    if lattice == "random":
+        unit = uniform_ball_pairs(n_particles, seed)
+        r_old = np.linalg.norm(unit, axis=1)
+        frac = np.interp(r_old**3, m_le / m_le[-1], xi) / xi1  # new radius / R, same mass
+        scale = np.where(r_old > 0, frac / np.where(r_old > 0, r_old, 1.0), 0.0)
+        pos = unit * scale[:, None] * radius
+    elif lattice == "closepacked":
+        from .phantom_lattice import phantom_star_positions
+
+        pos, _ = phantom_star_positions(n_particles, 1.0 + 1.0 / float(index), radius)
+        meta["n_requested"] = n_particles
+    else:
+        raise ValueError(f"lattice must be 'random' or 'closepacked', got {lattice!r}")
+    n = len(pos)
+    m = np.full(n, mass / n)
     rho = rho_c * np.interp(np.linalg.norm(pos, axis=1) / a, xi, theta) ** index
     rho_floor = rho_c * 1e-3
     h = H_FACT * (m / np.maximum(rho, rho_floor)) ** (1 / 3)
     return Scene(name or f"polytrope n={index}", pos, np.zeros_like(pos), m, h,
                  params=SPHParams(K=float(K), gamma=float(gamma), alpha_av=alpha_av,
                                   beta_av=beta_av),
-                 meta=dict(index=index, mass=mass, radius=radius, rho_c=rho_c, K=K, a=a))
+                 meta=meta)
 
 
 def neutron_star(n_particles: int, *, radius: float = 10.0, mass: float = 1.0,
-                 seed: int = 0) -> Scene:
+                 seed: int = 0, lattice: str = "random") -> Scene:
     """The paper's neutron star (section 6, eq. 45): n = 1 polytrope (gamma = 2), R = 10 km,
-    M = 1 M_sun in u_dist = 1 km, u_mass = 1 M_sun; K = 2 R^2 / pi."""
+    M = 1 M_sun in u_dist = 1 km, u_mass = 1 M_sun; K = 2 R^2 / pi. ``lattice="closepacked"``
+    is PHANTOM's setup of the star (:func:`polytrope`; about ``n_particles``, e.g. 10000 ->
+    10659 as PHANTOM's run)."""
     return polytrope(n_particles, 1.0, mass=mass, radius=radius, gamma=2.0, seed=seed,
-                     name="neutron star")
+                     name="neutron star", lattice=lattice)
 
 
 def white_dwarf(n_particles: int, *, stretch: float = 600.0, mass: float = 1.0,

@@ -150,3 +150,20 @@ def test_derivatives_main_at_tiny_size(capsys):
     assert table[0].startswith("| green | order | components | closed_form ns/eval")
     assert len(table) == 1 + 2  # header, one order for each of the two Green's functions
     assert all(not c.strip() == "-" for c in table[1].split("|")[1:-1])
+
+
+def test_momentum_table_reports_the_torque_leak():
+    """bench momentum's rows: at theta = 0 (every pair summed directly) the forces are central
+    pairs, so torque and momentum residuals are round-off for every walk; at theta = 0.5 the
+    truncated cell-cell forces exert a net torque, the mutual walk's momentum stays round-off."""
+    from fmmjax.bench.momentum import residual_table
+
+    rows = residual_table([200], [0.0, 0.5], kernels=("symmetric",))
+    assert len(rows) == 6
+    for r in rows:
+        if r["theta"] == 0.0:
+            assert r["torque"] < 1e-14 and r["momentum"] < 1e-14
+        else:
+            assert r["torque"] > 1e-9
+        if r["walk"] == "mutual":
+            assert r["momentum"] < 1e-15

@@ -9,7 +9,11 @@ seeded), Newtonian (h = None, G = 1), float64, with the stepwise kernel (PHANTOM
 symmetric p = 3 kernel. The 99th percentile of the relative force error
 |a_i - a_i^exact| / |a_i^exact| against direct summation
 (:func:`fmmjax.metrics.relative_force_errors`) is printed beside it, so the residual can be
-read against the accuracy that bought it.
+read against the accuracy that bought it. Beside it the torque residual
+|sum_i m_i r_i x a_i| / sum_i m_i |r_i| |a_i| about the origin
+(:func:`fmmjax.metrics.torque_residual`): pairwise central forces (direct summation) leave
+round-off; a tree's truncated cell-cell interactions are not central, so every walk leaks
+angular momentum, the mutual one included.
 """
 from __future__ import annotations
 
@@ -18,7 +22,7 @@ import argparse
 import numpy as np
 
 from ..lab.tables import markdown_table
-from ..metrics import error_summary, momentum_residual, relative_force_errors
+from ..metrics import error_summary, momentum_residual, relative_force_errors, torque_residual
 from .timing import machine_line
 
 CONFIGS = (("phantom", "source"), ("phantom", "pair"), ("mutual", "source"))
@@ -26,12 +30,12 @@ MAC_NAMES = {("phantom", "source"): "(4) theta r < s_b", ("phantom", "pair"): "t
              ("mutual", "source"): "theta r > s_a + s_b"}
 COLUMNS = [("N", "n"), ("walk", "walk"), ("MAC", "mac_name"), ("kernel", "kernel"),
            ("theta", "theta"), ("momentum residual", "momentum", ".2e"),
-           ("p99 force error", "p99_err", ".2e")]
+           ("torque residual", "torque", ".2e"), ("p99 force error", "p99_err", ".2e")]
 
 
 def residual_table(ns, thetas, kernels=("stepwise", "symmetric"), seed=0):
-    """Rows (dicts: n, walk, mac, mac_name, kernel, theta, momentum, p99_err), one per N, walk
-    and opening criterion (:data:`CONFIGS`), kernel and theta."""
+    """Rows (dicts: n, walk, mac, mac_name, kernel, theta, momentum, torque, p99_err), one per
+    N, walk and opening criterion (:data:`CONFIGS`), kernel and theta."""
     import jax.numpy as jnp
 
     from .. import direct_gravity, gravity, scenes
@@ -49,7 +53,8 @@ def residual_table(ns, thetas, kernels=("stepwise", "symmetric"), seed=0):
                     p99 = error_summary(relative_force_errors(acc, ref))["p99"]
                     rows.append(dict(n=n, walk=walk, mac=mac, mac_name=MAC_NAMES[walk, mac],
                                      kernel=kernel, theta=theta,
-                                     momentum=momentum_residual(m, acc), p99_err=p99))
+                                     momentum=momentum_residual(m, acc),
+                                     torque=torque_residual(pos, m, acc), p99_err=p99))
     return rows
 
 
