@@ -159,9 +159,15 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
     phi = jnp.zeros((n,), dtype)
     g_bad = jnp.zeros((), bool)
     if cfg.gravity:
+        # hydro + mutual walk: the gravity tree's first levels are the SPH neighbour search's
+        # tree (built at the last search). PHANTOM's walk keeps a tree built at the current
+        # positions every step, as PHANTOM does: its kicks depend on which cells meet, and a
+        # partition held over many steps would give them a memory PHANTOM's have not
+        coarse = neighbours.perm if cfg.hydro and cfg.walk == "mutual" else None
         acc_g, phi, _, g_bad = tree_gravity(x, m, h, theta, walk=cfg.walk, kernel=cfg.kernel,
                                             leaf_size=cfg.leaf_size,
-                                            capacity=cfg.gravity_capacity, mac=cfg.mac)
+                                            capacity=cfg.gravity_capacity, mac=cfg.mac,
+                                            coarse_perm=coarse)
         acc = acc + acc_g
     return Derivs(acc, acc_g, phi, h, rho, vsig, Problems(g_bad, nb_bad, h_bad),
                   neighbours if cfg.hydro else None, searches)

@@ -62,8 +62,8 @@ class NeighbourCapacity:
     trial_per_leaf: int = 1920
     leaves_per_leaf: int = 320
     walk: WalkCapacity = WalkCapacity(64, 80, 128)
-    spill_per_row: int = 256
-    spill_fraction: float = 1.0 / 16.0
+    spill_per_row: int = 192
+    spill_fraction: float = 1.0 / 8.0
 
     def grown(self, factor: int = 2) -> "NeighbourCapacity":
         """Every capacity multiplied by ``factor`` except the dense block's width K: a list

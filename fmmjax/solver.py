@@ -326,18 +326,22 @@ def _level_offsets(layout: TreeLayout):
     return [(1 << level) - 1 for level in range(layout.depth + 1)]
 
 
-def walk_tree(positions, masses, h, *, walk: str, kernel: Kernel | None, leaf_size: int):
+def walk_tree(positions, masses, h, *, walk: str, kernel: Kernel | None, leaf_size: int,
+              coarse_perm=None, coarse_leaf_size: int | None = None):
     """The tree stage: (tree, layout) for ``walk``, with the moments ``kernel`` needs (none when
     it is None: a walk alone needs none). Phantom walk: the kd-tree of ``leaf_size`` leaves
     (PHANTOM's). Mutual walk: the full-depth kd-tree (one particle per leaf slot), whose nodes
     of at most ``leaf_size`` particles are the near field's leaves (the same median splits, so
-    its first levels are the phantom walk's tree)."""
+    its first levels are the phantom walk's tree). ``coarse_perm``: the slot order of a tree
+    of the same particles with leaves of ``coarse_leaf_size`` that gives the first levels
+    (:func:`fmmjax.tree.build_tree`; a time step passes its SPH neighbour search's)."""
     layout = tree_layout(positions.shape[0], 1 if walk == "mutual" else leaf_size)
     # below the near-field leaves only single particles are far partners: their mass suffices
     moment_depth = tree_layout(positions.shape[0], leaf_size).depth if walk == "mutual" else None
     tree = build_tree(positions, masses, h, leaf_size=layout.leaf_size,
                       multipole_order=None if kernel is None else kernel.multipole_order,
-                      moment_depth=moment_depth)
+                      moment_depth=moment_depth, coarse_perm=coarse_perm,
+                      coarse_leaf_size=coarse_leaf_size)
     return tree, layout
 
 
@@ -451,7 +455,7 @@ class GravityResult(NamedTuple):
 
 @functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac"))
 def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf_size: int,
-                 capacity: WalkCapacity, mac: str = "source") -> GravityResult:
+                 capacity: WalkCapacity, mac: str = "source", coarse_perm=None) -> GravityResult:
     """One evaluation with fixed list capacities, for use inside a caller's own ``jit``,
     ``scan`` or ``vmap``: a :class:`GravityResult` (acc (N, 3), phi (N,), needed (3,), overflow).
 
@@ -472,9 +476,19 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     particle (equivalent to L2L), near pairs applied as +-F. walk "phantom": one-sided M2L into
     each leaf's expansion about its own centre, one L2P, one-sided near field (``mac`` selects
     the opening criterion, see :func:`fmmjax.walks.phantom_walk`).
+
+    ``coarse_perm`` (optional): the slot order of a kd-tree of the same particles with leaves
+    of ``leaf_size`` (the SPH neighbour search's, :class:`fmmjax.sph.NeighbourCache`), whose
+    nodes the tree takes instead of splitting those levels again: one tree per step serves
+    SPH and gravity, as in PHANTOM. The result is valid for any such order (node centres,
+    sizes and moments come from the current positions); an order made where the particles
+    were a few steps ago gives slightly less compact nodes. At the same positions the tree is
+    bitwise the unseeded one (tested).
     """
     n = positions.shape[0]
-    tree, layout = walk_tree(positions, masses, h, walk=walk, kernel=kernel, leaf_size=leaf_size)
+    tree, layout = walk_tree(positions, masses, h, walk=walk, kernel=kernel, leaf_size=leaf_size,
+                             coarse_perm=coarse_perm,
+                             coarse_leaf_size=None if coarse_perm is None else leaf_size)
     lists = interaction_lists(tree, layout, theta, walk, capacity, mac, leaf_size)
     slots = slot_arrays(positions, masses, h, tree, layout, walk)
     local = far_field_locals(tree, layout, lists, kernel, walk)

@@ -79,7 +79,8 @@ class Tree(NamedTuple):
         N..n_pad-1, so ``out = jnp.zeros(n_pad).at[perm].set(per_slot)[:N]`` maps back safely;
     valid: (n_pad,) bool, whether the slot holds a real particle;
     count[l]: (2^l,) int; mass[l]: (2^l,); com[l]: (2^l, 3); size[l]: (2^l,);
-    hmax[l]: (2^l,) (zeros when no h was given); split_axis[l]: (2^l,) int for l < D;
+    hmax[l]: (2^l,) (zeros when no h was given); split_axis[l]: (2^l,) int for l < D (-1 for
+        levels taken from a coarse seed, see :func:`build_tree`);
     moments[l]: (2^l, num_components(order)) or an empty tuple when no order was given.
     """
 
@@ -217,8 +218,34 @@ def _level_moments(x_slots, m_slots, com, mass, layout: TreeLayout, order: int,
     return tuple(moments_all[o:o + layout.nodes(lv)] for lv, o in enumerate(offsets))
 
 
+def _seeded_slots(coarse_perm, n: int, coarse_leaf_size: int, layout: TreeLayout):
+    """The slot order (perm, valid) of ``layout`` whose nodes at the coarse tree's leaf level
+    hold the coarse leaves' particles (real ones first, then padding), from the slot order
+    ``coarse_perm`` of a tree of the same N particles with leaves of ``coarse_leaf_size``;
+    and that level. Both trees have the same balanced counts per level, and a coarse leaf's
+    slots fit into the node of this layout at its level (ceil(N / 2^d) <= n_pad / 2^d)."""
+    coarse = tree_layout(n, coarse_leaf_size)
+    level = coarse.depth
+    if coarse_perm.shape != (coarse.n_pad,) or level > layout.depth:
+        raise ValueError(f"a coarse slot order of shape {coarse_perm.shape} with leaf size "
+                         f"{coarse_leaf_size} does not seed a tree of layout {layout}")
+    s_coarse, s_fine = coarse.leaf_slots, layout.slots(level)
+    slot = jnp.arange(coarse.n_pad)
+    dest = (slot // s_coarse) * s_fine + slot % s_coarse
+    real = coarse_perm < n
+    index_dtype = jnp.arange(1).dtype  # as the unseeded tree's perm
+    perm = jnp.full((layout.n_pad,), -1, index_dtype).at[dest].set(
+        jnp.where(real, coarse_perm, -1).astype(index_dtype), unique_indices=True)
+    valid = perm >= 0
+    # padding slots hold the indices N..n_pad-1 (each once)
+    pad_rank = jnp.cumsum(~valid) - 1
+    perm = jnp.where(valid, perm, n + pad_rank)
+    return perm, valid, level
+
+
 def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
-               multipole_order: int | None = None, moment_depth: int | None = None) -> Tree:
+               multipole_order: int | None = None, moment_depth: int | None = None,
+               coarse_perm=None, coarse_leaf_size: int | None = None) -> Tree:
     """Build the balanced kd-tree of (N, 3) ``positions`` with (N,) ``masses`` (and (N,) h).
 
     jit-able (``leaf_size``, ``multipole_order`` and ``moment_depth`` static) and vmap-able
@@ -228,6 +255,13 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     deeper nodes get their mass as M_0 and zeros above (exact for single particles; the
     mutual walk's gravity asks for the near-field leaf level, below which only single
     particles are far partners).
+
+    ``coarse_perm`` (n_pad of leaf size ``coarse_leaf_size``,) seeds the first levels: the
+    slot order of a tree of the same particles with leaves of ``coarse_leaf_size`` (e.g. the
+    SPH neighbour search's, made where the particles were at that search) gives the nodes
+    down to its leaf level, and only the levels below are split here; every per-node
+    quantity is computed from the current positions, so the tree is valid for any seed (a
+    stale one only makes nodes less compact). Without it every level is split here.
     """
     n = positions.shape[0]
     layout = tree_layout(n, leaf_size)
@@ -239,6 +273,9 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     h_pad = jnp.concatenate([h_arr, jnp.zeros((pad,), dtype)])
     perm = jnp.arange(layout.n_pad)
     valid = perm < n
+    first = 0
+    if coarse_perm is not None:
+        perm, valid, first = _seeded_slots(coarse_perm, n, coarse_leaf_size, layout)
 
     # every level with one traced body (level-invariant shapes): compile time does not grow
     # with the depth (the unrolled levels took 3.3 s of compile at N = 2000, 8 levels)
@@ -246,7 +283,10 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
         perm, valid, axis = _split_level(*carry, pos_pad, level, layout)
         return (perm, valid), axis
 
-    (perm, valid), axes = jax.lax.scan(split, (perm, valid), jnp.arange(layout.depth))
+    (perm, valid), axes = jax.lax.scan(split, (perm, valid), jnp.arange(first, layout.depth))
+    # the seeded levels' split axes are unknown: -1
+    axes = jnp.concatenate([jnp.full((first, layout.nodes(layout.depth)), -1, axes.dtype),
+                            axes])
     x_s, m_s, h_s = pos_pad[perm], m_pad[perm], h_pad[perm]
 
     def properties(_, level):

@@ -130,3 +130,49 @@ def test_moment_depth_keeps_the_monopole_below():
         else:
             np.testing.assert_allclose(b[:, 0], full.mass[level], rtol=1e-14)
             assert np.all(np.asarray(b[:, 1:]) == 0.0)
+
+
+@pytest.mark.parametrize("n", [11, 1003])
+def test_a_coarse_seed_at_the_same_positions_gives_the_same_tree(n):
+    """The levels taken from a coarse tree's slot order (leaf size 10, as the SPH search's)
+    are the splits the full-depth build makes there: bitwise the same tree."""
+    rng = np.random.default_rng(n)
+    x = jnp.asarray(rng.normal(size=(n, 3)) * np.array([3.0, 1.0, 0.5]))
+    m = jnp.asarray(rng.uniform(0.5, 1.5, n))
+    coarse = build_tree(x, m, leaf_size=10)
+    for leaf_size in (1, 10):
+        plain = build_tree(x, m, leaf_size=leaf_size, multipole_order=3)
+        seeded = build_tree(x, m, leaf_size=leaf_size, multipole_order=3,
+                            coarse_perm=coarse.perm, coarse_leaf_size=10)
+        for a, b in zip(jax.tree.leaves(plain._replace(split_axis=())),
+                        jax.tree.leaves(seeded._replace(split_axis=()))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_stale_seed_gives_a_valid_tree_and_the_same_forces():
+    """A coarse order made before the particles moved: every particle in one slot, per-node
+    quantities from the current positions, and gravity as accurate (and as conserving) as
+    with a fresh tree."""
+    from fmmjax import direct_gravity, scenes
+    from fmmjax.kernels import get_kernel
+    from fmmjax.metrics import momentum_residual, relative_force_errors
+    from fmmjax.solver import DEFAULT_CAPACITY, tree_gravity
+
+    x0, m = (jnp.asarray(a) for a in scenes.polytrope_n1_positions(600, 1))
+    x = x0 + 0.3 * jnp.asarray(np.random.default_rng(2).normal(size=x0.shape))
+    stale = build_tree(x0, m, leaf_size=10).perm
+    tree = build_tree(x, m, leaf_size=1, coarse_perm=stale, coarse_leaf_size=10)
+    real = np.asarray(tree.perm)[np.asarray(tree.valid)]
+    assert sorted(real.tolist()) == list(range(600))
+    np.testing.assert_allclose(np.asarray(tree.com[0][0]), np.asarray(m @ x / m.sum()),
+                               atol=1e-13)
+    ref = np.asarray(direct_gravity(x, m)[0])
+    kw = dict(walk="mutual", kernel=get_kernel("symmetric", 3), leaf_size=10,
+              capacity=DEFAULT_CAPACITY["mutual"])
+    fresh = tree_gravity(x, m, None, 0.5, **kw)
+    seeded = tree_gravity(x, m, None, 0.5, coarse_perm=stale, **kw)
+    assert not bool(seeded.overflow)
+    e_fresh = relative_force_errors(np.asarray(fresh.acc), ref)
+    e_seeded = relative_force_errors(np.asarray(seeded.acc), ref)
+    assert np.percentile(e_seeded, 99) < 1.5 * np.percentile(e_fresh, 99)
+    assert momentum_residual(m, seeded.acc) < 1e-15
