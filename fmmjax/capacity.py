@@ -28,14 +28,18 @@ class Problems(NamedTuple):
     batch). Any flag set means the result is incomplete and must be redone with more room.
 
     gravity_overflow: a gravity interaction list (far, near or candidate pairs) was too short;
-    neighbour_overflow: an SPH neighbour list was too short;
+    neighbour_overflow: a table of the SPH neighbour search (leaf pairs, source leaves or
+    trial neighbours per leaf) was too short;
     h_search: a solved smoothing length left its neighbour-search radius, or the h iteration
-    did not converge.
+    did not converge;
+    neighbour_spill_overflow: the SPH lists' spill tier was too small (more lists longer than
+    the dense tier than spill rows, or a list longer than both tiers; default False).
     """
 
     gravity_overflow: jax.Array
     neighbour_overflow: jax.Array
     h_search: jax.Array
+    neighbour_spill_overflow: jax.Array = False
 
     @classmethod
     def none(cls, shape=()) -> "Problems":
@@ -65,6 +69,7 @@ MESSAGES = {
     "gravity_overflow": "a gravity interaction list overflowed",
     "neighbour_overflow": "an SPH neighbour list overflowed",
     "h_search": "a smoothing length outgrew its neighbour search or did not converge",
+    "neighbour_spill_overflow": "the SPH neighbour lists' spill rows overflowed",
 }
 
 

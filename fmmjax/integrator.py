@@ -81,12 +81,14 @@ class RunConfig:
 
     def grown(self, problems: Problems) -> "RunConfig":
         """The configuration for a redo after ``problems`` (host bools): the overflowed list
-        capacities doubled, the neighbour search radius x1.25 when an h outgrew it."""
+        capacities doubled (of the SPH lists only the part that overflowed: the search's tables
+        or the spill tier), the neighbour search radius x1.25 when an h outgrew it."""
         changes = {}
         if problems.gravity_overflow:
             changes["gravity_capacity"] = self.gravity_capacity.grown(2)
-        if problems.neighbour_overflow:
-            changes["neighbour_capacity"] = self.neighbour_capacity.grown(2)
+        if problems.neighbour_overflow or problems.neighbour_spill_overflow:
+            changes["neighbour_capacity"] = self.neighbour_capacity.grown_parts(
+                bool(problems.neighbour_overflow), bool(problems.neighbour_spill_overflow))
         if problems.h_search:
             changes["search_factor"] = self.search_factor * 1.25
         return dataclasses.replace(self, **changes)
@@ -142,6 +144,7 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
     rho = jnp.ones((n,), dtype)
     vsig = jnp.zeros((n,), dtype)
     nb_bad = jnp.zeros((), bool)
+    spill_bad = jnp.zeros((), bool)
     h_bad = jnp.zeros((), bool)
     searches = jnp.zeros((), jnp.int32)
     if cfg.hydro:  # one tree and one neighbour list serve density, h and the hydro forces
@@ -153,7 +156,8 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
         rho, h = f.rho, f.h
         acc = acc + f.acc
         vsig = f.vsig
-        nb_bad = f.overflow
+        nb_bad = jnp.any(f.needed[:5] > 1)      # the search's tables
+        spill_bad = jnp.any(f.needed[5:] > 1)   # the lists' spill tier
         h_bad = ~(f.converged & f.list_ok)
     acc_g = jnp.zeros((n, 3), dtype)
     phi = jnp.zeros((n,), dtype)
@@ -169,7 +173,7 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
                                             capacity=cfg.gravity_capacity, mac=cfg.mac,
                                             coarse_perm=coarse)
         acc = acc + acc_g
-    return Derivs(acc, acc_g, phi, h, rho, vsig, Problems(g_bad, nb_bad, h_bad),
+    return Derivs(acc, acc_g, phi, h, rho, vsig, Problems(g_bad, nb_bad, h_bad, spill_bad),
                   neighbours if cfg.hydro else None, searches)
 
 

@@ -74,6 +74,17 @@ class NeighbourCapacity:
                                  self.spill_per_row * factor,
                                  min(1.0, self.spill_fraction * factor))
 
+    def grown_parts(self, search: bool, spill: bool, factor: int = 2) -> "NeighbourCapacity":
+        """The search tables (T, C, the leaf-pair walk) multiplied by ``factor`` if ``search``,
+        the spill tier (K_x, R) if ``spill``; K never (see :meth:`grown`)."""
+        t, c, walk = self.trial_per_leaf, self.leaves_per_leaf, self.walk
+        kx, frac = self.spill_per_row, self.spill_fraction
+        if search:
+            t, c, walk = t * factor, c * factor, walk.grown(factor)
+        if spill:
+            kx, frac = kx * factor, min(1.0, frac * factor)
+        return NeighbourCapacity(self.per_particle, t, c, walk, kx, frac)
+
     def grown_to(self, needed, margin: float = 1.25) -> "NeighbourCapacity":
         """The capacities that overflowed grown to ``margin`` times what was requested, from
         ``needed`` (7,): the walk's (far, near, candidates), source leaves per leaf, trial

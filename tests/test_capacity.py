@@ -46,13 +46,22 @@ def test_capacity_cache_is_registered_and_cleared():
         capacity.CACHES.remove(cache)
 
 
-@pytest.mark.parametrize("flags", [(True, False, False), (False, True, False),
-                                   (False, False, True), (True, True, True)])
+@pytest.mark.parametrize("flags", [(True, False, False, False), (False, True, False, False),
+                                   (False, False, True, False), (False, False, False, True),
+                                   (True, True, True, True)])
 def test_run_config_grows_only_what_overflowed(flags):
     cfg = integrator.RunConfig()
     grown = cfg.grown(Problems(*flags))
     assert (grown.gravity_capacity != cfg.gravity_capacity) == flags[0]
-    assert (grown.neighbour_capacity != cfg.neighbour_capacity) == flags[1]
+    nb, ng = cfg.neighbour_capacity, grown.neighbour_capacity
+    # the search's tables grow on neighbour_overflow, the spill tier on its own flag, the
+    # dense tier K never
+    assert (ng.trial_per_leaf, ng.leaves_per_leaf, ng.walk) != (
+        nb.trial_per_leaf, nb.leaves_per_leaf, nb.walk) if flags[1] else (
+        ng.trial_per_leaf == nb.trial_per_leaf and ng.walk == nb.walk)
+    assert ((ng.spill_per_row, ng.spill_fraction) != (nb.spill_per_row, nb.spill_fraction)
+            ) == flags[3]
+    assert ng.per_particle == nb.per_particle
     assert (grown.search_factor > cfg.search_factor) == flags[2]
     if flags[0]:
         assert grown.gravity_capacity == cfg.gravity_capacity.grown(2)
