@@ -163,7 +163,7 @@ def neutron_star(n_particles: int, *, radius: float = 10.0, mass: float = 1.0,
 
 
 def white_dwarf(n_particles: int, *, stretch: float = 600.0, mass: float = 1.0,
-                seed: int = 0) -> Scene:
+                seed: int = 0, lattice: str = "random") -> Scene:
     """Section 6's white dwarf: the neutron star stretched 600x in radius (R = 6000 km, the same
     particles and n = 1 density profile), with gamma = 5/3. K is chosen so that the central
     pressure is the stretched n = 1 star's, K_5/3 = K_1 rho_c^(1/3) (P = K_1 rho^2 of the
@@ -172,7 +172,7 @@ def white_dwarf(n_particles: int, *, stretch: float = 600.0, mass: float = 1.0,
     star: its central pressure K rho_c^(5/3) was rho_c^(-1/3) = 6.5e3 times the equilibrium
     K rho_c^2.)"""
     star = polytrope(n_particles, 1.0, mass=mass, radius=10.0 * stretch, gamma=5.0 / 3.0,
-                     seed=seed, name="white dwarf")
+                     seed=seed, name="white dwarf", lattice=lattice)
     k53 = star.meta["K"] * star.meta["rho_c"] ** (1.0 / 3.0)
     return star.replace(params=star.params._replace(K=float(k53)),
                         meta=dict(star.meta, K=k53, stretch=stretch))

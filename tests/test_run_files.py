@@ -190,7 +190,8 @@ def test_an_unreadable_file_or_an_old_npz_is_not_reused(tmp_path):
 def test_run_group_checks_its_input_first():
     for bad in (dict(n=1), dict(seeds=(-1,)), dict(thetas=()), dict(thetas=(1.5,)),
                 dict(t_relax=-1.0), dict(c_cour=0.0), dict(walk="mutual", mac="pair"),
-                dict(scene="sun"), dict(t_end=float("nan"))):
+                dict(scene="sun"), dict(t_end=float("nan")), dict(lattice="cubic"),
+                dict(lattice="closepacked", seeds=(0, 1))):
         with pytest.raises(ValueError):
             drift.RunGroup(**dict(dict(n=N, t_end=T_END), **bad))
     with pytest.raises(ValueError, match="on_mismatch"):
@@ -310,3 +311,17 @@ def test_presets_plan_the_runs_at_scale(tmp_path, capsys):
     with pytest.raises(SystemExit):
         drift_report.main(["--preset", "scale-3e3", "--n", "500", "--dry-run"])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_closepacked_group_records_the_lattice_and_its_real_particle_count(tmp_path):
+    """lattice="closepacked": PHANTOM's setup (1000 requested -> 1002 particles); the tag says
+    so and the file's n is the real count (synthetic diagnostics: no run needed)."""
+    group = drift.RunGroup(n=1000, t_end=T_END, thetas=(0.5,), lattice="closepacked")
+    assert group.tag.endswith("_closepacked") and group.options == {"lattice": "closepacked"}
+    (star,) = drift._group_scenes(group, steps_per_chunk=STEPS, progress=False)
+    assert star.n == 1002 and star.meta["lattice"] == "closepacked"
+    rng = np.random.default_rng(0)
+    diags = [{k: rng.normal(size=(3, 3) if k in VECTORS else (3,)) for k in DIAGNOSTIC_NAMES}]
+    ds = drift.group_dataset(group, diags, [star], 1.0)
+    assert int(ds["n"].values[0]) == 1002
+    assert drift.RunGroup.from_config(ds.attrs["config"]) == group

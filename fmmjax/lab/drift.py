@@ -56,6 +56,7 @@ __all__ = ["RunGroup", "run_group", "load", "load_runs", "read_group", "group_ru
            "random_walk_prediction", "synthetic_kicks", "SCENES"]
 
 SCENES = {"neutron_star": scene_lib.neutron_star, "white_dwarf": scene_lib.white_dwarf}
+LATTICES = ("random", "closepacked")
 
 # the value of the ``fmmjax_run_file`` attribute of every group file; a change of the layout
 # changes it, and read_group refuses files of another layout
@@ -136,7 +137,10 @@ class RunGroup:
     criterion, "source" (theta r > s_b, eq. 4) or "pair" (theta r > s_a + s_b; phantom walk
     only); c_cour, c_force: the step factors of the Courant condition (39) and the force
     criterion; t_relax (u_time): 0, or the length of a damped relaxation
-    (:func:`fmmjax.integrator.relax`) of each realisation before the run. Every field is
+    (:func:`fmmjax.integrator.relax`) of each realisation before the run; lattice: "random"
+    (the scene's seeded points) or "closepacked" (PHANTOM's setup,
+    :func:`fmmjax.scenes.polytrope`: about n particles, the fewest not below n that the
+    lattice gives -- the files record the real count; one realisation). Every field is
     checked here (ValueError), before any work."""
 
     n: int
@@ -152,11 +156,14 @@ class RunGroup:
     c_cour: float = C_COUR
     c_force: float = C_FORCE
     t_relax: float = 0.0
+    lattice: str = "random"
 
     def __post_init__(self):
         _int_tuple(self.n, "n", 2)
         if self.scene not in SCENES:
             raise ValueError(f"scene must be one of {sorted(SCENES)}, got {self.scene!r}")
+        if self.lattice not in LATTICES:
+            raise ValueError(f"lattice must be one of {LATTICES}, got {self.lattice!r}")
         check_t_end(self.t_end)
         check_options(leaf_size=self.leaf_size, walk=self.walk, mac=self.mac,
                       kernel=self.kernel, order=self.order)
@@ -176,6 +183,8 @@ class RunGroup:
         object.__setattr__(self, "order", int(self.order))
         object.__setattr__(self, "thetas", tuple(float(t) for t in thetas))
         object.__setattr__(self, "seeds", _int_tuple(self.seeds, "seeds", 0))
+        if self.lattice == "closepacked" and self.seeds != (0,):
+            raise ValueError("the close-packed lattice has one realisation: seeds must be (0,)")
         for name in ("t_end", "c_cour", "c_force", "t_relax"):
             object.__setattr__(self, name, float(getattr(self, name)))
 
@@ -190,10 +199,10 @@ class RunGroup:
 
     @property
     def options(self) -> dict:
-        """The fields that differ from their defaults among leaf_size, mac, c_cour, c_force
-        and t_relax."""
+        """The fields that differ from their defaults among leaf_size, mac, c_cour, c_force,
+        t_relax and lattice."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                if f.name in ("leaf_size", "mac", "c_cour", "c_force", "t_relax")
+                if f.name in ("leaf_size", "mac", "c_cour", "c_force", "t_relax", "lattice")
                 and getattr(self, f.name) != f.default}
 
     @property
@@ -206,14 +215,15 @@ class RunGroup:
     def tag(self) -> str:
         """The file name stem: ``<scene>_N<n>_<walk>_<kernel>_th<thetas>_s<seeds>_T<t_end>``,
         then one suffix per non-default option (``_L<leaf_size>``, ``_macpair``,
-        ``_cc<c_cour>``, ``_cf<c_force>``, ``_relax<t_relax>``). Numbers are written with 6
+        ``_cc<c_cour>``, ``_cf<c_force>``, ``_relax<t_relax>``, ``_closepacked``). Numbers are written with 6
         significant digits: two configurations can share a tag, which is why the file
         stores, and :func:`run_group` compares, the whole configuration."""
         th = "-".join(f"{t:g}" for t in self.thetas)
         sd = "-".join(str(s) for s in self.seeds)
         tag = (f"{self.scene}_N{self.n}_{self.walk}_{self.kernel_label}_th{th}_s{sd}"
                f"_T{self.t_end:g}")
-        short = dict(leaf_size="L", mac="mac", c_cour="cc", c_force="cf", t_relax="relax")
+        short = dict(leaf_size="L", mac="mac", c_cour="cc", c_force="cf", t_relax="relax",
+                     lattice="")
         for k, v in self.options.items():
             tag += f"_{short[k]}{v:g}" if isinstance(v, float) else f"_{short[k]}{v}"
         return tag
@@ -313,7 +323,7 @@ def group_dataset(group: RunGroup, diags, scenes, wall_s: float, *, dtype: str |
         theta=(np.asarray([th for th, _ in group.members], float), "1", "opening angle"),
         seed=(np.asarray([s for _, s in group.members], np.int64), "1",
               "realisation of the scene"),
-        n=(np.full(b, group.n, np.int64), "1", "particles"),
+        n=(np.asarray([len(sc.masses) for sc in scenes], np.int64), "1", "particles"),
         walk=(np.asarray([group.walk] * b), None, "tree walk"),
         kernel=(np.asarray([group.kernel_label] * b), None, "far-field kernel"),
         order=(np.full(b, group.order, np.int64), "1", "order of the symmetric kernel"),
@@ -461,7 +471,7 @@ def _group_scenes(group: RunGroup, *, steps_per_chunk: int, progress: bool) -> l
     make = SCENES[group.scene]
     by_seed = {}
     for s in group.seeds:
-        scene = make(group.n, seed=s)
+        scene = make(group.n, seed=s, lattice=group.lattice)
         if group.t_relax > 0:
             scene, _ = relax(scene, group.t_relax, kernel=group.kernel, order=group.order,
                              leaf_size=group.leaf_size, c_cour=group.c_cour,

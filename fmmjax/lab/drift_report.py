@@ -52,7 +52,7 @@ def default_groups(ns, t_end: float, walks, kernel: str, order: int, thetas, see
                    scene: str, **options) -> list[RunGroup]:
     """One group per (N, walk), N in ``ns`` (an int or a sequence). ``thetas``: the values for
     every walk, or None for :data:`DEFAULT_THETAS`. ``options``: further RunGroup fields
-    (leaf_size, mac, c_cour, c_force, t_relax). Raises ValueError (from RunGroup) on bad
+    (leaf_size, mac, c_cour, c_force, t_relax, lattice). Raises ValueError (from RunGroup) on bad
     values, before anything runs."""
     ns = [ns] if np.isscalar(ns) else list(ns)
     groups = []
@@ -462,7 +462,8 @@ def _write_csv(path, rows):
 # the options that make a scan; None means "not given" (the default is in the help)
 SCAN_DEFAULTS = dict(scene="neutron_star", n=[500], t_end=400.0, walk=["phantom", "mutual"],
                      kernel="stepwise", order=3, theta=None, seeds=[0], leaf_size=10,
-                     mac="source", c_cour=C_COUR, c_force=C_FORCE, t_relax=0.0)
+                     mac="source", c_cour=C_COUR, c_force=C_FORCE, t_relax=0.0,
+                     lattice="random")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -513,6 +514,11 @@ def parser() -> argparse.ArgumentParser:
                            f"({u}; fmmjax.integrator.relax: mutual walk, theta 0.5, velocities "
                            f"damped at rate 1 / t_dyn, then the centre of mass recentred and "
                            f"the velocities zeroed); 0: none. Default: 0")
+    scan.add_argument("--lattice", choices=["random", "closepacked"], default=None,
+                      help="initial particles: random (seeded points, exactly N) or "
+                           "closepacked (PHANTOM's setup: close-packed lattice stretch-mapped "
+                           "to the profile, the fewest particles not below N, e.g. 1000 -> "
+                           "1002; one realisation). Default: random")
     p.add_argument("--preset", choices=PRESETS, default=None,
                    help="a fixed set of groups at scale (not with --paper or scan options): "
                         "scale-1e4 = N 1e4 to t 2500 u_time (phantom and mutual at theta 0.5, "
@@ -603,7 +609,7 @@ def main(argv=None) -> int:
                                     opt["order"], opt["theta"], opt["seeds"], opt["scene"],
                                     leaf_size=opt["leaf_size"], mac=opt["mac"],
                                     c_cour=opt["c_cour"], c_force=opt["c_force"],
-                                    t_relax=opt["t_relax"])
+                                    t_relax=opt["t_relax"], lattice=opt["lattice"])
     except ValueError as exc:
         p.error(str(exc))
     if args.dry_run:
