@@ -69,10 +69,7 @@ class NeighbourCapacity:
         """Every capacity multiplied by ``factor`` except the dense block's width K: a list
         longer than K + K_x needs a wider spill row, more long lists need more spill rows,
         neither needs every particle's block widened."""
-        return NeighbourCapacity(self.per_particle, self.trial_per_leaf * factor,
-                                 self.leaves_per_leaf * factor, self.walk.grown(factor),
-                                 self.spill_per_row * factor,
-                                 min(1.0, self.spill_fraction * factor))
+        return self.grown_parts(search=True, spill=True, factor=factor)
 
     def grown_parts(self, search: bool, spill: bool, factor: int = 2) -> "NeighbourCapacity":
         """The search tables (T, C, the leaf-pair walk) multiplied by ``factor`` if ``search``,

@@ -30,10 +30,11 @@ import numpy as np
 
 from .sph import H_FACT, SPHParams
 
-__all__ = ["Scene", "U_TIME_S", "lane_emden", "polytrope", "neutron_star", "white_dwarf",
+__all__ = ["Scene", "U_TIME_S", "LATTICES", "lane_emden", "polytrope", "neutron_star", "white_dwarf",
            "plummer", "uniform_ball_pairs", "plummer_positions", "polytrope_n1_positions"]
 
 U_TIME_S = 2.745e-6  # seconds per code time unit for u_dist = 1 km, u_mass = 1 M_sun (eq. 1)
+LATTICES = ("random", "closepacked")  # the initial particle placements of :func:`polytrope`
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,7 +141,7 @@ def polytrope(n_particles: int, index: float, *, mass: float = 1.0, radius: floa
         pos, _ = phantom_star_positions(n_particles, 1.0 + 1.0 / float(index), radius)
         meta["n_requested"] = n_particles
     else:
-        raise ValueError(f"lattice must be 'random' or 'closepacked', got {lattice!r}")
+        raise ValueError(f"lattice must be one of {LATTICES}, got {lattice!r}")
     n = len(pos)
     m = np.full(n, mass / n)
     rho = rho_c * np.interp(np.linalg.norm(pos, axis=1) / a, xi, theta) ** index

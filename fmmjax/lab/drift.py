@@ -56,7 +56,6 @@ __all__ = ["RunGroup", "run_group", "load", "load_runs", "read_group", "group_ru
            "random_walk_prediction", "synthetic_kicks", "SCENES"]
 
 SCENES = {"neutron_star": scene_lib.neutron_star, "white_dwarf": scene_lib.white_dwarf}
-LATTICES = ("random", "closepacked")
 
 # the value of the ``fmmjax_run_file`` attribute of every group file; a change of the layout
 # changes it, and read_group refuses files of another layout
@@ -162,8 +161,9 @@ class RunGroup:
         _int_tuple(self.n, "n", 2)
         if self.scene not in SCENES:
             raise ValueError(f"scene must be one of {sorted(SCENES)}, got {self.scene!r}")
-        if self.lattice not in LATTICES:
-            raise ValueError(f"lattice must be one of {LATTICES}, got {self.lattice!r}")
+        if self.lattice not in scene_lib.LATTICES:
+            raise ValueError(f"lattice must be one of {scene_lib.LATTICES}, got "
+                             f"{self.lattice!r}")
         check_t_end(self.t_end)
         check_options(leaf_size=self.leaf_size, walk=self.walk, mac=self.mac,
                       kernel=self.kernel, order=self.order)

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..integrator import C_COUR, C_FORCE
-from ..scenes import U_TIME_S
+from ..scenes import LATTICES, U_TIME_S
 from .drift import (ON_MISMATCH, SCENES, RunFileError, RunGroup, StaleRunFile, displacement,
                     fit_power_law, group_runs, growth_exponents, list_census, load, net_force,
                     random_walk_prediction, read_group, run_group, run_summary, stale_reason,
@@ -514,7 +514,7 @@ def parser() -> argparse.ArgumentParser:
                            f"({u}; fmmjax.integrator.relax: mutual walk, theta 0.5, velocities "
                            f"damped at rate 1 / t_dyn, then the centre of mass recentred and "
                            f"the velocities zeroed); 0: none. Default: 0")
-    scan.add_argument("--lattice", choices=["random", "closepacked"], default=None,
+    scan.add_argument("--lattice", choices=LATTICES, default=None,
                       help="initial particles: random (seeded points, exactly N) or "
                            "closepacked (PHANTOM's setup: close-packed lattice stretch-mapped "
                            "to the profile, the fewest particles not below N, e.g. 1000 -> "
