@@ -48,19 +48,28 @@ __all__ = ["H_FACT", "SPHParams", "DensityResult", "TreeDensity", "TreeHydro", "
            "hydro_list_accelerations", "density_on_tree", "hydro_on_tree", "sph_forces",
            "sph_forces_cached", "NeighbourCache", "empty_neighbour_cache",
            "density", "hydro_accelerations", "sound_speed", "pressure",
-           "DEFAULT_NEIGHBOUR_CAPACITY"]
+           "adiabatic_pressure", "adiabatic_sound_speed", "entropy_energy", "HydroRates",
+           "velocity_gradients", "switch_alpha_loc", "switch_alpha_update",
+           "CONDUCTIVITY_SPEEDS", "DEFAULT_NEIGHBOUR_CAPACITY"]
 
 H_FACT = 1.2
 
 
 class SPHParams(NamedTuple):
-    """Physics parameters (traced): EOS P = K rho^gamma, viscosity alpha, beta, h_fact."""
+    """Physics parameters (traced): EOS P = K rho^gamma (barotropic runs; the adiabatic
+    energy equation takes its initial u from this entropy), gamma, viscosity alpha_av (the
+    constant alpha) and beta_av, h_fact; for the Cullen & Dehnen (2010) switch its bounds
+    alpha_min, alpha_max (PHANTOM's ``alpha`` = 0 and ``alphamax`` = 1); alpha_u the
+    artificial conductivity of the energy equation (PHANTOM's ``alphau`` = 1)."""
 
     K: float = 1.0
     gamma: float = 2.0
     alpha_av: float = 1.0
     beta_av: float = 2.0
     h_fact: float = H_FACT
+    alpha_min: float = 0.0
+    alpha_max: float = 1.0
+    alpha_u: float = 1.0
 
 
 def kernel_w(q):
@@ -83,6 +92,22 @@ def pressure(rho, params: SPHParams):
 
 def sound_speed(rho, params: SPHParams):
     return jnp.sqrt(params.gamma * params.K * rho ** (params.gamma - 1.0))
+
+
+def adiabatic_pressure(rho, u, gamma):
+    """P = (gamma - 1) rho u: the ideal-gas equation of state of the energy equation."""
+    return (gamma - 1.0) * rho * u
+
+
+def adiabatic_sound_speed(u, gamma):
+    """c_s = sqrt(gamma (gamma - 1) u) (adiabatic sound speed of the ideal gas)."""
+    return jnp.sqrt(gamma * (gamma - 1.0) * jnp.maximum(u, 0.0))
+
+
+def entropy_energy(rho, params: SPHParams):
+    """u = K rho^(gamma - 1) / (gamma - 1): the specific internal energy at which the ideal gas
+    has the barotropic pressure K rho^gamma (the start of an adiabatic run from a polytrope)."""
+    return params.K * rho ** (params.gamma - 1.0) / (params.gamma - 1.0)
 
 
 class NeighbourDistances(NamedTuple):
@@ -200,17 +225,58 @@ def _hydro_side(p, q, omega, rho, dw):
     return (p + q) / (omega * rho**2) * dw
 
 
+class HydroRates(NamedTuple):
+    """What :func:`hydro_list_accelerations` returns per slot: accelerations (n_pad, 3), signal
+    speeds (n_pad,) for the Courant condition, and du/dt (n_pad,) (None without an energy
+    equation)."""
+
+    acc: jax.Array
+    vsig: jax.Array
+    dudt: jax.Array | None
+
+
+CONDUCTIVITY_SPEEDS = ("projected", "pressure")
+
+
 def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: NeighbourList,
-                             params: SPHParams):
-    """Pressure + viscosity accelerations (n_pad, 3) and signal speeds max_j v_sig,ij (n_pad,)
-    per slot, gathered receiver by receiver over the neighbour lists (both tiers; every pair
-    is evaluated in both particles' rows from the same operands by the same arithmetic, so
-    a_ij m_i = -a_ji m_j up to the rounding of the row sums). The equation of state and the
-    sound speed are evaluated per particle and gathered."""
-    p_all, c_all = pressure(rho, params), sound_speed(rho, params)
+                             params: SPHParams, u=None, alpha=None,
+                             conductivity_speed: str = "projected") -> HydroRates:
+    """Pressure + viscosity accelerations (n_pad, 3), signal speeds (n_pad,) and, with ``u``,
+    the energy equation's du/dt (n_pad,) per slot, gathered receiver by receiver over the
+    neighbour lists (both tiers; every pair is evaluated in both particles' rows from the same
+    operands by the same arithmetic, so a_ij m_i = -a_ji m_j up to the rounding of the row
+    sums). The equation of state and the sound speed are evaluated per particle and gathered.
+
+    ``u`` None: barotropic, P = K rho^gamma. ``u`` (n_pad,): the ideal gas P = (gamma - 1) rho u
+    and PHANTOM's energy equation (Price et al. 2018, PASA 35, e031, eqs. 35, 40-42), with
+    F_ij = dW/dr (<= 0) and v_r = v_ij . r_hat_ij,
+
+        du_i/dt = sum_j m_j (P_i + q_i) / (Omega_i rho_i^2) v_r F_ij(h_i)        (PdV + shock)
+                + sum_j m_j alpha_u v_sig^u (u_i - u_j) 1/2 [F_ij(h_i) / (Omega_i rho_i)
+                                                           + F_ij(h_j) / (Omega_j rho_j)],
+
+    v_sig^u = |v_r| (PHANTOM's choice with self-gravity, ``conductivity_speed="projected"``) or
+    sqrt(|P_i - P_j| / rho_avg) (``"pressure"``, without gravity). The pair terms make
+    sum_i m_i (v_i . a_i + du_i/dt) = 0: the hydro conserves total energy (tested).
+    ``alpha`` None: the constant params.alpha_av; (n_pad,): each particle's own alpha (the
+    viscosity switch) in its own half of the pair, v_sig,i = alpha_i c_i + beta |v_r|. The
+    signal speed for the time step is max over the neighbours within 2 h_i of
+    alpha_av c_i + beta |v_r| (constant alpha) or, with the switch, PHANTOM's
+    max(c_i - beta v_r, 0) (its max(alpha, 1) factor is 1 for alpha <= alpha_max = 1), and at
+    least c_i."""
+    if conductivity_speed not in CONDUCTIVITY_SPEEDS:
+        raise ValueError(f"conductivity_speed must be one of {CONDUCTIVITY_SPEEDS}, "
+                         f"got {conductivity_speed!r}")
+    if u is None:
+        p_all, c_all = pressure(rho, params), sound_speed(rho, params)
+    else:
+        p_all = adiabatic_pressure(rho, u, params.gamma)
+        c_all = adiabatic_sound_speed(u, params.gamma)
+    alpha_all = None if alpha is None else alpha
 
     def block(rows, idx, ok):
-        """(acc (B, 3), vsig (B,)) of the rows ``rows`` (B,) from their entries (B, W)."""
+        """(acc (B, 3), vsig (B,), dudt (B,) or None) of the rows ``rows`` (B,) from their
+        entries (B, W)."""
         def mine(f):
             return f[:, None] if rows is None else f[rows][:, None]
         dxs = [mine(x[:, k]) - x[idx, k] for k in range(3)]
@@ -221,26 +287,127 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
         vr = (dvs[0] * dxs[0] + dvs[1] * dxs[1] + dvs[2] * dxs[2]) / ra  # v_ij . r_hat
         approaching = vr < 0
 
-        def side(p, c, rho_, om, hh):
-            vsig = params.alpha_av * c + params.beta_av * jnp.abs(vr)
+        def side(p, c, rho_, om, hh, al):
+            vsig = al * c + params.beta_av * jnp.abs(vr)
             q = jnp.where(approaching, -0.5 * rho_ * vsig * vr, 0.0)
             dw = kernel_dw(ra / hh) / (jnp.pi * hh**4)
-            return _hydro_side(p, q, om, rho_, dw), vsig
+            return _hydro_side(p, q, om, rho_, dw), vsig, dw
 
         h_i = mine(h)
-        coeff_i, vsig_i = side(mine(p_all), mine(c_all), mine(rho), mine(omega), h_i)
-        coeff_j, _ = side(p_all[idx], c_all[idx], rho[idx], omega[idx], h[idx])
+        al_i = params.alpha_av if alpha_all is None else mine(alpha_all)
+        al_j = params.alpha_av if alpha_all is None else alpha_all[idx]
+        c_i, rho_i, om_i = mine(c_all), mine(rho), mine(omega)
+        coeff_i, vsig_i, dw_i = side(mine(p_all), c_i, rho_i, om_i, h_i, al_i)
+        coeff_j, _, dw_j = side(p_all[idx], c_all[idx], rho[idx], omega[idx], h[idx], al_j)
         coeff = jnp.where(live, (coeff_i + coeff_j) / ra, 0.0)  # times r_ij: the gradient
         mj = m[idx]
         acc = jnp.stack([-jnp.sum(mj * coeff * d, axis=1) for d in dxs], -1)
+        if alpha_all is not None:  # PHANTOM's signal speed for the time step
+            vsig_i = jnp.maximum(c_i - params.beta_av * vr, 0.0)
         # signal speed for the Courant condition (39): max over the neighbours within 2 h_i
-        return acc, jnp.max(jnp.where(live & (r < 2.0 * h_i), vsig_i, 0.0), axis=1)
+        vsig = jnp.max(jnp.where(live & (r < 2.0 * h_i), vsig_i, 0.0), axis=1)
+        if u is None:
+            return acc, vsig, None
+        # PdV work and shock heating: the row particle's own half of the pair coefficient
+        heat = jnp.sum(jnp.where(live, mj * coeff_i * vr, 0.0), axis=1)
+        if conductivity_speed == "projected":
+            vsig_u = jnp.abs(vr)
+        else:
+            vsig_u = jnp.sqrt(jnp.abs(mine(p_all) - p_all[idx]) * 2.0 / (rho_i + rho[idx]))
+        kern = 0.5 * (dw_i / (om_i * rho_i) + dw_j / (omega[idx] * rho[idx]))
+        conduct = jnp.sum(jnp.where(live, mj * params.alpha_u * vsig_u * (mine(u) - u[idx])
+                                    * kern, 0.0), axis=1)
+        return acc, vsig, heat + conduct
 
-    acc, vsig = block(None, lists.index, lists.valid)
-    acc_spill, vsig_spill = block(lists.spill_rows, lists.spill_index, lists.spill_valid)
+    acc, vsig, dudt = block(None, lists.index, lists.valid)
+    acc_spill, vsig_spill, dudt_spill = block(lists.spill_rows, lists.spill_index,
+                                              lists.spill_valid)
     acc = acc.at[lists.spill_rows].add(acc_spill)
     vsig = jnp.maximum(vsig.at[lists.spill_rows].max(vsig_spill), c_all)
-    return jnp.where(slot_valid[:, None], acc, 0.0), vsig
+    if dudt is not None:
+        dudt = jnp.where(slot_valid, dudt.at[lists.spill_rows].add(dudt_spill), 0.0)
+    return HydroRates(jnp.where(slot_valid[:, None], acc, 0.0), vsig, dudt)
+
+
+def velocity_gradients(x, v, a, m, slot_valid, rho, h, lists: NeighbourList):
+    """The velocity and acceleration gradients (n_pad, 3, 3), [i, c, b] = d v_c / d x_b at
+    particle i, by the exact linear gradient of PHANTOM's Cullen & Dehnen switch (Price et al.
+    2018, section 2.2.9; dens.F90): with nabla_i W_ij = F_ij(h_i) r_hat_ij over the neighbours
+    within 2 h_i,
+
+        D_cb = sum_j m_j (v_j - v_i)_c (nabla_i W_ij)_b,  R_eb = sum_j m_j (x_j - x_i)_e
+        (nabla_i W_ij)_b,   grad v = D R^-1,
+
+    exact for a linear field (tested). Where R is singular (fewer than three neighbours out
+    of a plane) the plain estimate D / rho_i is used, as PHANTOM does."""
+
+    def block(rows, idx, ok):
+        def mine(f):
+            return f[:, None] if rows is None else f[rows][:, None]
+        dxs = jnp.stack([x[idx, k] - mine(x[:, k]) for k in range(3)], -1)  # x_j - x_i
+        r = jnp.sqrt(jnp.sum(dxs * dxs, axis=-1))
+        live = ok & (r > 0)
+        ra = jnp.where(live, r, 1.0)
+        hh = mine(h)
+        # nabla_i W_ij = F (x_i - x_j) / r
+        g = jnp.where(live, -m[idx] * kernel_dw(ra / hh) / (jnp.pi * hh**4) / ra, 0.0)
+        dv = jnp.stack([v[idx, k] - mine(v[:, k]) for k in range(3)], -1)
+        da = jnp.stack([a[idx, k] - mine(a[:, k]) for k in range(3)], -1)
+        gx = g[..., None] * dxs  # m_j nabla_i W (B, W, 3)
+        return (jnp.einsum("bwc,bwe->bce", dv, gx), jnp.einsum("bwc,bwe->bce", da, gx),
+                jnp.einsum("bwc,bwe->bce", dxs, gx))
+
+    d_v, d_a, r_mat = block(None, lists.index, lists.valid)
+    sv, sa, sr = block(lists.spill_rows, lists.spill_index, lists.spill_valid)
+    d_v = d_v.at[lists.spill_rows].add(sv)
+    d_a = d_a.at[lists.spill_rows].add(sa)
+    r_mat = r_mat.at[lists.spill_rows].add(sr)
+    det = jnp.linalg.det(r_mat)
+    scale = (jnp.trace(r_mat, axis1=1, axis2=2) / 3.0) ** 3
+    good = slot_valid & (jnp.abs(det) > 1e-8 * jnp.abs(scale)) & (scale != 0)
+    eye = jnp.eye(3, dtype=x.dtype)
+    r_safe = jnp.where(good[:, None, None], r_mat, eye)
+    r_inv = jnp.linalg.inv(r_safe)
+    plain = 1.0 / jnp.where(slot_valid, rho, 1.0)[:, None, None]
+    grad_v = jnp.where(good[:, None, None], d_v @ r_inv, d_v * plain)
+    grad_a = jnp.where(good[:, None, None], d_a @ r_inv, d_a * plain)
+    zero = jnp.zeros_like(grad_v)
+    return (jnp.where(slot_valid[:, None, None], grad_v, zero),
+            jnp.where(slot_valid[:, None, None], grad_a, zero))
+
+
+def switch_alpha_loc(grad_v, grad_a, c, h, params: SPHParams):
+    """The Cullen & Dehnen (2010) local viscosity alpha_loc (n,) as PHANTOM sets it
+    (shock_capturing.f90): with d(div v)/dt = div a - sum_cb (dv_c/dx_b)(dv_b/dx_c) (the
+    Lagrangian derivative of div v) and the limiter xi = max(-div v, 0)^2 /
+    (max(-div v, 0)^2 + |curl v|^2) (1 where both vanish),
+
+        alpha_loc = clip(10 h^2 xi max(-d(div v)/dt, 0) / c^2, alpha_min, alpha_max)
+
+    (alpha_min where c^2 is below the dtype's epsilon). grad_v, grad_a (n, 3, 3) from
+    :func:`velocity_gradients`, c sound speeds and h (n,)."""
+    div_v = jnp.trace(grad_v, axis1=1, axis2=2)
+    div_a = jnp.trace(grad_a, axis1=1, axis2=2)
+    ddivv = div_a - jnp.einsum("ncb,nbc->n", grad_v, grad_v)
+    curl = jnp.stack([grad_v[:, 2, 1] - grad_v[:, 1, 2], grad_v[:, 0, 2] - grad_v[:, 2, 0],
+                      grad_v[:, 1, 0] - grad_v[:, 0, 1]], -1)
+    fac = jnp.maximum(-div_v, 0.0) ** 2
+    shear = jnp.sum(curl * curl, axis=-1)
+    eps = jnp.finfo(grad_v.dtype).eps
+    xi = jnp.where(fac + shear > eps, fac / jnp.where(fac + shear > eps, fac + shear, 1.0), 1.0)
+    source = 10.0 * h**2 * xi * jnp.maximum(-ddivv, 0.0)
+    c2 = c * c
+    loc = jnp.clip(source / jnp.where(c2 > eps, c2, 1.0), params.alpha_min, params.alpha_max)
+    return jnp.where(c2 > eps, loc, params.alpha_min)
+
+
+def switch_alpha_update(alpha, alpha_loc, c, h, dt):
+    """PHANTOM's step of each particle's viscosity alpha (step_leapfrog.f90): alpha jumps to
+    alpha_loc where alpha < alpha_loc, else decays toward it on the time tau = h / (0.1 c_s),
+    integrated implicitly: alpha <- (alpha + dt alpha_loc / tau) / (1 + dt / tau)."""
+    decay = 0.1 * c / h
+    decayed = (alpha + dt * alpha_loc * decay) / (1.0 + dt * decay)
+    return jnp.where(alpha < alpha_loc, alpha_loc, decayed)
 
 
 class TreeDensity(NamedTuple):
@@ -350,17 +517,18 @@ class TreeHydro(NamedTuple):
 
 
 def _hydro_in_slots(perm, slot_valid, lists, positions, velocities, masses, rho, h, omega,
-                    params):
+                    params, u=None, alpha=None, conductivity_speed="projected") -> HydroRates:
     """:func:`hydro_list_accelerations` from particle-order inputs, in the slot order ``perm``
-    of the lists; returns (acc, vsig) per slot."""
+    of the lists; returns the :class:`HydroRates` per slot."""
     dtype = positions.dtype
 
     def slots(vals, fill):
-        return permute_to_slots(vals.astype(dtype), perm, fill)
+        return None if vals is None else permute_to_slots(vals.astype(dtype), perm, fill)
 
     return hydro_list_accelerations(
         slots(positions, 0.0), slots(velocities, 0.0), slots(masses, 0.0), slot_valid,
-        slots(rho, 1.0), slots(h, 1.0), slots(omega, 1.0), lists, params)
+        slots(rho, 1.0), slots(h, 1.0), slots(omega, 1.0), lists, params, slots(u, 0.0),
+        slots(alpha, 0.0), conductivity_speed)
 
 
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity"))
@@ -372,8 +540,8 @@ def hydro_on_tree(positions, velocities, masses, rho, h, omega, params, *, leaf_
     (:func:`hydro_accelerations` does both); the caller checks ``overflow``."""
     n = positions.shape[0]
     tree, lists = neighbour_lists(positions, masses, h, leaf_size=leaf_size, capacity=capacity)
-    acc, vsig = _hydro_in_slots(tree.perm, tree.valid, lists, positions, velocities, masses,
-                                rho, h, omega, params)
+    acc, vsig, _ = _hydro_in_slots(tree.perm, tree.valid, lists, positions, velocities,
+                                   masses, rho, h, omega, params)
     return TreeHydro(from_slots(acc, tree, n), from_slots(vsig, tree, n), lists.needed,
                      lists.overflow)
 
@@ -381,8 +549,9 @@ def hydro_on_tree(positions, velocities, masses, rho, h, omega, params, *, leaf_
 class SPHForces(NamedTuple):
     """What :func:`sph_forces` returns, in particle order: accelerations (N, 3), signal speeds
     (N,), rho, h, omega (N,); converged (the h iteration met its tolerance), list_ok (every
-    solved h inside its search radius), the neighbour lists' needed (7,) and overflow, and the
-    number of neighbour searches used (1 unless an h outgrew its radius)."""
+    solved h inside its search radius), the neighbour lists' needed (7,) and overflow, the
+    number of neighbour searches used (1 unless an h outgrew its radius); du/dt (N,) with an
+    energy equation and the switch's alpha_loc (N,) with per-particle alpha (else None)."""
 
     acc: jax.Array
     vsig: jax.Array
@@ -394,22 +563,29 @@ class SPHForces(NamedTuple):
     needed: jax.Array
     overflow: jax.Array
     searches: jax.Array
+    dudt: jax.Array | None = None
+    alpha_loc: jax.Array | None = None
 
 
-@functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches"))
+@functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches",
+                                             "conductivity_speed"))
 def sph_forces(positions, velocities, masses, h_guess, params: SPHParams, search_factor, *,
-               leaf_size: int, capacity: NeighbourCapacity, max_searches: int = 6) -> SPHForces:
+               leaf_size: int, capacity: NeighbourCapacity, max_searches: int = 6, u=None,
+               alpha=None, acc_prev=None, conductivity_speed: str = "projected") -> SPHForces:
     """Density + h, then pressure and viscosity forces, from ONE tree and ONE neighbour list
     per evaluation (PHANTOM's one ``getneigh`` per leaf serving density and force): the search
     of :func:`sph_forces_cached` from an empty cache (radii search_factor * h_guess, redone
     inside the call when an h leaves its radius or a list overflows, at most ``max_searches``
     searches; the flags say whether it settled). The hydro forces use the final lists: they
     hold every j with r < 2 max(h_i, h_j) because h <= h_search. positions, velocities (N, 3),
-    masses, h_guess (N,); jit-able and vmap-able; nothing is validated here."""
+    masses, h_guess (N,); jit-able and vmap-able; nothing is validated here. ``u``, ``alpha``,
+    ``acc_prev``, ``conductivity_speed``: the energy equation and the viscosity switch, as in
+    :func:`sph_forces_cached`."""
     empty = empty_neighbour_cache(positions.shape[0], leaf_size, capacity, positions.dtype)
     forces, _ = sph_forces_cached(positions, velocities, masses, h_guess, params,
                                   search_factor, empty, leaf_size=leaf_size, capacity=capacity,
-                                  max_searches=max_searches)
+                                  max_searches=max_searches, u=u, alpha=alpha,
+                                  acc_prev=acc_prev, conductivity_speed=conductivity_speed)
     return forces
 
 
@@ -455,10 +631,12 @@ def empty_neighbour_cache(n: int, leaf_size: int, capacity: NeighbourCapacity,
                           jnp.zeros((n, 3), dtype))
 
 
-@functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches"))
+@functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches",
+                                             "conductivity_speed"))
 def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams, search_factor,
                       cache: NeighbourCache, *, leaf_size: int, capacity: NeighbourCapacity,
-                      max_searches: int = 6):
+                      max_searches: int = 6, u=None, alpha=None, acc_prev=None,
+                      conductivity_speed: str = "projected"):
     """:func:`sph_forces` with neighbour lists carried between calls: (SPHForces, cache).
 
     The h solve first runs on the cached lists, within the radii that keep them exact
@@ -466,7 +644,13 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
     tree rebuilt and the lists searched anew, with radii search_factor * h (search_factor - 1
     is the skin), at most ``max_searches`` times (a ``while_loop``: inside a scan a search costs
     only when it is needed). ``searches`` in the result counts the new searches (0: the cached
-    lists served). The hydro forces use the final lists."""
+    lists served). The hydro forces use the final lists.
+
+    ``u`` (N,): the energy equation (ideal gas, du/dt in the result; see
+    :func:`hydro_list_accelerations`). ``alpha`` (N,): each particle's viscosity alpha (the
+    switch), and then alpha_loc (N,) in the result from :func:`velocity_gradients` of the
+    velocities and of ``acc_prev`` (N, 3), the accelerations of the previous evaluation, as
+    PHANTOM's density pass uses them (:func:`switch_alpha_loc`)."""
     n = positions.shape[0]
     h_fact = params.h_fact
     d = jnp.sqrt(jnp.sum((positions - cache.x_ref) ** 2, axis=1))
@@ -528,11 +712,24 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
     searches, _, cache, res, needed, overflow, _ = jax.lax.while_loop(unsettled, search, init)
     perm = cache.perm
     dens = _in_particle_order(res, perm, n)
-    acc, vsig = _hydro_in_slots(perm, cache.slot_valid,
-                                cache.lists(needed, overflow),
-                                positions, velocities, masses, dens.rho, dens.h, dens.omega,
-                                params)
+    lists = cache.lists(needed, overflow)
+    acc, vsig, dudt = _hydro_in_slots(perm, cache.slot_valid, lists, positions, velocities,
+                                      masses, dens.rho, dens.h, dens.omega, params, u, alpha,
+                                      conductivity_speed)
+    alpha_loc = None
+    if alpha is not None:
+        dtype = positions.dtype
+        prev = jnp.zeros_like(positions) if acc_prev is None else acc_prev.astype(dtype)
+        grad_v, grad_a = velocity_gradients(
+            permute_to_slots(positions, perm), permute_to_slots(velocities.astype(dtype), perm),
+            permute_to_slots(prev, perm), permute_to_slots(masses.astype(dtype), perm),
+            cache.slot_valid, res.rho, res.h, lists)
+        c = (sound_speed(dens.rho, params) if u is None
+             else adiabatic_sound_speed(u, params.gamma))
+        alpha_loc = switch_alpha_loc(permute_from_slots(grad_v, perm, n),
+                                     permute_from_slots(grad_a, perm, n), c, dens.h, params)
     out = SPHForces(permute_from_slots(acc, perm, n), permute_from_slots(vsig, perm, n),
                     dens.rho, dens.h, dens.omega, res.converged, res.list_ok, needed, overflow,
-                    searches)
+                    searches, None if dudt is None else permute_from_slots(dudt, perm, n),
+                    alpha_loc)
     return out, cache

@@ -1,0 +1,146 @@
+"""PHANTOM's energy equation and Cullen & Dehnen viscosity switch (fmmjax.sph) against brute
+force and the identities they must satisfy: the hydro exchanges kinetic and thermal energy
+without creating any (sum_i m_i (v_i . a_i + du_i/dt) = 0 at round-off), the exact linear
+gradient reproduces a linear field, and the switch reads compression, not rotation."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fmmjax import sph
+from fmmjax.neighbours import DEFAULT_NEIGHBOUR_CAPACITY
+
+
+@pytest.fixture(scope="module")
+def blob():
+    """A jittered cubic lattice (9^3, rho ~ 1) with random velocities and internal energies."""
+    k, dx = 9, 0.1
+    g = (np.arange(k) - (k - 1) / 2) * dx
+    pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(3)
+    pos = pos + rng.normal(scale=0.05 * dx, size=pos.shape)
+    m = np.full(len(pos), dx**3)
+    vel = rng.normal(scale=0.3, size=pos.shape)
+    u = rng.uniform(0.5, 2.0, len(pos))
+    alpha = rng.uniform(0.0, 1.0, len(pos))
+    acc_prev = rng.normal(size=pos.shape)
+    return pos, m, vel, u, alpha, acc_prev, np.full(len(pos), 1.2 * dx)
+
+
+def forces(blob, params, conductivity_speed="projected", with_u=True, with_alpha=True):
+    pos, m, vel, u, alpha, acc_prev, h0 = blob
+    return sph.sph_forces(jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(m), jnp.asarray(h0),
+                          params, 1.2, leaf_size=10, capacity=DEFAULT_NEIGHBOUR_CAPACITY,
+                          u=jnp.asarray(u) if with_u else None,
+                          alpha=jnp.asarray(alpha) if with_alpha else None,
+                          acc_prev=jnp.asarray(acc_prev), conductivity_speed=conductivity_speed)
+
+
+def brute_rates(pos, vel, m, rho, h, omega, u, alpha, params, conductivity_speed):
+    """O(N^2) accelerations and du/dt of :func:`fmmjax.sph.hydro_list_accelerations`'s
+    docstring (Price et al. 2018, eqs. 35, 40-42)."""
+    dx = pos[:, None] - pos[None]
+    r = np.linalg.norm(dx, axis=-1)
+    np.fill_diagonal(r, 1.0)
+    vr = np.sum((vel[:, None] - vel[None]) * dx, -1) / r
+    p = (params.gamma - 1) * rho * u
+    c = np.sqrt(params.gamma * (params.gamma - 1) * u)
+
+    def dw(hh):
+        q = r / hh
+        return np.where(q < 1, -3 * q + 2.25 * q**2,
+                        np.where(q < 2, -0.75 * (2 - q) ** 2, 0.0)) / (np.pi * hh**4)
+
+    dw_i, dw_j = dw(h[:, None]), dw(h[None, :])
+    q_i = np.where(vr < 0, -0.5 * rho[:, None] * (alpha[:, None] * c[:, None]
+                                                   + params.beta_av * np.abs(vr)) * vr, 0.0)
+    q_j = np.where(vr < 0, -0.5 * rho[None, :] * (alpha[None, :] * c[None, :]
+                                                   + params.beta_av * np.abs(vr)) * vr, 0.0)
+    c_i = (p[:, None] + q_i) / (omega[:, None] * rho[:, None] ** 2) * dw_i
+    c_j = (p[None, :] + q_j) / (omega[None, :] * rho[None, :] ** 2) * dw_j
+    np.fill_diagonal(c_i, 0.0)
+    np.fill_diagonal(c_j, 0.0)
+    acc = -np.einsum("j,ij,ijk->ik", m, (c_i + c_j) / r, dx)
+    if conductivity_speed == "projected":
+        vsig_u = np.abs(vr)
+    else:
+        vsig_u = np.sqrt(np.abs(p[:, None] - p[None, :]) * 2 / (rho[:, None] + rho[None, :]))
+    kern = 0.5 * (dw_i / (omega[:, None] * rho[:, None]) + dw_j / (omega[None, :] * rho[None, :]))
+    np.fill_diagonal(kern, 0.0)
+    dudt = (np.einsum("j,ij->i", m, c_i * vr)
+            + np.einsum("j,ij->i", m, params.alpha_u * vsig_u * (u[:, None] - u[None, :]) * kern))
+    return acc, dudt
+
+
+@pytest.mark.parametrize("speed", ["projected", "pressure"])
+def test_energy_equation_matches_brute_force_and_conserves_energy(blob, speed):
+    pos, m, vel, u, alpha, _, _ = blob
+    params = sph.SPHParams(gamma=5.0 / 3.0)
+    f = forces(blob, params, speed)
+    acc, dudt = np.asarray(f.acc), np.asarray(f.dudt)
+    rho, h, omega = (np.asarray(a) for a in (f.rho, f.h, f.omega))
+    acc_ref, dudt_ref = brute_rates(pos, vel, m, rho, h, omega, u, alpha, params, speed)
+    assert np.max(np.abs(acc - acc_ref)) < 1e-12 * np.max(np.abs(acc_ref))
+    assert np.max(np.abs(dudt - dudt_ref)) < 1e-12 * np.max(np.abs(dudt_ref))
+    # the hydro only moves energy between kinetic and thermal: d/dt sum m (v^2/2 + u) = 0
+    power = m * (np.sum(vel * acc, axis=1) + dudt)
+    assert abs(power.sum()) < 1e-14 * np.sum(np.abs(m * np.sum(vel * acc, axis=1))
+                                             + np.abs(m * dudt))
+    assert np.linalg.norm(m @ acc) / np.sum(m * np.linalg.norm(acc, axis=1)) < 1e-14
+
+
+def test_entropy_start_gives_the_barotropic_forces(blob):
+    """u = K rho^(gamma - 1) / (gamma - 1) makes (gamma - 1) rho u = K rho^gamma and the same
+    sound speed: the adiabatic forces equal the barotropic ones (the start of an adiabatic run
+    from a polytrope)."""
+    params = sph.SPHParams(K=0.7, gamma=2.0)
+    baro = forces(blob, params, with_u=False, with_alpha=False)
+    pos, m, vel, _, alpha, acc_prev, h0 = blob
+    u = np.asarray(sph.entropy_energy(baro.rho, params))
+    adia = forces((pos, m, vel, u, alpha, acc_prev, h0), params, with_alpha=False)
+    np.testing.assert_allclose(adia.acc, baro.acc, rtol=1e-12, atol=1e-12 * np.abs(baro.acc).max())
+    np.testing.assert_allclose(adia.vsig, baro.vsig, rtol=1e-12)
+
+
+def test_exact_linear_gradient_reproduces_linear_fields(blob):
+    pos, m, _, _, _, _, h0 = blob
+    rng = np.random.default_rng(5)
+    grad_v, grad_a = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    vel = pos @ grad_v.T + rng.normal(size=3)
+    acc = pos @ grad_a.T
+    n = len(pos)
+    rho, h, _ = sph.density(pos, m, h0)
+    tree, lists = sph.neighbour_lists(jnp.asarray(pos), jnp.asarray(m), 1.2 * h, leaf_size=10,
+                                      capacity=DEFAULT_NEIGHBOUR_CAPACITY)
+    perm = tree.perm
+
+    def slots(a, fill=0.0):
+        return sph.permute_to_slots(jnp.asarray(a), perm, fill)
+
+    gv, ga = sph.velocity_gradients(slots(pos), slots(vel), slots(acc), slots(m), tree.valid,
+                                    slots(rho, 1.0), slots(h, 1.0), lists)
+    gv = np.asarray(sph.permute_from_slots(gv, perm, n))
+    ga = np.asarray(sph.permute_from_slots(ga, perm, n))
+    # every particle, edges included: the correction matrix makes the estimate exact
+    assert np.max(np.abs(gv - grad_v)) < 1e-10
+    assert np.max(np.abs(ga - grad_a)) < 1e-10
+
+
+def test_switch_reads_compression_not_rotation():
+    params = sph.SPHParams(alpha_min=0.0, alpha_max=1.0)
+    h, c = np.array([0.1]), np.array([1.0])
+    zero = np.zeros((1, 3, 3))
+    rotation = np.array([[[0.0, -2.0, 0.0], [2.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    assert float(sph.switch_alpha_loc(rotation, zero, c, h, params)[0]) == 0.0
+    # uniform convergence v = -x, a = 0: d(div v)/dt = -tr(G G) = -3, xi = 1
+    converge = -np.eye(3)[None]
+    expected = 10 * 0.1**2 * 3 / 1.0**2  # 0.3
+    np.testing.assert_allclose(sph.switch_alpha_loc(converge, zero, c, h, params), [expected])
+    # a strong compression saturates at alpha_max
+    assert float(sph.switch_alpha_loc(100 * converge, zero, c, h, params)[0]) == 1.0
+    # the step: a jump up to alpha_loc, an implicit decay toward it on tau = h / (0.1 c)
+    up = sph.switch_alpha_update(np.array([0.1]), np.array([0.8]), c, h, 1e-3)
+    assert float(up[0]) == 0.8
+    dt, tau = 0.05, 0.1 / (0.1 * 1.0)
+    down = sph.switch_alpha_update(np.array([0.9]), np.array([0.1]), c, h, dt)
+    np.testing.assert_allclose(down, [(0.9 + dt * 0.1 / tau) / (1 + dt / tau)])
