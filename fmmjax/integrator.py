@@ -54,13 +54,16 @@ from .walks import WalkCapacity
 __all__ = ["RunConfig", "State", "Derivs", "DIAGNOSTIC_NAMES", "derivatives", "initial_state",
            "unstarted_state", "batched_unstarted_state", "relax", "run_chunk", "run_config",
            "learned_config", "simulate", "simulate_batch", "batch_mesh", "batched_programs",
-           "stack_scenes", "LEARNED_RUN_CONFIGS", "BATCHED_PROGRAMS"]
+           "stack_scenes", "initial_energies", "LEARNED_RUN_CONFIGS", "BATCHED_PROGRAMS",
+           "ENERGY_EQUATIONS", "VISCOSITIES"]
 
 DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "angular_momentum",
                     "net_force", "net_force_gravity", "e_kin", "e_therm", "e_pot", "rho_max",
                     "rho_mean", "neighbour_searches")
 C_COUR = 0.3
 C_FORCE = 0.25
+ENERGY_EQUATIONS = ("barotropic", "adiabatic")
+VISCOSITIES = ("constant", "switch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +81,8 @@ class RunConfig:
     search_factor: float = 1.15  # SPH search radii / h: 0.15 is the neighbour lists' skin
     c_cour: float = C_COUR
     c_force: float = C_FORCE
+    energy: str = "barotropic"   # or "adiabatic": PHANTOM's energy equation (ideal gas)
+    viscosity: str = "constant"  # or "switch": PHANTOM's Cullen & Dehnen alpha per particle
 
     def grown(self, problems: Problems) -> "RunConfig":
         """The configuration for a redo after ``problems`` (host bools): the overflowed list
@@ -99,7 +104,9 @@ class State(NamedTuple):
     (or softening lengths for gravity-only scenes), accelerations and the next step; for hydro
     scenes the SPH neighbour lists kept for the next step (:class:`fmmjax.sph.NeighbourCache`;
     None until a step made them, and replaced by an empty cache when its capacity differs from
-    the run configuration's)."""
+    the run configuration's). With the energy equation: the specific internal energies u and
+    their rates dudt (N,); with the viscosity switch: each particle's alpha (used by the last
+    evaluation) and alpha_loc (N,) (the switch's target from it); else None."""
 
     t: jax.Array
     x: jax.Array
@@ -108,6 +115,10 @@ class State(NamedTuple):
     acc: jax.Array
     dt: jax.Array
     neighbours: sph.NeighbourCache | None = None
+    u: jax.Array | None = None
+    dudt: jax.Array | None = None
+    alpha: jax.Array | None = None
+    alpha_loc: jax.Array | None = None
 
 
 class Derivs(NamedTuple):
@@ -120,6 +131,8 @@ class Derivs(NamedTuple):
     problems: Problems
     neighbours: sph.NeighbourCache | None = None
     searches: jax.Array | None = None
+    dudt: jax.Array | None = None
+    alpha_loc: jax.Array | None = None
 
 
 def _usable_cache(cache, n: int, cfg: RunConfig, dtype):
@@ -134,10 +147,14 @@ def _usable_cache(cache, n: int, cfg: RunConfig, dtype):
 
 
 def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
-                neighbours: sph.NeighbourCache | None = None) -> Derivs:
+                neighbours: sph.NeighbourCache | None = None, u=None, alpha=None,
+                acc_prev=None) -> Derivs:
     """All accelerations at positions x (N, 3) with velocities v (for the viscosity).
     ``neighbours``: the SPH neighbour lists of the previous evaluation (reused while exact,
-    :func:`fmmjax.sph.sph_forces_cached`); the updated lists are returned in the Derivs."""
+    :func:`fmmjax.sph.sph_forces_cached`); the updated lists are returned in the Derivs.
+    ``u`` (N,): internal energies (``cfg.energy == "adiabatic"``; du/dt in the Derivs);
+    ``alpha`` (N,) and ``acc_prev`` (N, 3), the previous accelerations (``cfg.viscosity ==
+    "switch"``; alpha_loc in the Derivs)."""
     dtype = x.dtype
     n = x.shape[0]
     acc = jnp.zeros((n, 3), dtype)
@@ -147,12 +164,17 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
     spill_bad = jnp.zeros((), bool)
     h_bad = jnp.zeros((), bool)
     searches = jnp.zeros((), jnp.int32)
+    dudt = alpha_loc = None
     if cfg.hydro:  # one tree and one neighbour list serve density, h and the hydro forces
         neighbours = _usable_cache(neighbours, n, cfg, dtype)
-        f, neighbours = sph.sph_forces_cached(x, v, m, h, params, cfg.search_factor, neighbours,
-                                              leaf_size=cfg.leaf_size,
-                                              capacity=cfg.neighbour_capacity)
+        f, neighbours = sph.sph_forces_cached(
+            x, v, m, h, params, cfg.search_factor, neighbours, leaf_size=cfg.leaf_size,
+            capacity=cfg.neighbour_capacity,
+            u=u if cfg.energy == "adiabatic" else None,
+            alpha=alpha if cfg.viscosity == "switch" else None, acc_prev=acc_prev,
+            conductivity_speed="projected" if cfg.gravity else "pressure")
         searches = f.searches
+        dudt, alpha_loc = f.dudt, f.alpha_loc
         rho, h = f.rho, f.h
         acc = acc + f.acc
         vsig = f.vsig
@@ -174,7 +196,7 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
                                             coarse_perm=coarse)
         acc = acc + acc_g
     return Derivs(acc, acc_g, phi, h, rho, vsig, Problems(g_bad, nb_bad, h_bad, spill_bad),
-                  neighbours if cfg.hydro else None, searches)
+                  neighbours if cfg.hydro else None, searches, dudt, alpha_loc)
 
 
 def _next_dt(d: Derivs, cfg: RunConfig):
@@ -185,11 +207,15 @@ def _next_dt(d: Derivs, cfg: RunConfig):
     return dt_force
 
 
-def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool):
+def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool, u=None):
     mtot = jnp.sum(m)
     zero = jnp.zeros((), x.dtype)
-    e_therm = (jnp.sum(m * params.K * d.rho ** (params.gamma - 1.0)) / (params.gamma - 1.0)
-               if hydro else zero)
+    if u is not None:  # the energy equation: sum m u
+        e_therm = jnp.sum(m * u)
+    elif hydro:
+        e_therm = jnp.sum(m * params.K * d.rho ** (params.gamma - 1.0)) / (params.gamma - 1.0)
+    else:
+        e_therm = zero
     return dict(t=t, dt=dt, com=m @ x / mtot, com_velocity=m @ v / mtot, momentum=m @ v,
                 angular_momentum=jnp.sum(m[:, None] * jnp.cross(x, v), axis=0),
                 net_force=m @ d.acc, net_force_gravity=m @ d.acc_gravity,
@@ -200,28 +226,61 @@ def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool):
                 neighbour_searches=d.searches)
 
 
+def _sound_speed(u, h, m, params: sph.SPHParams):
+    """Per-particle sound speed of a state: from u (energy equation) or, barotropic, from the
+    density m (h_fact / h)^3 that h was solved with (eq. 40)."""
+    if u is not None:
+        return sph.adiabatic_sound_speed(u, params.gamma)
+    return sph.sound_speed(m * (params.h_fact / h) ** 3, params)
+
+
+def _thermo_start(n: int, dtype, cfg: RunConfig, u, params_alpha_min=0.0):
+    """(u, dudt, alpha, alpha_loc) of an unstarted state: u as given (adiabatic), alpha =
+    alpha_min (PHANTOM starts the switch from 0 and raises it after the first evaluation)."""
+    if cfg.energy == "adiabatic":
+        if u is None:
+            raise ValueError("an adiabatic run needs the initial internal energies u")
+        u = jnp.broadcast_to(jnp.asarray(u, dtype), (n,))
+        dudt = jnp.zeros((n,), dtype)
+    else:
+        u = dudt = None
+    if cfg.viscosity == "switch":
+        alpha = jnp.broadcast_to(jnp.asarray(params_alpha_min, dtype), (n,))
+        alpha_loc = jnp.zeros((n,), dtype)
+    else:
+        alpha = alpha_loc = None
+    return u, dudt, alpha, alpha_loc
+
+
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def initial_state(x, v, m, h, theta, params, cfg: RunConfig):
-    """Forces at t = 0 and the first step: (State, diagnostics of t = 0, Problems)."""
-    d = derivatives(x, v, m, h, theta, params, cfg)
+def initial_state(x, v, m, h, theta, params, cfg: RunConfig, u=None):
+    """Forces at t = 0 and the first step: (State, diagnostics of t = 0, Problems). ``u``
+    (N,): the internal energies of an adiabatic run."""
+    u, _, alpha, _ = _thermo_start(x.shape[0], x.dtype, cfg, u, params.alpha_min)
+    d = derivatives(x, v, m, h, theta, params, cfg, u=u, alpha=alpha)
     dt = _next_dt(d, cfg)
     t0 = jnp.zeros((), x.dtype)
-    return State(t0, x, v, d.h, d.acc, dt, d.neighbours), _diagnostics(t0, dt, x, v, m, d, params,
-                                                         cfg.hydro), d.problems
+    if alpha is not None:
+        alpha = jnp.maximum(alpha, d.alpha_loc)
+    state = State(t0, x, v, d.h, d.acc, dt, d.neighbours, u, d.dudt, alpha, d.alpha_loc)
+    return state, _diagnostics(t0, dt, x, v, m, d, params, cfg.hydro, u), d.problems
 
 
-def unstarted_state(x, v, h, cfg: RunConfig) -> State:
+def unstarted_state(x, v, h, cfg: RunConfig, u=None, alpha_min=0.0) -> State:
     """The state at t = 0 before any force is known: positions x (N, 3), velocities v (N, 3),
     h (N,) the smoothing-length guess (or the softening), acc = 0, dt = 0 and an empty
-    neighbour cache (hydro). :func:`run_chunk` with ``start=True`` turns it into
-    :func:`initial_state`'s state in its first step, inside the same compiled program as the
-    steps that follow (one program per run configuration instead of two)."""
+    neighbour cache (hydro); u (N,) the internal energies (adiabatic runs) with du/dt = 0, and
+    with the viscosity switch alpha = alpha_min, alpha_loc = 0. :func:`run_chunk` with
+    ``start=True`` turns it into :func:`initial_state`'s state in its first step, inside the
+    same compiled program as the steps that follow (one program per run configuration
+    instead of two)."""
     x = jnp.asarray(x)
     dtype = x.dtype
     neighbours = (sph.empty_neighbour_cache(x.shape[0], cfg.leaf_size, cfg.neighbour_capacity,
                                             dtype) if cfg.hydro else None)
+    thermo = _thermo_start(x.shape[0], dtype, cfg, u, alpha_min)
     return State(jnp.zeros((), dtype), x, jnp.asarray(v, dtype), jnp.asarray(h, dtype),
-                 jnp.zeros_like(x), jnp.zeros((), dtype), neighbours)
+                 jnp.zeros_like(x), jnp.zeros((), dtype), neighbours, *thermo)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "steps"))
@@ -232,6 +291,12 @@ def run_chunk(state: State, m, theta, params, damping, t_end, start=False, *, cf
     the first step is the start of the run instead: from :func:`unstarted_state`, the forces,
     h and first dt at t (dt = 0: nothing moves), its diagnostics row that of t = 0 (with dt
     the first step's, as :func:`initial_state`'s).
+
+    The energy equation's u goes with the velocities (PHANTOM's step_leapfrog): u_1/2 = u +
+    dt/2 du/dt, u_pred = u_1/2 + dt/2 du/dt into the evaluation, u' = u_1/2 + dt/2 du'/dt. The
+    switch's alpha is stepped before the evaluation from the last evaluation's alpha_loc
+    (:func:`fmmjax.sph.switch_alpha_update`; at the start alpha = max(alpha, alpha_loc) after
+    it, as PHANTOM's initial.F90), and alpha_loc uses the previous step's accelerations.
     Returns (final State, per-step diagnostics (steps, ...), Problems of any active step)."""
 
     def step(carry, i):
@@ -244,11 +309,23 @@ def run_chunk(state: State, m, theta, params, damping, t_end, start=False, *, cf
             v_half = st.v + 0.5 * dt * st.acc
             x_new = st.x + dt * v_half
             v_pred = v_half + 0.5 * dt * st.acc
-            d = derivatives(x_new, v_pred, m, st.h, theta, params, cfg, st.neighbours)
+            u_half = u_pred = alpha = None
+            if st.u is not None:
+                u_half = st.u + 0.5 * dt * st.dudt
+                u_pred = u_half + 0.5 * dt * st.dudt
+            if st.alpha is not None:
+                alpha = sph.switch_alpha_update(st.alpha, st.alpha_loc,
+                                                _sound_speed(st.u, st.h, m, params), st.h, dt)
+            d = derivatives(x_new, v_pred, m, st.h, theta, params, cfg, st.neighbours,
+                            u=u_pred, alpha=alpha, acc_prev=st.acc)
             v_new = (v_half + 0.5 * dt * d.acc) * jnp.exp(-damping * dt)
-            new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg), d.neighbours)
+            u_new = None if st.u is None else u_half + 0.5 * dt * d.dudt
+            if alpha is not None:
+                alpha = jnp.where(starting, jnp.maximum(alpha, d.alpha_loc), alpha)
+            new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg), d.neighbours,
+                        u_new, d.dudt, alpha, d.alpha_loc)
             diag = _diagnostics(new.t, jnp.where(starting, new.dt, dt), new.x, new.v, m, d,
-                                params, cfg.hydro)
+                                params, cfg.hydro, u_new)
             return new, diag, d.problems
 
         shapes = jax.eval_shape(advance, st)
@@ -342,14 +419,46 @@ def learned_config(cfg: RunConfig, n: int) -> RunConfig:
 
 def run_config(*, hydro: bool, gravity: bool, walk: str = "mutual", kernel: str = "symmetric",
                order: int = 3, leaf_size: int = 10, mac: str = "source",
-               c_cour: float = C_COUR, c_force: float = C_FORCE) -> RunConfig:
+               c_cour: float = C_COUR, c_force: float = C_FORCE, energy: str = "barotropic",
+               viscosity: str = "constant") -> RunConfig:
     """The starting :class:`RunConfig` of a run (default capacities for the walk)."""
     return RunConfig(hydro=hydro, gravity=gravity, walk=walk, kernel=get_kernel(kernel, order),
                      leaf_size=leaf_size, mac=mac, gravity_capacity=DEFAULT_CAPACITY[walk],
-                     c_cour=float(c_cour), c_force=float(c_force))
+                     c_cour=float(c_cour), c_force=float(c_force), energy=energy,
+                     viscosity=viscosity)
 
 
-def _check_run(scenes, t_end, theta, c_cour, c_force, options) -> None:
+def _check_physics(scenes, energy: str, viscosity: str) -> None:
+    """The energy equation and viscosity options: known names, and SPH scenes for either."""
+    if energy not in ENERGY_EQUATIONS:
+        raise ValueError(f"energy must be one of {ENERGY_EQUATIONS}, got {energy!r}")
+    if viscosity not in VISCOSITIES:
+        raise ValueError(f"viscosity must be one of {VISCOSITIES}, got {viscosity!r}")
+    for s in scenes:
+        if (energy, viscosity) != ("barotropic", "constant") and not s.hydro:
+            raise ValueError(f"energy={energy!r} / viscosity={viscosity!r} need an SPH scene; "
+                             f"{s.name!r} has hydro=False")
+        if s.u is not None and energy != "adiabatic":
+            raise ValueError(f"scene {s.name!r} has internal energies u, which only the "
+                             "energy equation uses: pass energy='adiabatic'")
+
+
+def initial_energies(scene: Scene, dtype=jnp.float64):
+    """The internal energies u (N,) an adiabatic run of ``scene`` starts from: the scene's own
+    ``u``, or (a barotropic scene, e.g. a polytrope) u = K rho^(gamma - 1) / (gamma - 1) with
+    rho the SPH density of the initial positions (:func:`fmmjax.sph.density` from the scene's
+    h): then (gamma - 1) rho u = K rho^gamma, so the first forces are the barotropic run's."""
+    if scene.u is not None:
+        return jnp.asarray(scene.u, dtype)
+    params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
+    rho, _, _ = sph.density(jnp.asarray(scene.positions, dtype),
+                            jnp.asarray(scene.masses, dtype), jnp.asarray(scene.h, dtype),
+                            h_fact=float(scene.params.h_fact))
+    return sph.entropy_energy(rho, params)
+
+
+def _check_run(scenes, t_end, theta, c_cour, c_force, options, energy="barotropic",
+               viscosity="constant") -> None:
     """Every check of a run, before any array is made."""
     check_t_end(t_end)
     for s in scenes:
@@ -357,14 +466,17 @@ def _check_run(scenes, t_end, theta, c_cour, c_force, options) -> None:
         if s.h is None:
             raise ValueError(f"scene {s.name!r} needs h (smoothing or softening lengths) for "
                              "the time step")
+    _check_physics(scenes, energy, viscosity)
     check_theta(theta)
     check_step_factors(c_cour, c_force)
     check_options(**options)
 
 
 def _state_arrays(state: State) -> dict:
-    """The State as flat named arrays (the neighbour cache's fields as neighbours_<field>)."""
-    out = {f: np.asarray(getattr(state, f)) for f in State._fields if f != "neighbours"}
+    """The State as flat named arrays (the neighbour cache's fields as neighbours_<field>;
+    the optional fields only where set)."""
+    out = {f: np.asarray(getattr(state, f)) for f in State._fields
+           if f != "neighbours" and getattr(state, f) is not None}
     if state.neighbours is not None:
         out.update({f"neighbours_{f}": np.asarray(getattr(state.neighbours, f))
                     for f in sph.NeighbourCache._fields})
@@ -377,8 +489,13 @@ def _state_from_arrays(get, has) -> State:
     if has("neighbours_perm"):
         cache = sph.NeighbourCache(*(jnp.asarray(get(f"neighbours_{f}"))
                                      for f in sph.NeighbourCache._fields))
-    return State(*(jnp.asarray(get(f)) for f in State._fields if f != "neighbours"),
-                 neighbours=cache)
+    optional = {f: jnp.asarray(get(f)) if has(f) else None for f in OPTIONAL_STATE_FIELDS}
+    return State(*(jnp.asarray(get(f)) for f in State._fields
+                   if f != "neighbours" and f not in OPTIONAL_STATE_FIELDS),
+                 neighbours=cache, **optional)
+
+
+OPTIONAL_STATE_FIELDS = ("u", "dudt", "alpha", "alpha_loc")
 
 
 def run_identity(label: str, start_cfg: RunConfig, thetas, arrays, save_times=()) -> dict:
@@ -564,9 +681,15 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
              steps_per_chunk: int = 64, max_chunks: int | None = None, progress: bool = True,
              checkpoint: str | os.PathLike | None = None, c_cour: float = C_COUR,
              c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
-             save_times=None, dumps=None):
+             save_times=None, dumps=None, energy: str = "barotropic",
+             viscosity: str = "constant"):
     """Integrate ``scene`` to ``t_end``: returns (final State, diagnostics dict of per-step
     numpy arrays named as :data:`DIAGNOSTIC_NAMES`, row 0 = t = 0).
+
+    ``energy``: "barotropic" (P = K rho^gamma) or "adiabatic" (PHANTOM's energy equation, P =
+    (gamma - 1) rho u, u from the scene or :func:`initial_energies`); ``viscosity``:
+    "constant" (alpha = params.alpha_av) or "switch" (PHANTOM's Cullen & Dehnen alpha per
+    particle between params.alpha_min and alpha_max).
 
     The run goes in chunks of ``steps_per_chunk`` steps (one compiled scan); a chunk whose lists
     overflowed or whose h outgrew its neighbour search is redone from its start with more room
@@ -587,11 +710,13 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     for its dumps, so a run with save times differs from one without at round-off level of the
     integrator's step choice (save_times are part of a checkpoint's identity)."""
     _check_run([scene], t_end, theta, c_cour, c_force,
-               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order))
+               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order),
+               energy, viscosity)
     save_times, writers = _save_plan(save_times, dumps, t_end, [scene], "simulate")
     start_cfg = run_config(hydro=scene.hydro, gravity=scene.gravity, walk=walk, kernel=kernel,
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
-                           c_force=c_force)
+                           c_force=c_force, energy=energy, viscosity=viscosity)
+    u0 = initial_energies(scene, dtype) if energy == "adiabatic" else None
     m = jnp.asarray(scene.masses, dtype)
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
     theta = jnp.asarray(theta, dtype)
@@ -601,14 +726,14 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     h0 = jnp.asarray(scene.h, dtype)
     state, diags = _drive(
         "simulate", scene.name, scene.n, 1, start_cfg, t_end,
-        lambda c: unstarted_state(x0, v0, h0, c),
+        lambda c: unstarted_state(x0, v0, h0, c, u0, params.alpha_min),
         lambda c, st, t_stop, start: run_chunk(st, m, theta, params, damping,
                                                jnp.asarray(t_stop, dtype), jnp.asarray(start),
                                                cfg=c, steps=steps_per_chunk),
         batched=False, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
         on_problem=on_problem, save_times=save_times, writers=writers,
-        identity=run_identity("simulate", start_cfg, theta, (x0, v0, m, h0, params, damping),
-                              save_times))
+        identity=run_identity("simulate", start_cfg, theta,
+                              (x0, v0, m, h0, params, damping, u0), save_times))
     return state, diags[0]
 
 
@@ -677,9 +802,16 @@ def _build_batched_programs(cfg: RunConfig, steps: int, mesh):
     return jax.jit(chunk)
 
 
-def batched_unstarted_state(x, v, h, cfg: RunConfig) -> State:
-    """:func:`unstarted_state` of each member, stacked: x, v (B, N, 3), h (B, N)."""
-    return jax.vmap(lambda xi, vi, hi: unstarted_state(xi, vi, hi, cfg))(x, v, h)
+def batched_unstarted_state(x, v, h, cfg: RunConfig, u=None, alpha_min=None) -> State:
+    """:func:`unstarted_state` of each member, stacked: x, v (B, N, 3), h (B, N), u (B, N) or
+    None, alpha_min (B,) or None (0)."""
+    b = x.shape[0]
+    alpha_min = jnp.zeros((b,), x.dtype) if alpha_min is None else alpha_min
+    if u is None:
+        return jax.vmap(lambda xi, vi, hi, ai: unstarted_state(xi, vi, hi, cfg, None, ai))(
+            x, v, h, alpha_min)
+    return jax.vmap(lambda xi, vi, hi, ui, ai: unstarted_state(xi, vi, hi, cfg, ui, ai))(
+        x, v, h, u, alpha_min)
 
 
 def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
@@ -688,7 +820,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                    progress: bool = True, checkpoint: str | os.PathLike | None = None,
                    max_chunks: int | None = None, c_cour: float = C_COUR,
                    c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
-                   save_times=None, dumps=None):
+                   save_times=None, dumps=None, energy: str = "barotropic",
+                   viscosity: str = "constant"):
     """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
     jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
     pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
@@ -698,15 +831,17 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     Every member has its own global dt; the chunk loop runs until every member reached t_end
     (a member that has arrived takes dt = 0 steps, which change nothing and are dropped). If
     any member overflows a list or outgrows its search radius, the chunk is redone for all with
-    more room. ``checkpoint``, ``on_problem``, the step factors and ``save_times`` as in
-    :func:`simulate`; ``dumps`` is then one path prefix or writer per scene.
+    more room. ``checkpoint``, ``on_problem``, the step factors, ``save_times``, ``energy``
+    and ``viscosity`` as in :func:`simulate`; ``dumps`` is then one path prefix or writer per
+    scene.
     Returns (final States stacked (B, ...), list of B diagnostics dicts as from
     :func:`simulate`)."""
     scenes = list(scenes)
     if not scenes:
         raise ValueError("simulate_batch needs at least one scene")
     _check_run(scenes, t_end, theta, c_cour, c_force,
-               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order))
+               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order),
+               energy, viscosity)
     save_times, writers = _save_plan(save_times, dumps, t_end, scenes, "simulate_batch")
     first = scenes[0]
     for s in scenes:
@@ -720,18 +855,20 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     members = scenes + [scenes[-1]] * (b_pad - b)
     thetas = np.concatenate([thetas, np.full(b_pad - b, thetas[-1])])
     x0, v0, m, h0, params, damping = stack_scenes(members, dtype)
+    u0 = (jnp.stack([initial_energies(s, dtype) for s in members]) if energy == "adiabatic"
+          else None)
     theta_arr = jnp.asarray(thetas, dtype)
     sharded = mesh is not None and mesh.size > 1
     if sharded:
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-        x0, v0, m, h0, params, damping, theta_arr = jax.device_put(
-            (x0, v0, m, h0, params, damping, theta_arr), sharding)
+        x0, v0, m, h0, params, damping, theta_arr, u0 = jax.device_put(
+            (x0, v0, m, h0, params, damping, theta_arr, u0), sharding)
     start_cfg = run_config(hydro=first.hydro, gravity=first.gravity, walk=walk, kernel=kernel,
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
-                           c_force=c_force)
+                           c_force=c_force, energy=energy, viscosity=viscosity)
 
     def start_state(cfg):
-        state = batched_unstarted_state(x0, v0, h0, cfg)
+        state = batched_unstarted_state(x0, v0, h0, cfg, u0, params.alpha_min)
         return jax.device_put(state, sharding) if sharded else state
 
     def check_state(state):
@@ -747,8 +884,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
         batched=True, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
         on_problem=on_problem, check_state=check_state, save_times=save_times, writers=writers,
         identity=run_identity("simulate_batch", start_cfg, thetas[:b],
-                              (x0[:b], v0[:b], m[:b], h0[:b], params, damping[:b]),
-                              save_times))
+                              (x0[:b], v0[:b], m[:b], h0[:b], params, damping[:b],
+                               None if u0 is None else u0[:b]), save_times))
     state = jax.tree.map(lambda a: a[:b], state)
     return state, diags
 

@@ -51,6 +51,7 @@ class Scene:
     params: SPHParams = SPHParams()
     damping: float = 0.0
     meta: dict = dataclasses.field(default_factory=dict)
+    u: np.ndarray | None = None  # specific internal energies (N,) for the energy equation
 
     @property
     def n(self) -> int:

@@ -129,12 +129,15 @@ def check_options(*, leaf_size=None, walk=None, mac=None, kernel=None, order=Non
 
 
 def check_sph_params(params) -> None:
-    """SPH parameters: K >= 0, gamma >= 1, alpha_av >= 0, beta_av >= 0, h_fact > 0, all
-    finite (checked where concrete). Raises ValueError naming the field."""
+    """SPH parameters: K >= 0, gamma >= 1, alpha_av >= 0, beta_av >= 0, h_fact > 0,
+    alpha_min >= 0, alpha_max >= 0, alpha_u >= 0, all finite, and alpha_min <= alpha_max
+    (checked where concrete). Raises ValueError naming the field."""
     rules = {"K": lambda v: v >= 0, "gamma": lambda v: v >= 1, "alpha_av": lambda v: v >= 0,
-             "beta_av": lambda v: v >= 0, "h_fact": lambda v: v > 0}
+             "beta_av": lambda v: v >= 0, "h_fact": lambda v: v > 0,
+             "alpha_min": lambda v: v >= 0, "alpha_max": lambda v: v >= 0,
+             "alpha_u": lambda v: v >= 0}
     text = {"K": ">= 0", "gamma": ">= 1", "alpha_av": ">= 0", "beta_av": ">= 0",
-            "h_fact": "> 0"}
+            "h_fact": "> 0", "alpha_min": ">= 0", "alpha_max": ">= 0", "alpha_u": ">= 0"}
     for name, rule in rules.items():
         value = getattr(params, name)
         if not _concrete(value):
@@ -142,6 +145,9 @@ def check_sph_params(params) -> None:
         v = np.asarray(value)
         if v.shape != () or not np.isfinite(v) or not rule(float(v)):
             raise ValueError(f"params.{name} must be a finite scalar {text[name]}, got {value!r}")
+    lo, hi = params.alpha_min, params.alpha_max
+    if _concrete(lo) and _concrete(hi) and float(np.asarray(lo)) > float(np.asarray(hi)):
+        raise ValueError(f"params.alpha_min ({lo}) must not exceed params.alpha_max ({hi})")
 
 
 def _check_per_particle(x, n, name, positive=False, vector=False):
@@ -204,6 +210,16 @@ def check_scene(scene) -> None:
         if not float(scene.params.gamma) > 1.0:
             raise ValueError(f"params.gamma must be > 1 for a run (the thermal energy divides "
                              f"by gamma - 1), got {scene.params.gamma}")
+    u = getattr(scene, "u", None)
+    if u is not None:
+        u = np.asarray(u)
+        if u.shape != m.shape:
+            raise ValueError(f"u must have shape {m.shape} (one internal energy per particle), "
+                             f"got {u.shape}")
+        if not np.issubdtype(u.dtype, np.floating) or not np.all(np.isfinite(u)) or np.any(u < 0):
+            raise ValueError("u must be a finite floating-point array >= 0")
+        if not scene.hydro:
+            raise ValueError("u (internal energies) needs an SPH scene (hydro=True)")
 
 
 def check_theta(theta) -> None:
