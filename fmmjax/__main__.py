@@ -5,6 +5,7 @@
   pairs                 the pair results of sections 3-4 as tables
   stability             the stability suite's report table
   compare A.ev B.ev ... PHANTOM's and fmmjax's .ev files on one figure (drift, |P|, |L|, dE/E)
+  sedov                 the Sedov-Taylor blast test of the energy equation and viscosity switch
   bench NAME            a benchmark table; NAME in gravity, stages, momentum, step, batch,
                         derivatives
 """
@@ -14,7 +15,8 @@ import importlib
 import sys
 
 COMMANDS = {"drift": "fmmjax.lab.drift_report", "pairs": "fmmjax.lab.pair_report",
-            "stability": "fmmjax.lab.stability", "compare": "fmmjax.lab.compare"}
+            "stability": "fmmjax.lab.stability", "compare": "fmmjax.lab.compare",
+            "sedov": "fmmjax.lab.sedov"}
 BENCHMARKS = {name: f"fmmjax.bench.{name}"
               for name in ("gravity", "stages", "momentum", "step", "batch", "derivatives")}
 

@@ -31,7 +31,8 @@ import numpy as np
 from .sph import H_FACT, SPHParams
 
 __all__ = ["Scene", "U_TIME_S", "LATTICES", "lane_emden", "polytrope", "neutron_star", "white_dwarf",
-           "plummer", "uniform_ball_pairs", "plummer_positions", "polytrope_n1_positions"]
+           "plummer", "uniform_ball_pairs", "plummer_positions", "polytrope_n1_positions",
+           "sedov_blast", "SEDOV_XI"]
 
 U_TIME_S = 2.745e-6  # seconds per code time unit for u_dist = 1 km, u_mass = 1 M_sun (eq. 1)
 LATTICES = ("random", "closepacked")  # the initial particle placements of :func:`polytrope`
@@ -248,3 +249,41 @@ def plummer(n_particles: int, *, seed: int = 0, cut: float = 30.0, virial: bool 
     vel -= vel.mean(0)
     m = np.full(n_particles, 1.0 / n_particles)
     return Scene("plummer", pos, vel, m, None, hydro=False)
+
+
+# Sedov-Taylor blast wave (Sedov 1959; Kamm & Timmes 2007): R_s(t) = XI (E t^2 / rho_0)^(1/5)
+SEDOV_XI = {5.0 / 3.0: 1.15167}
+
+
+def sedov_blast(n_particles: int, *, energy: float = 1.0, radius: float = 1.0,
+                rho0: float = 1.0, gamma: float = 5.0 / 3.0, ambient_pressure: float = 1e-6,
+                blast_h: float = 2.0) -> Scene:
+    """A Sedov-Taylor blast in a uniform, cold, self-gravity-free sphere: PHANTOM's
+    close-packed lattice (:func:`fmmjax.phantom_lattice.closepacked_sphere`) of about
+    ``n_particles`` in radius ``radius`` with density ``rho0``, at rest, ideal gas of ``gamma``
+    at pressure ``ambient_pressure``, and ``energy`` added as internal energy to the particles
+    within 2 h_b of the centre, weighted by the kernel W(r, h_b) (h_b = ``blast_h`` lattice
+    smoothing lengths; u_i = E W_i / sum_j m_j W_j). For an adiabatic run (``energy=
+    "adiabatic"``, hydro only): the shock radius follows R_s = xi_0 (E t^2 / rho0)^(1/5)
+    (:data:`SEDOV_XI`: xi_0 = 1.15167 for gamma = 5/3) while the ambient pressure stays
+    negligible and R_s well inside the sphere. meta holds energy, rho0, radius, gamma and
+    xi_0 (where tabulated)."""
+    from .phantom_lattice import closepacked_sphere
+    from .sph import kernel_w
+
+    pos, delta = closepacked_sphere(n_particles, radius)
+    n = len(pos)
+    m = np.full(n, rho0 * 4.0 / 3.0 * np.pi * radius**3 / n)
+    # a close-packed lattice of spacing delta holds sqrt(2) / delta^3 particles per volume
+    h = np.full(n, H_FACT * (delta**3 / np.sqrt(2.0)) ** (1 / 3))
+    u = np.full(n, ambient_pressure / ((gamma - 1.0) * rho0))
+    h_b = blast_h * h[0]
+    w = np.asarray(kernel_w(np.linalg.norm(pos, axis=1) / h_b))
+    u = u + energy * w / np.sum(m * w)
+    meta = dict(energy=energy, rho0=rho0, radius=radius, gamma=gamma,
+                ambient_pressure=ambient_pressure, blast_h=h_b)
+    xi = SEDOV_XI.get(gamma)
+    if xi is not None:
+        meta["xi0"] = xi
+    return Scene("sedov blast", pos, np.zeros_like(pos), m, h, gravity=False,
+                 params=SPHParams(K=0.0, gamma=float(gamma)), meta=meta, u=u)

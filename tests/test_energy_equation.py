@@ -3,6 +3,7 @@ force and the identities they must satisfy: the hydro exchanges kinetic and ther
 without creating any (sum_i m_i (v_i . a_i + du_i/dt) = 0 at round-off), the exact linear
 gradient reproduces a linear field, and the switch reads compression, not rotation."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -110,17 +111,22 @@ def test_exact_linear_gradient_reproduces_linear_fields(blob):
     acc = pos @ grad_a.T
     n = len(pos)
     rho, h, _ = sph.density(pos, m, h0)
-    tree, lists = sph.neighbour_lists(jnp.asarray(pos), jnp.asarray(m), 1.2 * h, leaf_size=10,
-                                      capacity=DEFAULT_NEIGHBOUR_CAPACITY)
-    perm = tree.perm
 
-    def slots(a, fill=0.0):
-        return sph.permute_to_slots(jnp.asarray(a), perm, fill)
+    @jax.jit
+    def gradients(pos, vel, acc, m, rho, h):
+        tree, lists = sph.neighbour_lists(pos, m, 1.2 * h, leaf_size=10,
+                                          capacity=DEFAULT_NEIGHBOUR_CAPACITY)
+        perm = tree.perm
 
-    gv, ga = sph.velocity_gradients(slots(pos), slots(vel), slots(acc), slots(m), tree.valid,
-                                    slots(rho, 1.0), slots(h, 1.0), lists)
-    gv = np.asarray(sph.permute_from_slots(gv, perm, n))
-    ga = np.asarray(sph.permute_from_slots(ga, perm, n))
+        def slots(a, fill=0.0):
+            return sph.permute_to_slots(a, perm, fill)
+
+        gv, ga = sph.velocity_gradients(slots(pos), slots(vel), slots(acc), slots(m),
+                                        tree.valid, slots(rho, 1.0), slots(h, 1.0), lists)
+        return sph.permute_from_slots(gv, perm, n), sph.permute_from_slots(ga, perm, n)
+
+    gv, ga = (np.asarray(g) for g in gradients(*(jnp.asarray(a) for a in
+                                                 (pos, vel, acc, m, rho, h))))
     # every particle, edges included: the correction matrix makes the estimate exact
     assert np.max(np.abs(gv - grad_v)) < 1e-10
     assert np.max(np.abs(ga - grad_a)) < 1e-10
@@ -144,3 +150,103 @@ def test_switch_reads_compression_not_rotation():
     dt, tau = 0.05, 0.1 / (0.1 * 1.0)
     down = sph.switch_alpha_update(np.array([0.9]), np.array([0.1]), c, h, dt)
     np.testing.assert_allclose(down, [(0.9 + dt * 0.1 / tau) / (1 + dt / tau)])
+
+
+# ---- the energy equation and the switch in the time loop -------------------------------------
+
+N_STAR = 400
+T_SHORT = 12.0
+
+
+@pytest.fixture(scope="module")
+def adiabatic_run():
+    from fmmjax import integrator, scenes
+    star = scenes.neutron_star(N_STAR)
+    return star, integrator.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8,
+                                     progress=False, energy="adiabatic", viscosity="switch")
+
+
+def test_adiabatic_start_is_the_barotropic_start_and_momentum_stays_at_round_off(adiabatic_run):
+    """u from the entropy K at the first density: the t = 0 row equals the barotropic run's
+    (same forces, same thermal energy); the mutual walk keeps sum m v at round-off with the
+    energy equation and the switch."""
+    import jax.numpy as jnp
+
+    from fmmjax import integrator
+    star, (state, diag) = adiabatic_run
+    baro = integrator.run_config(hydro=True, gravity=True)
+    adia = integrator.run_config(hydro=True, gravity=True, energy="adiabatic",
+                                 viscosity="switch")
+    args = [jnp.asarray(a) for a in (star.positions, star.velocities, star.masses, star.h)]
+    params = star.params._replace(**{k: float(v) for k, v in star.params._asdict().items()})
+    s_b, d_b, _ = integrator.initial_state(*args, 0.5, params, baro)
+    u0 = integrator.initial_energies(star)
+    s_a, d_a, _ = integrator.initial_state(*args, 0.5, params, adia, u0)
+    np.testing.assert_allclose(s_a.acc, s_b.acc, rtol=1e-10, atol=1e-12 * float(
+        jnp.max(jnp.abs(s_b.acc))))
+    np.testing.assert_allclose(float(d_a["e_therm"]), float(d_b["e_therm"]), rtol=1e-12)
+    np.testing.assert_allclose(diag["e_therm"][0], float(d_b["e_therm"]), rtol=1e-12)
+    # the switch: alpha in [alpha_min, alpha_max], and raised somewhere by the collapse
+    alpha = np.asarray(state.alpha)
+    assert alpha.min() >= 0.0 and alpha.max() <= 1.0 and alpha.max() > 0.0
+    p = np.linalg.norm(diag["momentum"], axis=1)
+    scale = np.sum(star.masses * np.linalg.norm(np.asarray(state.v), axis=1))
+    assert p.max() < 1e-13 * scale
+    # e_therm is sum m u of the state's u
+    np.testing.assert_allclose(diag["e_therm"][-1], float(np.sum(star.masses
+                                                                  * np.asarray(state.u))),
+                               rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_adiabatic_checkpoint_resume_gives_the_same_run(adiabatic_run, tmp_path):
+    from fmmjax import integrator
+    star, (state, diag) = adiabatic_run
+    path = tmp_path / "run.npz"
+    kw = dict(theta=0.5, steps_per_chunk=8, progress=False, energy="adiabatic",
+              viscosity="switch", checkpoint=path)
+    integrator.simulate(star, T_SHORT, max_chunks=1, **kw)
+    state2, diag2 = integrator.simulate(star, T_SHORT, **kw)
+    for k in ("e_therm", "e_kin", "com", "dt"):
+        np.testing.assert_array_equal(diag2[k], diag[k])
+    for f in ("x", "u", "alpha", "alpha_loc", "dudt"):
+        np.testing.assert_array_equal(np.asarray(getattr(state2, f)),
+                                      np.asarray(getattr(state, f)))
+    # a barotropic run of the same scene does not resume the adiabatic checkpoint
+    with pytest.raises(ValueError, match="another run"):
+        integrator.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
+                            checkpoint=path)
+
+
+def test_sedov_blast_shock_radius_and_energy():
+    """The Sedov-Taylor blast (hydro only, adiabatic, switch): the shock at the analytic
+    R_s = xi_0 (E t^2 / rho_0)^(1/5) = 0.6 R within two radial bins (measured 0.6125 at
+    N = 4093), E_kin + E_therm conserved to the leapfrog's error (measured 9e-4), momentum at
+    round-off, the medium ahead of the shock undisturbed."""
+    from fmmjax.lab.sedov import sedov_run
+    row = sedov_run(4000, "switch")
+    assert abs(row["r_measured"] - row["r_analytic"]) <= 0.05
+    assert row["peak"] > 1.2
+    assert row["energy_error"] < 2e-3
+    assert row["momentum"] < 1e-13
+
+
+def test_bad_physics_options_raise_before_any_work():
+    from fmmjax import integrator, scenes
+    star = scenes.neutron_star(50)
+    with pytest.raises(ValueError, match="energy must be one of"):
+        integrator.simulate(star, 1.0, energy="isothermal", progress=False)
+    with pytest.raises(ValueError, match="viscosity must be one of"):
+        integrator.simulate(star, 1.0, viscosity="morris", progress=False)
+    with pytest.raises(ValueError, match="need an SPH scene"):
+        integrator.simulate(scenes.plummer(50).replace(h=np.full(50, 0.1)), 1.0,
+                            energy="adiabatic", progress=False)
+    blast = scenes.sedov_blast(200)
+    with pytest.raises(ValueError, match="only the energy equation uses"):
+        integrator.simulate(blast, 1.0, progress=False)
+    with pytest.raises(ValueError, match="u must be a finite"):
+        integrator.simulate(blast.replace(u=-blast.u), 1.0, energy="adiabatic",
+                            progress=False)
+    with pytest.raises(ValueError, match="alpha_min"):
+        integrator.simulate(star.replace(params=star.params._replace(alpha_min=2.0)), 1.0,
+                            viscosity="switch", progress=False)

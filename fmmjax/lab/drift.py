@@ -46,7 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import scenes as scene_lib
-from ..integrator import C_COUR, C_FORCE, DIAGNOSTIC_NAMES, relax, simulate_batch
+from ..integrator import (C_COUR, C_FORCE, DIAGNOSTIC_NAMES, ENERGY_EQUATIONS, VISCOSITIES,
+                          relax, simulate_batch)
 from ..validation import check_options, check_step_factors, check_t_end, check_theta
 
 __all__ = ["RunGroup", "run_group", "load", "load_runs", "read_group", "group_runs",
@@ -139,8 +140,11 @@ class RunGroup:
     (:func:`fmmjax.integrator.relax`) of each realisation before the run; lattice: "random"
     (the scene's seeded points) or "closepacked" (PHANTOM's setup,
     :func:`fmmjax.scenes.polytrope`: about n particles, the fewest not below n that the
-    lattice gives -- the files record the real count; one realisation). Every field is
-    checked here (ValueError), before any work."""
+    lattice gives -- the files record the real count; one realisation); energy: "barotropic"
+    (P = K rho^gamma) or "adiabatic" (PHANTOM's energy equation, u from the entropy K at the
+    first density); viscosity: "constant" (alpha_av) or "switch" (PHANTOM's Cullen & Dehnen
+    alpha per particle) -- :func:`fmmjax.integrator.simulate`. Every field is checked here
+    (ValueError), before any work."""
 
     n: int
     t_end: float
@@ -156,6 +160,8 @@ class RunGroup:
     c_force: float = C_FORCE
     t_relax: float = 0.0
     lattice: str = "random"
+    energy: str = "barotropic"
+    viscosity: str = "constant"
 
     def __post_init__(self):
         _int_tuple(self.n, "n", 2)
@@ -164,6 +170,11 @@ class RunGroup:
         if self.lattice not in scene_lib.LATTICES:
             raise ValueError(f"lattice must be one of {scene_lib.LATTICES}, got "
                              f"{self.lattice!r}")
+        if self.energy not in ENERGY_EQUATIONS:
+            raise ValueError(f"energy must be one of {ENERGY_EQUATIONS}, got {self.energy!r}")
+        if self.viscosity not in VISCOSITIES:
+            raise ValueError(f"viscosity must be one of {VISCOSITIES}, got "
+                             f"{self.viscosity!r}")
         check_t_end(self.t_end)
         check_options(leaf_size=self.leaf_size, walk=self.walk, mac=self.mac,
                       kernel=self.kernel, order=self.order)
@@ -200,9 +211,10 @@ class RunGroup:
     @property
     def options(self) -> dict:
         """The fields that differ from their defaults among leaf_size, mac, c_cour, c_force,
-        t_relax and lattice."""
+        t_relax, lattice, energy and viscosity."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                if f.name in ("leaf_size", "mac", "c_cour", "c_force", "t_relax", "lattice")
+                if f.name in ("leaf_size", "mac", "c_cour", "c_force", "t_relax", "lattice",
+                              "energy", "viscosity")
                 and getattr(self, f.name) != f.default}
 
     @property
@@ -215,7 +227,8 @@ class RunGroup:
     def tag(self) -> str:
         """The file name stem: ``<scene>_N<n>_<walk>_<kernel>_th<thetas>_s<seeds>_T<t_end>``,
         then one suffix per non-default option (``_L<leaf_size>``, ``_macpair``,
-        ``_cc<c_cour>``, ``_cf<c_force>``, ``_relax<t_relax>``, ``_closepacked``). Numbers are written with 6
+        ``_cc<c_cour>``, ``_cf<c_force>``, ``_relax<t_relax>``, ``_closepacked``,
+        ``_adiabatic``, ``_switch``). Numbers are written with 6
         significant digits: two configurations can share a tag, which is why the file
         stores, and :func:`run_group` compares, the whole configuration."""
         th = "-".join(f"{t:g}" for t in self.thetas)
@@ -223,7 +236,7 @@ class RunGroup:
         tag = (f"{self.scene}_N{self.n}_{self.walk}_{self.kernel_label}_th{th}_s{sd}"
                f"_T{self.t_end:g}")
         short = dict(leaf_size="L", mac="mac", c_cour="cc", c_force="cf", t_relax="relax",
-                     lattice="")
+                     lattice="", energy="", viscosity="")
         for k, v in self.options.items():
             tag += f"_{short[k]}{v:g}" if isinstance(v, float) else f"_{short[k]}{v}"
         return tag
@@ -536,7 +549,8 @@ def run_group(group: RunGroup, out_dir, *, steps_per_chunk: int = 64, progress: 
                               kernel=group.kernel, order=group.order,
                               leaf_size=group.leaf_size, mac=group.mac, c_cour=group.c_cour,
                               c_force=group.c_force, steps_per_chunk=steps_per_chunk,
-                              mesh=mesh, progress=progress, checkpoint=checkpoint)
+                              mesh=mesh, progress=progress, checkpoint=checkpoint,
+                              energy=group.energy, viscosity=group.viscosity)
     wall = time.perf_counter() - t0
     ds = group_dataset(group, diags, scenes, wall, dtype=dtype, steps_per_chunk=steps_per_chunk,
                        devices=1 if mesh is None else mesh.size)

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..integrator import C_COUR, C_FORCE
+from ..integrator import C_COUR, C_FORCE, ENERGY_EQUATIONS, VISCOSITIES
 from ..scenes import LATTICES, U_TIME_S
 from .drift import (ON_MISMATCH, SCENES, RunFileError, RunGroup, StaleRunFile, displacement,
                     fit_power_law, group_runs, growth_exponents, list_census, load, net_force,
@@ -463,7 +463,7 @@ def _write_csv(path, rows):
 SCAN_DEFAULTS = dict(scene="neutron_star", n=[500], t_end=400.0, walk=["phantom", "mutual"],
                      kernel="stepwise", order=3, theta=None, seeds=[0], leaf_size=10,
                      mac="source", c_cour=C_COUR, c_force=C_FORCE, t_relax=0.0,
-                     lattice="random")
+                     lattice="random", energy="barotropic", viscosity="constant")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -519,6 +519,13 @@ def parser() -> argparse.ArgumentParser:
                            "closepacked (PHANTOM's setup: close-packed lattice stretch-mapped "
                            "to the profile, the fewest particles not below N, e.g. 1000 -> "
                            "1002; one realisation). Default: random")
+    scan.add_argument("--energy", choices=ENERGY_EQUATIONS, default=None,
+                      help="barotropic (P = K rho^gamma) or adiabatic (PHANTOM's energy "
+                           "equation: PdV work, shock heating, artificial conductivity; u from "
+                           "the entropy K at the first density). Default: barotropic")
+    scan.add_argument("--viscosity", choices=VISCOSITIES, default=None,
+                      help="constant (alpha = 1) or switch (PHANTOM's Cullen & Dehnen alpha "
+                           "per particle in [0, 1]). Default: constant")
     p.add_argument("--preset", choices=PRESETS, default=None,
                    help="a fixed set of groups at scale (not with --paper or scan options): "
                         "scale-1e4 = N 1e4 to t 2500 u_time (phantom and mutual at theta 0.5, "
@@ -609,7 +616,8 @@ def main(argv=None) -> int:
                                     opt["order"], opt["theta"], opt["seeds"], opt["scene"],
                                     leaf_size=opt["leaf_size"], mac=opt["mac"],
                                     c_cour=opt["c_cour"], c_force=opt["c_force"],
-                                    t_relax=opt["t_relax"], lattice=opt["lattice"])
+                                    t_relax=opt["t_relax"], lattice=opt["lattice"],
+                                    energy=opt["energy"], viscosity=opt["viscosity"])
     except ValueError as exc:
         p.error(str(exc))
     if args.dry_run:
