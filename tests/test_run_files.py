@@ -191,7 +191,8 @@ def test_run_group_checks_its_input_first():
     for bad in (dict(n=1), dict(seeds=(-1,)), dict(thetas=()), dict(thetas=(1.5,)),
                 dict(t_relax=-1.0), dict(c_cour=0.0), dict(walk="mutual", mac="pair"),
                 dict(scene="sun"), dict(t_end=float("nan")), dict(lattice="cubic"),
-                dict(lattice="closepacked", seeds=(0, 1))):
+                dict(lattice="closepacked", seeds=(0, 1)), dict(energy="isothermal"),
+                dict(viscosity="morris")):
         with pytest.raises(ValueError):
             drift.RunGroup(**dict(dict(n=N, t_end=T_END), **bad))
     with pytest.raises(ValueError, match="on_mismatch"):
@@ -325,3 +326,11 @@ def test_a_closepacked_group_records_the_lattice_and_its_real_particle_count(tmp
     ds = drift.group_dataset(group, diags, [star], 1.0)
     assert int(ds["n"].values[0]) == 1002
     assert drift.RunGroup.from_config(ds.attrs["config"]) == group
+
+
+def test_a_group_with_phantoms_equations_says_so_in_its_tag_and_config():
+    group = drift.RunGroup(n=N, t_end=T_END, energy="adiabatic", viscosity="switch")
+    assert group.tag.endswith("_adiabatic_switch")
+    assert group.options == {"energy": "adiabatic", "viscosity": "switch"}
+    assert drift.RunGroup.from_config(group.config()) == group
+    assert drift.RunGroup(n=N, t_end=T_END).tag != group.tag

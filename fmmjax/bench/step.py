@@ -9,6 +9,12 @@ timed by :func:`fmmjax.bench.timing.time_call`: median of ``repeats`` calls afte
 ``block_until_ready``, compile time separate, seconds; peak resident memory of the process so
 far (``ru_maxrss``, MiB) in each table's title. The star: :func:`fmmjax.scenes.neutron_star`
 (the paper's section 6, eq. 45: n = 1 polytrope, gamma = 2, R = 10 km, M = 1 M_sun), float64.
+
+``--settle S``: time the state after S steps of the run instead of the initial one (the star's
+first steps, from its unrelaxed start, search neighbours at nearly every step; a long run's
+steps are those of a settled state, most of them on kept lists). ``--energy`` and
+``--viscosity``: PHANTOM's energy equation and viscosity switch
+(:func:`fmmjax.integrator.simulate`).
 """
 from __future__ import annotations
 
@@ -23,9 +29,21 @@ from .timing import time_call
 CHUNK_STEPS = 32  # steps of the chunk whose time per step is reported
 
 
-def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repeats=3):
+def _sized(run, cfg):
+    """``run(cfg)`` -> (..., Problems), redone with grown capacities as simulate does."""
+    for _ in range(8):
+        *out, bad = run(cfg)
+        if not any(bad.on_host()):
+            return out, cfg
+        cfg = cfg.grown(bad.on_host())
+    raise RuntimeError("bench step: the lists could not be sized")
+
+
+def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repeats=3,
+               settle=0, energy="barotropic", viscosity="constant"):
     """Rows (stage, run s, compile s) of one SPH step of the neutron star of ``n`` particles,
-    the lists sized first as :func:`fmmjax.simulate` would."""
+    the lists sized first as :func:`fmmjax.simulate` would; with ``settle`` > 0 of the state
+    after that many steps (in chunks of CHUNK_STEPS)."""
     import jax
     import jax.numpy as jnp
 
@@ -34,19 +52,22 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
     from ..kernels import get_kernel
 
     star = scenes.neutron_star(n)
-    cfg = integrator.RunConfig(walk=walk, kernel=get_kernel(kernel, order))
+    cfg = integrator.RunConfig(walk=walk, kernel=get_kernel(kernel, order), energy=energy,
+                               viscosity=viscosity)
     x = jnp.asarray(star.positions)
     v = jnp.asarray(star.velocities)
     m = jnp.asarray(star.masses)
     h = jnp.asarray(star.h)
     params = jax.tree.map(jnp.asarray, star.params)
     th = jnp.asarray(theta)
-    for _ in range(8):  # size the lists as simulate would
-        state, _, bad = integrator.initial_state(x, v, m, h, th, params, cfg)
-        if not any(bad.on_host()):
-            break
-        cfg = cfg.grown(bad.on_host())
-    h = state.h
+    u0 = integrator.initial_energies(star) if energy == "adiabatic" else None
+    (state, _), cfg = _sized(lambda c: integrator.initial_state(x, v, m, h, th, params, c, u0),
+                             cfg)
+    for _ in range(-(-settle // CHUNK_STEPS)):  # the run's first steps, as simulate runs them
+        (state, _), cfg = _sized(lambda c: integrator.run_chunk(
+            state, m, th, params, jnp.asarray(0.0), jnp.asarray(1e30), cfg=c,
+            steps=CHUNK_STEPS), cfg)
+    x, v, h = state.x, state.v, state.h
     rows = []
 
     def timed(name, fn, *args):
@@ -65,13 +86,17 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
                 sph.solve_density(xs, ms, sv, hh, hs, nl, h_fact=params.h_fact), xs, ms,
                 to_slots(h, tree, 1.0), to_slots(hs, tree, 1.0), tree.valid, lists)
     vs = to_slots(v, tree)
-    timed("hydro forces (on the lists)", lambda xs, vs, ms, sv, r, hh, o, nl:
-          sph.hydro_list_accelerations(xs, vs, ms, sv, r, hh, o, nl, params),
-          xs, vs, ms, tree.valid, res.rho, res.h, res.omega, lists)
+    us = None if state.u is None else to_slots(state.u, tree)
+    alphas = None if state.alpha is None else to_slots(state.alpha, tree)
+    timed("hydro forces (on the lists)", lambda xs, vs, ms, sv, r, hh, o, nl, us, al:
+          sph.hydro_list_accelerations(xs, vs, ms, sv, r, hh, o, nl, params, us, al),
+          xs, vs, ms, tree.valid, res.rho, res.h, res.omega, lists, us, alphas)
     sphf = timed("SPH with a new search (sph_forces)",
-                 lambda x, v, m, hh: sph.sph_forces(x, v, m, hh, params, cfg.search_factor,
-                                                    leaf_size=cfg.leaf_size,
-                                                    capacity=cfg.neighbour_capacity), x, v, m, h)
+                 lambda x, v, m, hh, u, al, a: sph.sph_forces(
+                     x, v, m, hh, params, cfg.search_factor, leaf_size=cfg.leaf_size,
+                     capacity=cfg.neighbour_capacity, u=u, alpha=al, acc_prev=a,
+                     conductivity_speed="projected"), x, v, m, h, state.u, state.alpha,
+                 state.acc)
     h_new = sphf.h
     timed(f"gravity ({walk}, {kernel} p={order}, theta={theta})", lambda x, m, hh, th:
           tree_gravity(x, m, hh, th, walk=cfg.walk, kernel=cfg.kernel, leaf_size=cfg.leaf_size,
@@ -104,14 +129,27 @@ def main(argv=None):
                    help="gravity walk (default: mutual)")
     p.add_argument("--repeats", type=int, default=3,
                    help="timed calls per stage; the table gives their median (default: 3)")
+    p.add_argument("--settle", type=int, default=0,
+                   help="time the state after this many steps of the run (rounded up to "
+                        f"chunks of {CHUNK_STEPS}; default: 0, the initial state)")
+    p.add_argument("--energy", choices=["barotropic", "adiabatic"], default="barotropic",
+                   help="equation of state / energy equation (default: barotropic)")
+    p.add_argument("--viscosity", choices=["constant", "switch"], default="constant",
+                   help="constant alpha or PHANTOM's switch (default: constant)")
     a = p.parse_args(argv)  # first: --help and bad options answer before any work
+    if a.settle < 0:
+        p.error("--settle must be >= 0")
     import jax
 
     jax.config.update("jax_enable_x64", True)
     for n in a.n:
-        rows = step_table(n, walk=a.walk, repeats=a.repeats)
+        rows = step_table(n, walk=a.walk, repeats=a.repeats, settle=a.settle, energy=a.energy,
+                          viscosity=a.viscosity)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        print_stage_table(f"neutron star N = {n}; peak RSS so far {rss:.0f} MiB", rows)
+        what = ("" if a.settle == 0 else f", after {-(-a.settle // CHUNK_STEPS) * CHUNK_STEPS} "
+                "steps") + ("" if (a.energy, a.viscosity) == ("barotropic", "constant")
+                            else f", {a.energy}, viscosity {a.viscosity}")
+        print_stage_table(f"neutron star N = {n}{what}; peak RSS so far {rss:.0f} MiB", rows)
     return 0
 
 
