@@ -75,9 +75,9 @@ def main(argv=None):
     """``python -m fmmjax sedov [--n N ...] [--viscosity V ...] [--shock-fraction F]``."""
     p = argparse.ArgumentParser(prog="python -m fmmjax sedov", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--n", type=int, nargs="+", default=[4000, 32000],
+    p.add_argument("--n", type=int, nargs="+", default=[4000, 8000],
                    help="particle numbers requested (the lattice gives a few more; "
-                        "default: 4000 32000)")
+                        "default: 4000 8000)")
     p.add_argument("--viscosity", nargs="+", choices=["constant", "switch"],
                    default=["constant", "switch"],
                    help="constant alpha = 1 or PHANTOM's switch (default: both)")
