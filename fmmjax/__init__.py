@@ -20,6 +20,7 @@ from .direct import direct_gravity
 from .solver import gravity, tree_gravity
 from .green import green_derivatives, radial_derivatives
 from .integrator import simulate, simulate_batch
+from .plan import GravityPlan, plan
 from .kernels import Kernel, get_kernel, stepwise_kernel, symmetric_kernel
 
 __version__ = "0.1.0"
@@ -39,6 +40,8 @@ __all__ = [
     "direct_gravity",
     "simulate",
     "simulate_batch",
+    "plan",
+    "GravityPlan",
     "direct",
     "capacity",
     "metrics",
