@@ -24,7 +24,10 @@ Diagnostics per step (:data:`DIAGNOSTIC_NAMES`): t, dt, centre of mass and its v
 momentum sum m v, angular momentum sum m x cross v (about the origin), the net force
 sum_i m_i a_i (the paper's f) and its gravity part alone (SPH forces cancel pairwise, so the
 two differ by the hydro round-off), kinetic, thermal (barotropic: sum m K rho^(gamma-1) /
-(gamma - 1)) and potential (1/2 sum m Phi) energy, the largest and the mean density (0 for
+(gamma - 1); adiabatic: sum m u) and potential (1/2 sum m Phi, the other particles' potential)
+energy, the softened self-energy e_self = 1/2 sum m^2 phi~(0) / h (0 without gravity; it
+changes with h, and the total energy of softened gravity is e_kin + e_therm + e_pot + e_self,
+Price & Monaghan 2007), the largest and the mean density (0 for
 scenes without hydro), and the number of SPH neighbour searches the step made (0 when the
 lists kept from the previous step served, :class:`fmmjax.sph.NeighbourCache`).
 """
@@ -58,7 +61,8 @@ __all__ = ["RunConfig", "State", "Derivs", "DIAGNOSTIC_NAMES", "derivatives", "i
            "ENERGY_EQUATIONS", "VISCOSITIES"]
 
 DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "angular_momentum",
-                    "net_force", "net_force_gravity", "e_kin", "e_therm", "e_pot", "rho_max",
+                    "net_force", "net_force_gravity", "e_kin", "e_therm", "e_pot", "e_self",
+                    "rho_max",
                     "rho_mean", "neighbour_searches")
 C_COUR = 0.3
 C_FORCE = 0.25
@@ -83,6 +87,7 @@ class RunConfig:
     c_force: float = C_FORCE
     energy: str = "barotropic"   # or "adiabatic": PHANTOM's energy equation (ideal gas)
     viscosity: str = "constant"  # or "switch": PHANTOM's Cullen & Dehnen alpha per particle
+    softening_grad_h: bool = False  # gravity's grad-h term of adaptive softening (PHANTOM's)
 
     def grown(self, problems: Problems) -> "RunConfig":
         """The configuration for a redo after ``problems`` (host bools): the overflowed list
@@ -172,7 +177,8 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
             capacity=cfg.neighbour_capacity,
             u=u if cfg.energy == "adiabatic" else None,
             alpha=alpha if cfg.viscosity == "switch" else None, acc_prev=acc_prev,
-            conductivity_speed="projected" if cfg.gravity else "pressure")
+            conductivity_speed="projected" if cfg.gravity else "pressure",
+            softening_grad_h=cfg.softening_grad_h and cfg.gravity)
         searches = f.searches
         dudt, alpha_loc = f.dudt, f.alpha_loc
         rho, h = f.rho, f.h
@@ -207,9 +213,13 @@ def _next_dt(d: Derivs, cfg: RunConfig):
     return dt_force
 
 
-def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool, u=None):
+def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool, u=None,
+                 gravity: bool = True):
     mtot = jnp.sum(m)
     zero = jnp.zeros((), x.dtype)
+    # the softened self-energy 1/2 sum m^2 phi~(0) / h (phi~(0) = -7/5): part of the energy of
+    # softened gravity, which changes with h (Price & Monaghan 2007; PHANTOM's epot counts it)
+    e_self = 0.5 * jnp.sum(m * m * (-1.4) / d.h) if gravity else zero
     if u is not None:  # the energy equation: sum m u
         e_therm = jnp.sum(m * u)
     elif hydro:
@@ -220,7 +230,7 @@ def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool, 
                 angular_momentum=jnp.sum(m[:, None] * jnp.cross(x, v), axis=0),
                 net_force=m @ d.acc, net_force_gravity=m @ d.acc_gravity,
                 e_kin=0.5 * jnp.sum(m * jnp.sum(v * v, axis=1)),
-                e_therm=e_therm, e_pot=0.5 * jnp.sum(m * d.phi),
+                e_therm=e_therm, e_pot=0.5 * jnp.sum(m * d.phi), e_self=e_self,
                 rho_max=jnp.max(d.rho) if hydro else zero,
                 rho_mean=jnp.mean(d.rho) if hydro else zero,
                 neighbour_searches=d.searches)
@@ -263,7 +273,8 @@ def initial_state(x, v, m, h, theta, params, cfg: RunConfig, u=None):
     if alpha is not None:
         alpha = jnp.maximum(alpha, d.alpha_loc)
     state = State(t0, x, v, d.h, d.acc, dt, d.neighbours, u, d.dudt, alpha, d.alpha_loc)
-    return state, _diagnostics(t0, dt, x, v, m, d, params, cfg.hydro, u), d.problems
+    return state, _diagnostics(t0, dt, x, v, m, d, params, cfg.hydro, u,
+                               cfg.gravity), d.problems
 
 
 def unstarted_state(x, v, h, cfg: RunConfig, u=None, alpha_min=0.0) -> State:
@@ -325,7 +336,7 @@ def run_chunk(state: State, m, theta, params, damping, t_end, start=False, *, cf
             new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg), d.neighbours,
                         u_new, d.dudt, alpha, d.alpha_loc)
             diag = _diagnostics(new.t, jnp.where(starting, new.dt, dt), new.x, new.v, m, d,
-                                params, cfg.hydro, u_new)
+                                params, cfg.hydro, u_new, cfg.gravity)
             return new, diag, d.problems
 
         shapes = jax.eval_shape(advance, st)
@@ -420,12 +431,12 @@ def learned_config(cfg: RunConfig, n: int) -> RunConfig:
 def run_config(*, hydro: bool, gravity: bool, walk: str = "mutual", kernel: str = "symmetric",
                order: int = 3, leaf_size: int = 10, mac: str = "source",
                c_cour: float = C_COUR, c_force: float = C_FORCE, energy: str = "barotropic",
-               viscosity: str = "constant") -> RunConfig:
+               viscosity: str = "constant", softening_grad_h: bool = False) -> RunConfig:
     """The starting :class:`RunConfig` of a run (default capacities for the walk)."""
     return RunConfig(hydro=hydro, gravity=gravity, walk=walk, kernel=get_kernel(kernel, order),
                      leaf_size=leaf_size, mac=mac, gravity_capacity=DEFAULT_CAPACITY[walk],
                      c_cour=float(c_cour), c_force=float(c_force), energy=energy,
-                     viscosity=viscosity)
+                     viscosity=viscosity, softening_grad_h=bool(softening_grad_h))
 
 
 def _check_physics(scenes, energy: str, viscosity: str) -> None:
@@ -682,14 +693,17 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
              checkpoint: str | os.PathLike | None = None, c_cour: float = C_COUR,
              c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
              save_times=None, dumps=None, energy: str = "barotropic",
-             viscosity: str = "constant"):
+             viscosity: str = "constant", softening_grad_h: bool = False):
     """Integrate ``scene`` to ``t_end``: returns (final State, diagnostics dict of per-step
     numpy arrays named as :data:`DIAGNOSTIC_NAMES`, row 0 = t = 0).
 
     ``energy``: "barotropic" (P = K rho^gamma) or "adiabatic" (PHANTOM's energy equation, P =
     (gamma - 1) rho u, u from the scene or :func:`initial_energies`); ``viscosity``:
     "constant" (alpha = params.alpha_av) or "switch" (PHANTOM's Cullen & Dehnen alpha per
-    particle between params.alpha_min and alpha_max).
+    particle between params.alpha_min and alpha_max); ``softening_grad_h``: add gravity's
+    grad-h term of the adaptive softening (Price & Monaghan 2007; PHANTOM's ``gradsoft``,
+    :func:`fmmjax.sph.softening_zeta`), without which the softened potential energy is not
+    conserved while h changes (SPH scenes with gravity).
 
     The run goes in chunks of ``steps_per_chunk`` steps (one compiled scan); a chunk whose lists
     overflowed or whose h outgrew its neighbour search is redone from its start with more room
@@ -715,7 +729,8 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     save_times, writers = _save_plan(save_times, dumps, t_end, [scene], "simulate")
     start_cfg = run_config(hydro=scene.hydro, gravity=scene.gravity, walk=walk, kernel=kernel,
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
-                           c_force=c_force, energy=energy, viscosity=viscosity)
+                           c_force=c_force, energy=energy, viscosity=viscosity,
+                           softening_grad_h=softening_grad_h)
     u0 = initial_energies(scene, dtype) if energy == "adiabatic" else None
     m = jnp.asarray(scene.masses, dtype)
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
@@ -821,7 +836,7 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                    max_chunks: int | None = None, c_cour: float = C_COUR,
                    c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
                    save_times=None, dumps=None, energy: str = "barotropic",
-                   viscosity: str = "constant"):
+                   viscosity: str = "constant", softening_grad_h: bool = False):
     """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
     jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
     pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
@@ -831,8 +846,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     Every member has its own global dt; the chunk loop runs until every member reached t_end
     (a member that has arrived takes dt = 0 steps, which change nothing and are dropped). If
     any member overflows a list or outgrows its search radius, the chunk is redone for all with
-    more room. ``checkpoint``, ``on_problem``, the step factors, ``save_times``, ``energy``
-    and ``viscosity`` as in :func:`simulate`; ``dumps`` is then one path prefix or writer per
+    more room. ``checkpoint``, ``on_problem``, the step factors, ``save_times``, ``energy``,
+    ``viscosity`` and ``softening_grad_h`` as in :func:`simulate`; ``dumps`` is then one path prefix or writer per
     scene.
     Returns (final States stacked (B, ...), list of B diagnostics dicts as from
     :func:`simulate`)."""
@@ -865,7 +880,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
             (x0, v0, m, h0, params, damping, theta_arr, u0), sharding)
     start_cfg = run_config(hydro=first.hydro, gravity=first.gravity, walk=walk, kernel=kernel,
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
-                           c_force=c_force, energy=energy, viscosity=viscosity)
+                           c_force=c_force, energy=energy, viscosity=viscosity,
+                           softening_grad_h=softening_grad_h)
 
     def start_state(cfg):
         state = batched_unstarted_state(x0, v0, h0, cfg, u0, params.alpha_min)

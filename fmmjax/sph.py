@@ -49,7 +49,7 @@ __all__ = ["H_FACT", "SPHParams", "DensityResult", "TreeDensity", "TreeHydro", "
            "sph_forces_cached", "NeighbourCache", "empty_neighbour_cache",
            "density", "hydro_accelerations", "sound_speed", "pressure",
            "adiabatic_pressure", "adiabatic_sound_speed", "entropy_energy", "HydroRates",
-           "velocity_gradients", "switch_alpha_loc", "switch_alpha_update",
+           "velocity_gradients", "switch_alpha_loc", "switch_alpha_update", "softening_zeta",
            "CONDUCTIVITY_SPEEDS", "DEFAULT_NEIGHBOUR_CAPACITY"]
 
 H_FACT = 1.2
@@ -167,6 +167,31 @@ class DensityResult(NamedTuple):
     iterations: jax.Array
 
 
+def softening_zeta(x, m, slot_valid, rho, h, lists: NeighbourList):
+    """The gravitational grad-h term of adaptive softening (Price & Monaghan 2007, MNRAS 374,
+    1347, eqs. 24-27), per slot (n_pad,):
+
+        zeta_i = (dh/drho)_i sum_j m_j d phi(r_ij, h_i) / dh,   dh/drho = -h / (3 rho),
+
+    with phi(r, h) = phi~(q) / h the M4 softened potential (the self term j = i included), so
+    d phi / dh = -(phi~(q) + q F(q)) / h^2 (0 beyond q = 2). With it the softened gravity of
+    particles whose h changes conserves energy (:func:`hydro_list_accelerations`'s ``zeta``)."""
+    from .green import spline_force_kernel, spline_potential_kernel
+
+    dist = neighbour_distances(x, m, lists)
+
+    def rows(hh, r, mm):
+        q = r / hh[:, None]
+        dphidh = -(spline_potential_kernel(q) + q * spline_force_kernel(q)) / hh[:, None] ** 2
+        return jnp.sum(jnp.where(mm > 0, mm * dphidh, 0.0), axis=1)
+
+    total = rows(h, dist.r, dist.m)
+    total = total.at[dist.spill_rows].add(rows(h[dist.spill_rows], dist.spill_r, dist.spill_m))
+    self_term = -spline_potential_kernel(jnp.zeros((), x.dtype)) / h**2  # phi~(0) = -7/5
+    zeta = -h / (3.0 * rho) * (total + jnp.where(slot_valid, m, 0.0) * self_term)
+    return jnp.where(slot_valid, zeta, 0.0)
+
+
 def solve_density(x, m, slot_valid, h_guess, h_search, lists: NeighbourList, h_fact=H_FACT,
                   tol=1e-6, max_iter=50):
     """Newton-Raphson for h_i and rho_i (eq. 40) on fixed neighbour lists (per slot arrays).
@@ -240,7 +265,7 @@ CONDUCTIVITY_SPEEDS = ("projected", "pressure")
 
 def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: NeighbourList,
                              params: SPHParams, u=None, alpha=None,
-                             conductivity_speed: str = "projected") -> HydroRates:
+                             conductivity_speed: str = "projected", zeta=None) -> HydroRates:
     """Pressure + viscosity accelerations (n_pad, 3), signal speeds (n_pad,) and, with ``u``,
     the energy equation's du/dt (n_pad,) per slot, gathered receiver by receiver over the
     neighbour lists (both tiers; every pair is evaluated in both particles' rows from the same
@@ -263,7 +288,12 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
     signal speed for the time step is max over the neighbours within 2 h_i of
     alpha_av c_i + beta |v_r| (constant alpha) or, with the switch, PHANTOM's
     max(c_i - beta v_r, 0) (its max(alpha, 1) factor is 1 for alpha <= alpha_max = 1), and at
-    least c_i."""
+    least c_i.
+
+    ``zeta`` (n_pad,), from :func:`softening_zeta`: adds the gravitational grad-h term of
+    adaptive softening to the accelerations (Price & Monaghan 2007, eq. 27; PHANTOM's
+    ``gradsoft``), -sum_j m_j 1/2 [zeta_i F_ij(h_i) / Omega_i + zeta_j F_ij(h_j) / Omega_j]
+    r_hat_ij, antisymmetric like the rest (the tree's softened forces are the other part)."""
     if conductivity_speed not in CONDUCTIVITY_SPEEDS:
         raise ValueError(f"conductivity_speed must be one of {CONDUCTIVITY_SPEEDS}, "
                          f"got {conductivity_speed!r}")
@@ -299,7 +329,10 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
         c_i, rho_i, om_i = mine(c_all), mine(rho), mine(omega)
         coeff_i, vsig_i, dw_i = side(mine(p_all), c_i, rho_i, om_i, h_i, al_i)
         coeff_j, _, dw_j = side(p_all[idx], c_all[idx], rho[idx], omega[idx], h[idx], al_j)
-        coeff = jnp.where(live, (coeff_i + coeff_j) / ra, 0.0)  # times r_ij: the gradient
+        pair = coeff_i + coeff_j
+        if zeta is not None:  # gravity's grad-h term, 1/2 zeta F / Omega from each side
+            pair = pair + 0.5 * (mine(zeta) * dw_i / om_i + zeta[idx] * dw_j / omega[idx])
+        coeff = jnp.where(live, pair / ra, 0.0)  # times r_ij: the gradient
         mj = m[idx]
         acc = jnp.stack([-jnp.sum(mj * coeff * d, axis=1) for d in dxs], -1)
         if alpha_all is not None:  # PHANTOM's signal speed for the time step
@@ -517,7 +550,8 @@ class TreeHydro(NamedTuple):
 
 
 def _hydro_in_slots(perm, slot_valid, lists, positions, velocities, masses, rho, h, omega,
-                    params, u=None, alpha=None, conductivity_speed="projected") -> HydroRates:
+                    params, u=None, alpha=None, conductivity_speed="projected",
+                    zeta=None) -> HydroRates:
     """:func:`hydro_list_accelerations` from particle-order inputs, in the slot order ``perm``
     of the lists; returns the :class:`HydroRates` per slot."""
     dtype = positions.dtype
@@ -528,7 +562,7 @@ def _hydro_in_slots(perm, slot_valid, lists, positions, velocities, masses, rho,
     return hydro_list_accelerations(
         slots(positions, 0.0), slots(velocities, 0.0), slots(masses, 0.0), slot_valid,
         slots(rho, 1.0), slots(h, 1.0), slots(omega, 1.0), lists, params, slots(u, 0.0),
-        slots(alpha, 0.0), conductivity_speed)
+        slots(alpha, 0.0), conductivity_speed, zeta)
 
 
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity"))
@@ -632,11 +666,11 @@ def empty_neighbour_cache(n: int, leaf_size: int, capacity: NeighbourCapacity,
 
 
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches",
-                                             "conductivity_speed"))
+                                             "conductivity_speed", "softening_grad_h"))
 def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams, search_factor,
                       cache: NeighbourCache, *, leaf_size: int, capacity: NeighbourCapacity,
                       max_searches: int = 6, u=None, alpha=None, acc_prev=None,
-                      conductivity_speed: str = "projected"):
+                      conductivity_speed: str = "projected", softening_grad_h: bool = False):
     """:func:`sph_forces` with neighbour lists carried between calls: (SPHForces, cache).
 
     The h solve first runs on the cached lists, within the radii that keep them exact
@@ -650,7 +684,9 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
     :func:`hydro_list_accelerations`). ``alpha`` (N,): each particle's viscosity alpha (the
     switch), and then alpha_loc (N,) in the result from :func:`velocity_gradients` of the
     velocities and of ``acc_prev`` (N, 3), the accelerations of the previous evaluation, as
-    PHANTOM's density pass uses them (:func:`switch_alpha_loc`)."""
+    PHANTOM's density pass uses them (:func:`switch_alpha_loc`). ``softening_grad_h``: add the
+    gravitational grad-h term of softening with h (:func:`softening_zeta`; for runs whose
+    gravity is softened with these h)."""
     n = positions.shape[0]
     h_fact = params.h_fact
     d = jnp.sqrt(jnp.sum((positions - cache.x_ref) ** 2, axis=1))
@@ -713,9 +749,14 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
     perm = cache.perm
     dens = _in_particle_order(res, perm, n)
     lists = cache.lists(needed, overflow)
+    zeta = None
+    if softening_grad_h:
+        zeta = softening_zeta(permute_to_slots(positions, perm),
+                              permute_to_slots(masses.astype(positions.dtype), perm),
+                              cache.slot_valid, res.rho, res.h, lists)
     acc, vsig, dudt = _hydro_in_slots(perm, cache.slot_valid, lists, positions, velocities,
                                       masses, dens.rho, dens.h, dens.omega, params, u, alpha,
-                                      conductivity_speed)
+                                      conductivity_speed, zeta)
     alpha_loc = None
     if alpha is not None:
         dtype = positions.dtype

@@ -250,3 +250,24 @@ def test_bad_physics_options_raise_before_any_work():
     with pytest.raises(ValueError, match="alpha_min"):
         integrator.simulate(star.replace(params=star.params._replace(alpha_min=2.0)), 1.0,
                             viscosity="switch", progress=False)
+
+
+@pytest.mark.slow
+def test_softening_grad_h_makes_the_star_conserve_energy_at_second_order():
+    """Adaptive softening conserves energy only with its grad-h term and the self-energy
+    (Price & Monaghan 2007): with softening_grad_h the total e_kin + e_therm + e_pot + e_self of
+    an adiabatic star (theta = 0: no tree error) falls ~3x for half the step (measured N = 300:
+    -7.1e-4 -> -2.5e-4), where without it the error stays at +0.8% for any step (+0.79%,
+    +0.84%)."""
+    from fmmjax import integrator, scenes
+    star = scenes.neutron_star(300)
+    errors = []
+    for c in (0.3, 0.15):
+        _, d = integrator.simulate(star, 20.0, theta=0.0, energy="adiabatic",
+                                   viscosity="switch", softening_grad_h=True, c_cour=c,
+                                   c_force=c * 0.25 / 0.3, steps_per_chunk=64, progress=False)
+        e = d["e_kin"] + d["e_therm"] + d["e_pot"] + d["e_self"]
+        errors.append(abs(e[-1] - e[0]) / abs(e[0]))
+        assert np.max(np.linalg.norm(d["momentum"], axis=1)) < 1e-15
+    assert errors[0] < 3e-3
+    assert errors[1] < 0.5 * errors[0]

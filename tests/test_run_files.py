@@ -30,7 +30,8 @@ GROUP = drift.RunGroup(n=N, t_end=T_END, thetas=(0.0, 0.5))
 EXPECTED_UNITS = {"t": "u_time", "dt": "u_time", "com": "km", "com_velocity": "km / u_time",
                   "momentum": "M_sun km / u_time", "net_force": "M_sun km / u_time^2",
                   "e_kin": "M_sun km^2 / u_time^2", "e_therm": "M_sun km^2 / u_time^2",
-                  "e_pot": "M_sun km^2 / u_time^2", "angular_momentum": "M_sun km^2 / u_time",
+                  "e_pot": "M_sun km^2 / u_time^2", "e_self": "M_sun km^2 / u_time^2",
+                  "angular_momentum": "M_sun km^2 / u_time",
                   "net_force_gravity": "M_sun km / u_time^2", "rho_max": "M_sun / km^3",
                   "rho_mean": "M_sun / km^3", "neighbour_searches": "1"}
 VECTORS = ("com", "com_velocity", "momentum", "angular_momentum", "net_force",

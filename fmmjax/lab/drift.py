@@ -60,14 +60,15 @@ SCENES = {"neutron_star": scene_lib.neutron_star, "white_dwarf": scene_lib.white
 
 # the value of the ``fmmjax_run_file`` attribute of every group file; a change of the layout
 # changes it, and read_group refuses files of another layout
-FILE_FORMAT = "fmmjax.lab.drift run group, layout 2"
+FILE_FORMAT = "fmmjax.lab.drift run group, layout 3"
 
 # units of the per-step diagnostics (fmmjax.integrator.DIAGNOSTIC_NAMES) in the star scenes'
 # code units (G = 1, u_dist = 1 km, u_mass = 1 M_sun, u_time = 2.745e-6 s)
 UNITS = {"t": "u_time", "dt": "u_time", "com": "km", "com_velocity": "km / u_time",
          "momentum": "M_sun km / u_time", "net_force": "M_sun km / u_time^2",
          "e_kin": "M_sun km^2 / u_time^2", "e_therm": "M_sun km^2 / u_time^2",
-         "e_pot": "M_sun km^2 / u_time^2", "angular_momentum": "M_sun km^2 / u_time",
+         "e_pot": "M_sun km^2 / u_time^2", "e_self": "M_sun km^2 / u_time^2",
+         "angular_momentum": "M_sun km^2 / u_time",
          "net_force_gravity": "M_sun km / u_time^2", "rho_max": "M_sun / km^3",
          "rho_mean": "M_sun / km^3", "neighbour_searches": "1"}
 LONG_NAMES = {"t": "time after the step (step 0: t = 0)",
@@ -77,8 +78,10 @@ LONG_NAMES = {"t": "time after the step (step 0: t = 0)",
               "momentum": "total momentum P = sum m v",
               "net_force": "net force f = sum m a (the paper's f is its norm)",
               "e_kin": "kinetic energy 1/2 sum m v^2",
-              "e_therm": "thermal energy sum m K rho^(gamma-1) / (gamma-1)",
+              "e_therm": "thermal energy: sum m K rho^(gamma-1) / (gamma-1) (barotropic) or "
+                         "sum m u (adiabatic)",
               "e_pot": "potential energy 1/2 sum m Phi",
+              "e_self": "softened self-energy 1/2 sum m^2 phi~(0) / h",
               "angular_momentum": "total angular momentum L = sum m x cross v about the origin",
               "net_force_gravity": "net gravitational force sum m a_grav (SPH forces cancel "
                                    "pairwise)",
@@ -649,12 +652,13 @@ def growth_exponents(run: dict, late_fraction: float = 0.1) -> dict:
     power-law exponent a (y ~ t^a, least squares in log-log, :func:`fit_power_law`, with its
     standard error) of the displacement d(t) = |X_com(t) - X_com(0)| (km), the momentum |P(t)|
     (M_sun km / u_time) and the energy error |E(t) - E(0)| / |E(0)|, E = e_kin + e_therm +
-    e_pot. Keys: t_from, then d, d_err, P, P_err, dE, dE_err (NaN where fewer than three rows
+    e_pot + e_self (0 in files without it). Keys: t_from, then d, d_err, P, P_err, dE, dE_err (NaN where fewer than three rows
     of the window are > 0), and the values at T: d_T, P_T, dE_T. A ballistic drift has a = 1
     for d, a random walk of independent kicks 3/2 (eq. 37) and 1/2 for P (eq. 38); round-off
     is a random walk of its own."""
     t = np.asarray(run["t"], float)
-    e = np.asarray(run["e_kin"]) + np.asarray(run["e_therm"]) + np.asarray(run["e_pot"])
+    e = (np.asarray(run["e_kin"]) + np.asarray(run["e_therm"]) + np.asarray(run["e_pot"])
+         + np.asarray(run.get("e_self", 0.0)))
     series = dict(d=displacement(run), P=np.linalg.norm(np.asarray(run["momentum"]), axis=1),
                   dE=np.abs(e - e[0]) / max(abs(float(e[0])), 1e-300))
     t_from = late_fraction * float(t[-1])
