@@ -193,7 +193,7 @@ def test_run_group_checks_its_input_first():
                 dict(t_relax=-1.0), dict(c_cour=0.0), dict(walk="mutual", mac="pair"),
                 dict(scene="sun"), dict(t_end=float("nan")), dict(lattice="cubic"),
                 dict(lattice="closepacked", seeds=(0, 1)), dict(energy="isothermal"),
-                dict(viscosity="morris")):
+                dict(viscosity="morris"), dict(softening_grad_h=1)):
         with pytest.raises(ValueError):
             drift.RunGroup(**dict(dict(n=N, t_end=T_END), **bad))
     with pytest.raises(ValueError, match="on_mismatch"):
@@ -330,8 +330,10 @@ def test_a_closepacked_group_records_the_lattice_and_its_real_particle_count(tmp
 
 
 def test_a_group_with_phantoms_equations_says_so_in_its_tag_and_config():
-    group = drift.RunGroup(n=N, t_end=T_END, energy="adiabatic", viscosity="switch")
-    assert group.tag.endswith("_adiabatic_switch")
-    assert group.options == {"energy": "adiabatic", "viscosity": "switch"}
+    group = drift.RunGroup(n=N, t_end=T_END, energy="adiabatic", viscosity="switch",
+                           softening_grad_h=True)
+    assert group.tag.endswith("_adiabatic_switch_gradh")
+    assert group.options == {"energy": "adiabatic", "viscosity": "switch",
+                             "softening_grad_h": True}
     assert drift.RunGroup.from_config(group.config()) == group
     assert drift.RunGroup(n=N, t_end=T_END).tag != group.tag

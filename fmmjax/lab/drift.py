@@ -146,7 +146,8 @@ class RunGroup:
     lattice gives -- the files record the real count; one realisation); energy: "barotropic"
     (P = K rho^gamma) or "adiabatic" (PHANTOM's energy equation, u from the entropy K at the
     first density); viscosity: "constant" (alpha_av) or "switch" (PHANTOM's Cullen & Dehnen
-    alpha per particle) -- :func:`fmmjax.integrator.simulate`. Every field is checked here
+    alpha per particle); softening_grad_h: gravity's grad-h term of adaptive softening
+    (PHANTOM's gradsoft) -- :func:`fmmjax.integrator.simulate`. Every field is checked here
     (ValueError), before any work."""
 
     n: int
@@ -165,6 +166,7 @@ class RunGroup:
     lattice: str = "random"
     energy: str = "barotropic"
     viscosity: str = "constant"
+    softening_grad_h: bool = False
 
     def __post_init__(self):
         _int_tuple(self.n, "n", 2)
@@ -175,6 +177,9 @@ class RunGroup:
                              f"{self.lattice!r}")
         if self.energy not in ENERGY_EQUATIONS:
             raise ValueError(f"energy must be one of {ENERGY_EQUATIONS}, got {self.energy!r}")
+        if not isinstance(self.softening_grad_h, bool):
+            raise ValueError(f"softening_grad_h must be True or False, got "
+                             f"{self.softening_grad_h!r}")
         if self.viscosity not in VISCOSITIES:
             raise ValueError(f"viscosity must be one of {VISCOSITIES}, got "
                              f"{self.viscosity!r}")
@@ -217,7 +222,7 @@ class RunGroup:
         t_relax, lattice, energy and viscosity."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                 if f.name in ("leaf_size", "mac", "c_cour", "c_force", "t_relax", "lattice",
-                              "energy", "viscosity")
+                              "energy", "viscosity", "softening_grad_h")
                 and getattr(self, f.name) != f.default}
 
     @property
@@ -231,7 +236,7 @@ class RunGroup:
         """The file name stem: ``<scene>_N<n>_<walk>_<kernel>_th<thetas>_s<seeds>_T<t_end>``,
         then one suffix per non-default option (``_L<leaf_size>``, ``_macpair``,
         ``_cc<c_cour>``, ``_cf<c_force>``, ``_relax<t_relax>``, ``_closepacked``,
-        ``_adiabatic``, ``_switch``). Numbers are written with 6
+        ``_adiabatic``, ``_switch``, ``_gradh``). Numbers are written with 6
         significant digits: two configurations can share a tag, which is why the file
         stores, and :func:`run_group` compares, the whole configuration."""
         th = "-".join(f"{t:g}" for t in self.thetas)
@@ -241,7 +246,10 @@ class RunGroup:
         short = dict(leaf_size="L", mac="mac", c_cour="cc", c_force="cf", t_relax="relax",
                      lattice="", energy="", viscosity="")
         for k, v in self.options.items():
-            tag += f"_{short[k]}{v:g}" if isinstance(v, float) else f"_{short[k]}{v}"
+            if k == "softening_grad_h":
+                tag += "_gradh"
+            else:
+                tag += f"_{short[k]}{v:g}" if isinstance(v, float) else f"_{short[k]}{v}"
         return tag
 
     def config(self) -> dict:
@@ -553,7 +561,8 @@ def run_group(group: RunGroup, out_dir, *, steps_per_chunk: int = 64, progress: 
                               leaf_size=group.leaf_size, mac=group.mac, c_cour=group.c_cour,
                               c_force=group.c_force, steps_per_chunk=steps_per_chunk,
                               mesh=mesh, progress=progress, checkpoint=checkpoint,
-                              energy=group.energy, viscosity=group.viscosity)
+                              energy=group.energy, viscosity=group.viscosity,
+                              softening_grad_h=group.softening_grad_h)
     wall = time.perf_counter() - t0
     ds = group_dataset(group, diags, scenes, wall, dtype=dtype, steps_per_chunk=steps_per_chunk,
                        devices=1 if mesh is None else mesh.size)

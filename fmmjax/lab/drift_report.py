@@ -463,7 +463,8 @@ def _write_csv(path, rows):
 SCAN_DEFAULTS = dict(scene="neutron_star", n=[500], t_end=400.0, walk=["phantom", "mutual"],
                      kernel="stepwise", order=3, theta=None, seeds=[0], leaf_size=10,
                      mac="source", c_cour=C_COUR, c_force=C_FORCE, t_relax=0.0,
-                     lattice="random", energy="barotropic", viscosity="constant")
+                     lattice="random", energy="barotropic", viscosity="constant",
+                     softening_grad_h=None)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -526,6 +527,9 @@ def parser() -> argparse.ArgumentParser:
     scan.add_argument("--viscosity", choices=VISCOSITIES, default=None,
                       help="constant (alpha = 1) or switch (PHANTOM's Cullen & Dehnen alpha "
                            "per particle in [0, 1]). Default: constant")
+    scan.add_argument("--softening-grad-h", action="store_const", const=True, default=None,
+                      help="add gravity's grad-h term of the adaptive softening (Price & "
+                           "Monaghan 2007; PHANTOM's gradsoft). Default: off")
     p.add_argument("--preset", choices=PRESETS, default=None,
                    help="a fixed set of groups at scale (not with --paper or scan options): "
                         "scale-1e4 = N 1e4 to t 2500 u_time (phantom and mutual at theta 0.5, "
@@ -617,7 +621,8 @@ def main(argv=None) -> int:
                                     leaf_size=opt["leaf_size"], mac=opt["mac"],
                                     c_cour=opt["c_cour"], c_force=opt["c_force"],
                                     t_relax=opt["t_relax"], lattice=opt["lattice"],
-                                    energy=opt["energy"], viscosity=opt["viscosity"])
+                                    energy=opt["energy"], viscosity=opt["viscosity"],
+                                    softening_grad_h=bool(opt["softening_grad_h"]))
     except ValueError as exc:
         p.error(str(exc))
     if args.dry_run:
