@@ -244,7 +244,7 @@ def _sound_speed(u, h, m, params: sph.SPHParams):
     return sph.sound_speed(m * (params.h_fact / h) ** 3, params)
 
 
-def _thermo_start(n: int, dtype, cfg: RunConfig, u, params_alpha_min=0.0):
+def _thermo_start(n: int, dtype, cfg: RunConfig, u, alpha_min=0.0):
     """(u, dudt, alpha, alpha_loc) of an unstarted state: u as given (adiabatic), alpha =
     alpha_min (PHANTOM starts the switch from 0 and raises it after the first evaluation)."""
     if cfg.energy == "adiabatic":
@@ -255,7 +255,7 @@ def _thermo_start(n: int, dtype, cfg: RunConfig, u, params_alpha_min=0.0):
     else:
         u = dudt = None
     if cfg.viscosity == "switch":
-        alpha = jnp.broadcast_to(jnp.asarray(params_alpha_min, dtype), (n,))
+        alpha = jnp.broadcast_to(jnp.asarray(alpha_min, dtype), (n,))
         alpha_loc = jnp.zeros((n,), dtype)
     else:
         alpha = alpha_loc = None

@@ -302,7 +302,6 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
     else:
         p_all = adiabatic_pressure(rho, u, params.gamma)
         c_all = adiabatic_sound_speed(u, params.gamma)
-    alpha_all = None if alpha is None else alpha
 
     def block(rows, idx, ok):
         """(acc (B, 3), vsig (B,), dudt (B,) or None) of the rows ``rows`` (B,) from their
@@ -324,8 +323,8 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
             return _hydro_side(p, q, om, rho_, dw), vsig, dw
 
         h_i = mine(h)
-        al_i = params.alpha_av if alpha_all is None else mine(alpha_all)
-        al_j = params.alpha_av if alpha_all is None else alpha_all[idx]
+        al_i = params.alpha_av if alpha is None else mine(alpha)
+        al_j = params.alpha_av if alpha is None else alpha[idx]
         c_i, rho_i, om_i = mine(c_all), mine(rho), mine(omega)
         coeff_i, vsig_i, dw_i = side(mine(p_all), c_i, rho_i, om_i, h_i, al_i)
         coeff_j, _, dw_j = side(p_all[idx], c_all[idx], rho[idx], omega[idx], h[idx], al_j)
@@ -335,7 +334,7 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
         coeff = jnp.where(live, pair / ra, 0.0)  # times r_ij: the gradient
         mj = m[idx]
         acc = jnp.stack([-jnp.sum(mj * coeff * d, axis=1) for d in dxs], -1)
-        if alpha_all is not None:  # PHANTOM's signal speed for the time step
+        if alpha is not None:  # PHANTOM's signal speed for the time step
             vsig_i = jnp.maximum(c_i - params.beta_av * vr, 0.0)
         # signal speed for the Courant condition (39): max over the neighbours within 2 h_i
         vsig = jnp.max(jnp.where(live & (r < 2.0 * h_i), vsig_i, 0.0), axis=1)
