@@ -45,6 +45,7 @@ import numpy as np
 from . import sph
 from ._provenance import source_sha256
 from .capacity import CapacityCache, Problems
+from .green import spline_potential_kernel
 from .kernels import Kernel, get_kernel
 from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity
 from .scenes import Scene
@@ -219,7 +220,8 @@ def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool, 
     zero = jnp.zeros((), x.dtype)
     # the softened self-energy 1/2 sum m^2 phi~(0) / h (phi~(0) = -7/5): part of the energy of
     # softened gravity, which changes with h (Price & Monaghan 2007; PHANTOM's epot counts it)
-    e_self = 0.5 * jnp.sum(m * m * (-1.4) / d.h) if gravity else zero
+    phi_self = spline_potential_kernel(zero)  # -7/5
+    e_self = 0.5 * jnp.sum(m * m * phi_self / d.h) if gravity else zero
     if u is not None:  # the energy equation: sum m u
         e_therm = jnp.sum(m * u)
     elif hydro:
@@ -239,9 +241,7 @@ def _diagnostics(t, dt, x, v, m, d: Derivs, params: sph.SPHParams, hydro: bool, 
 def _sound_speed(u, h, m, params: sph.SPHParams):
     """Per-particle sound speed of a state: from u (energy equation) or, barotropic, from the
     density m (h_fact / h)^3 that h was solved with (eq. 40)."""
-    if u is not None:
-        return sph.adiabatic_sound_speed(u, params.gamma)
-    return sph.sound_speed(m * (params.h_fact / h) ** 3, params)
+    return sph.pressure_and_sound_speed(m * (params.h_fact / h) ** 3, u, params)[1]
 
 
 def _thermo_start(n: int, dtype, cfg: RunConfig, u, alpha_min=0.0):

@@ -48,7 +48,8 @@ __all__ = ["H_FACT", "SPHParams", "DensityResult", "TreeDensity", "TreeHydro", "
            "hydro_list_accelerations", "density_on_tree", "hydro_on_tree", "sph_forces",
            "sph_forces_cached", "NeighbourCache", "empty_neighbour_cache",
            "density", "hydro_accelerations", "sound_speed", "pressure",
-           "adiabatic_pressure", "adiabatic_sound_speed", "entropy_energy", "HydroRates",
+           "adiabatic_pressure", "adiabatic_sound_speed", "pressure_and_sound_speed",
+           "entropy_energy", "HydroRates",
            "velocity_gradients", "switch_alpha_loc", "switch_alpha_update", "softening_zeta",
            "CONDUCTIVITY_SPEEDS", "DEFAULT_NEIGHBOUR_CAPACITY"]
 
@@ -102,6 +103,14 @@ def adiabatic_pressure(rho, u, gamma):
 def adiabatic_sound_speed(u, gamma):
     """c_s = sqrt(gamma (gamma - 1) u) (adiabatic sound speed of the ideal gas)."""
     return jnp.sqrt(gamma * (gamma - 1.0) * jnp.maximum(u, 0.0))
+
+
+def pressure_and_sound_speed(rho, u, params: SPHParams):
+    """(P, c_s) per particle: barotropic K rho^gamma when ``u`` is None, else the ideal gas of
+    the energy equation (:func:`adiabatic_pressure`, :func:`adiabatic_sound_speed`)."""
+    if u is None:
+        return pressure(rho, params), sound_speed(rho, params)
+    return adiabatic_pressure(rho, u, params.gamma), adiabatic_sound_speed(u, params.gamma)
 
 
 def entropy_energy(rho, params: SPHParams):
@@ -297,11 +306,7 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
     if conductivity_speed not in CONDUCTIVITY_SPEEDS:
         raise ValueError(f"conductivity_speed must be one of {CONDUCTIVITY_SPEEDS}, "
                          f"got {conductivity_speed!r}")
-    if u is None:
-        p_all, c_all = pressure(rho, params), sound_speed(rho, params)
-    else:
-        p_all = adiabatic_pressure(rho, u, params.gamma)
-        c_all = adiabatic_sound_speed(u, params.gamma)
+    p_all, c_all = pressure_and_sound_speed(rho, u, params)
 
     def block(rows, idx, ok):
         """(acc (B, 3), vsig (B,), dudt (B,) or None) of the rows ``rows`` (B,) from their
@@ -601,10 +606,11 @@ class SPHForces(NamedTuple):
 
 
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches",
-                                             "conductivity_speed"))
+                                             "conductivity_speed", "softening_grad_h"))
 def sph_forces(positions, velocities, masses, h_guess, params: SPHParams, search_factor, *,
                leaf_size: int, capacity: NeighbourCapacity, max_searches: int = 6, u=None,
-               alpha=None, acc_prev=None, conductivity_speed: str = "projected") -> SPHForces:
+               alpha=None, acc_prev=None, conductivity_speed: str = "projected",
+               softening_grad_h: bool = False) -> SPHForces:
     """Density + h, then pressure and viscosity forces, from ONE tree and ONE neighbour list
     per evaluation (PHANTOM's one ``getneigh`` per leaf serving density and force): the search
     of :func:`sph_forces_cached` from an empty cache (radii search_factor * h_guess, redone
@@ -612,13 +618,14 @@ def sph_forces(positions, velocities, masses, h_guess, params: SPHParams, search
     searches; the flags say whether it settled). The hydro forces use the final lists: they
     hold every j with r < 2 max(h_i, h_j) because h <= h_search. positions, velocities (N, 3),
     masses, h_guess (N,); jit-able and vmap-able; nothing is validated here. ``u``, ``alpha``,
-    ``acc_prev``, ``conductivity_speed``: the energy equation and the viscosity switch, as in
-    :func:`sph_forces_cached`."""
+    ``acc_prev``, ``conductivity_speed``, ``softening_grad_h``: the energy equation, the
+    viscosity switch and gravity's grad-h term, as in :func:`sph_forces_cached`."""
     empty = empty_neighbour_cache(positions.shape[0], leaf_size, capacity, positions.dtype)
     forces, _ = sph_forces_cached(positions, velocities, masses, h_guess, params,
                                   search_factor, empty, leaf_size=leaf_size, capacity=capacity,
                                   max_searches=max_searches, u=u, alpha=alpha,
-                                  acc_prev=acc_prev, conductivity_speed=conductivity_speed)
+                                  acc_prev=acc_prev, conductivity_speed=conductivity_speed,
+                                  softening_grad_h=softening_grad_h)
     return forces
 
 
@@ -764,8 +771,7 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
             permute_to_slots(positions, perm), permute_to_slots(velocities.astype(dtype), perm),
             permute_to_slots(prev, perm), permute_to_slots(masses.astype(dtype), perm),
             cache.slot_valid, res.rho, res.h, lists)
-        c = (sound_speed(dens.rho, params) if u is None
-             else adiabatic_sound_speed(u, params.gamma))
+        _, c = pressure_and_sound_speed(dens.rho, u, params)
         alpha_loc = switch_alpha_loc(permute_from_slots(grad_v, perm, n),
                                      permute_from_slots(grad_a, perm, n), c, dens.h, params)
     out = SPHForces(permute_from_slots(acc, perm, n), permute_from_slots(vsig, perm, n),
