@@ -34,7 +34,8 @@ from .direct import pair_interaction_r2
 from . import expansion
 from .kernels import Kernel, get_kernel
 from .multiindex import sum_of_products
-from .tree import DEFAULT_LEAF_SIZE, Tree, TreeLayout, build_tree, to_slots, tree_layout
+from .tree import (DEFAULT_LEAF_SIZE, SPLITS, Tree, TreeLayout, build_tree, near_field_leaves,
+                   to_slots, tree_layout)
 from .validation import check_options, check_particles
 from .walks import WIDE_LEAVES, WalkCapacity, dual_walk, phantom_walk
 
@@ -48,7 +49,8 @@ __all__ = ["gravity", "checked_gravity", "tree_gravity", "GravityResult", "DEFAU
 DEFAULT_CAPACITY = {"mutual": WalkCapacity(256, 80, 96), "phantom": WalkCapacity(96, 96, 160)}
 # capacities grown after an overflow, remembered per (walk, N, leaf size, kernel, mac) so that
 # repeated calls (a time loop, a theta scan) do not overflow and recompute every time
-LEARNED_CAPACITIES = CapacityCache("gravity list capacities per (walk, N, leaf_size, kernel, mac)")
+LEARNED_CAPACITIES = CapacityCache("gravity (list capacities, com tree depth) per (walk, N, "
+                                   "leaf_size, kernel, mac, split)")
 
 MAX_RETRIES = 6
 
@@ -326,8 +328,19 @@ def _level_offsets(layout: TreeLayout):
     return [(1 << level) - 1 for level in range(layout.depth + 1)]
 
 
+def gravity_layout(n: int, walk: str, leaf_size: int = DEFAULT_LEAF_SIZE, split: str = "median",
+                   tree_depth: int | None = None) -> TreeLayout:
+    """The layout of ``walk``'s tree for N particles: leaves of ``leaf_size`` (phantom walk) or
+    single particles (mutual walk, full depth), split at the median or, ``split="com"``, by
+    PHANTOM's rule with minpart = ``leaf_size`` and ``tree_depth`` com levels
+    (:func:`fmmjax.tree.tree_layout`)."""
+    return tree_layout(n, 1 if walk == "mutual" else leaf_size, split=split, depth=tree_depth,
+                       minpart=leaf_size)
+
+
 def walk_tree(positions, masses, h, *, walk: str, kernel: Kernel | None, leaf_size: int,
-              coarse_perm=None, coarse_leaf_size: int | None = None):
+              coarse_perm=None, coarse_leaf_size: int | None = None, split: str = "median",
+              tree_depth: int | None = None):
     """The tree stage: (tree, layout) for ``walk``, with the moments ``kernel`` needs (none when
     it is None: a walk alone needs none). Phantom walk: the kd-tree of ``leaf_size`` leaves
     (PHANTOM's). Mutual walk: the full-depth kd-tree (one particle per leaf slot), whose nodes
@@ -335,13 +348,13 @@ def walk_tree(positions, masses, h, *, walk: str, kernel: Kernel | None, leaf_si
     its first levels are the phantom walk's tree). ``coarse_perm``: the slot order of a tree
     of the same particles with leaves of ``coarse_leaf_size`` that gives the first levels
     (:func:`fmmjax.tree.build_tree`; a time step passes its SPH neighbour search's)."""
-    layout = tree_layout(positions.shape[0], 1 if walk == "mutual" else leaf_size)
+    layout = gravity_layout(positions.shape[0], walk, leaf_size, split, tree_depth)
     # below the near-field leaves only single particles are far partners: their mass suffices
-    moment_depth = tree_layout(positions.shape[0], leaf_size).depth if walk == "mutual" else None
+    moment_depth = near_field_leaves(layout, leaf_size)[1] if walk == "mutual" else None
     tree = build_tree(positions, masses, h, leaf_size=layout.leaf_size,
                       multipole_order=None if kernel is None else kernel.multipole_order,
                       moment_depth=moment_depth, coarse_perm=coarse_perm,
-                      coarse_leaf_size=coarse_leaf_size)
+                      coarse_leaf_size=coarse_leaf_size, layout=layout)
     return tree, layout
 
 
@@ -398,7 +411,7 @@ def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel:
     if walk != "mutual":
         node = offsets[depth] + slots.slot // layout.leaf_slots
         return l2p(local[node], slots.x - com_all[node])
-    top = min(tree_layout(layout.n, leaf_size).depth, depth)  # the near-field leaves' level
+    top = min(near_field_leaves(layout, leaf_size)[1], depth)  # the near-field leaves' level
     lane = jnp.arange(1 << top)
 
     def down(carry, level):
@@ -426,7 +439,7 @@ def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
                leaf_size: int = DEFAULT_LEAF_SIZE):
     """The P2P stage: near-field accelerations (L, 3) and potentials (L,) in slots' order."""
     if walk == "mutual":
-        block = tree_layout(layout.n, leaf_size).leaf_slots
+        block = near_field_leaves(layout, leaf_size)[0]
         args = (slots.x, slots.m, slots.h, lists.near)
         out = _near_field_nodes(*args, lists.near_valid, slots.start, slots.count, block,
                                 near_chunk(block))
@@ -442,10 +455,12 @@ def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
 
 class GravityResult(NamedTuple):
     """What :func:`tree_gravity` returns: accelerations (N, 3) and potentials (N,) (G = 1), and
-    the state of its fixed-capacity lists: ``needed`` (3,) = requested / capacity of the far,
-    near and candidate lists (largest over the levels), and ``overflow`` (bool scalar) = any
-    needed > 1. When ``overflow`` is true, acc and phi are incomplete (interactions were
-    dropped) and must be recomputed with ``capacity.grown_to(needed)``."""
+    the state of its fixed-capacity lists: ``needed`` (4,) = requested / capacity of the far,
+    near and candidate lists (largest over the levels) and, for a com-split tree, the largest
+    child count / child slots of its splits; ``overflow`` (bool scalar) = any needed > 1. When
+    ``overflow`` is true, acc and phi are incomplete (interactions were dropped, or the tree
+    is not PHANTOM's) and must be recomputed with ``capacity.grown_to(needed)`` (and one more
+    ``tree_depth`` when needed[3] > 1)."""
 
     acc: jax.Array
     phi: jax.Array
@@ -453,9 +468,11 @@ class GravityResult(NamedTuple):
     overflow: jax.Array
 
 
-@functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac"))
+@functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac",
+                                             "split", "tree_depth"))
 def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf_size: int,
-                 capacity: WalkCapacity, mac: str = "source", coarse_perm=None) -> GravityResult:
+                 capacity: WalkCapacity, mac: str = "source", coarse_perm=None,
+                 split: str = "median", tree_depth: int | None = None) -> GravityResult:
     """One evaluation with fixed list capacities, for use inside a caller's own ``jit``,
     ``scan`` or ``vmap``: a :class:`GravityResult` (acc (N, 3), phi (N,), needed (3,), overflow).
 
@@ -484,11 +501,18 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     sizes and moments come from the current positions); an order made where the particles
     were a few steps ago gives slightly less compact nodes. At the same positions the tree is
     bitwise the unseeded one (tested).
+
+    ``split="com"`` builds PHANTOM's tree instead (:func:`fmmjax.tree.tree_layout`: a node of
+    more than ``leaf_size`` particles split at its centre of mass, ``tree_depth`` com levels,
+    None: the balanced depth + 1; no ``coarse_perm``). When the tree needed more levels,
+    ``needed[3] > 1`` and ``overflow`` is set: redo with ``tree_depth=`` one more (for the
+    median split needed[3] is 0).
     """
     n = positions.shape[0]
     tree, layout = walk_tree(positions, masses, h, walk=walk, kernel=kernel, leaf_size=leaf_size,
                              coarse_perm=coarse_perm,
-                             coarse_leaf_size=None if coarse_perm is None else leaf_size)
+                             coarse_leaf_size=None if coarse_perm is None else leaf_size,
+                             split=split, tree_depth=tree_depth)
     lists = interaction_lists(tree, layout, theta, walk, capacity, mac, leaf_size)
     slots = slot_arrays(positions, masses, h, tree, layout, walk)
     local = far_field_locals(tree, layout, lists, kernel, walk)
@@ -496,12 +520,14 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     acc_near, phi_near = near_field(slots, layout, lists, walk, leaf_size)
     acc = to_particle_order(acc_far + acc_near, slots, n)
     phi = to_particle_order(phi_far + phi_near, slots, n)
-    return GravityResult(acc, phi, lists.needed, lists.overflow)
+    needed = jnp.concatenate([lists.needed.astype(tree.needed.dtype), tree.needed[None]])
+    return GravityResult(acc, phi, needed, lists.overflow | (tree.needed > 1))
 
 
 def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
             kernel: str = "symmetric", order: int = 3, leaf_size: int = DEFAULT_LEAF_SIZE,
-            mac: str = "source", capacity: WalkCapacity | None = None):
+            mac: str = "source", capacity: WalkCapacity | None = None, split: str = "median",
+            tree_depth: int | None = None):
     """Self-gravitational accelerations (N, 3) and potentials (N,) of N particles; G = 1.
 
     positions (N, 3), masses (N,) >= 0, h None (Newtonian) or (N,)/scalar M4 softening lengths
@@ -510,6 +536,10 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     (PHANTOM's leaf <- node walk, criteria (4)/(5); ``mac="pair"`` selects its later test
     theta^2 r^2 < (s_a + s_b)^2). ``kernel``: "symmetric" (total order ``order``, eq. 26-28) or
     "stepwise" (eq. 6-8; ``order`` ignored). Every walk works with every kernel.
+    ``split``: "median" (the balanced kd-tree) or "com" (PHANTOM's: nodes of more than
+    ``leaf_size`` particles split at their centre of mass along the longest axis;
+    ``tree_depth`` its starting number of levels, None: the balanced depth + 1, deepened by
+    one level per retry when the particles need more). Every walk works on either tree.
 
     The computation runs in the dtype of ``positions`` (masses and h are cast to it).
     jit-able and differentiable in positions, masses and h. Interaction lists that overflow are
@@ -518,7 +548,8 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     previous overflow message) to avoid the retry.
     """
     # every check before the first jnp call (jnp.asarray itself compiles a conversion)
-    check_options(leaf_size=leaf_size, walk=walk, mac=mac, kernel=kernel, order=order)
+    check_options(leaf_size=leaf_size, walk=walk, mac=mac, kernel=kernel, order=order,
+                  split=split, tree_depth=tree_depth)
     check_particles(positions, masses, h, theta)
     k = get_kernel(kernel, order)
     positions = jnp.asarray(positions)
@@ -527,29 +558,39 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     masses = jnp.asarray(masses, positions.dtype)
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
-    key = (walk, positions.shape[0], leaf_size, k, mac)
+    key = (walk, positions.shape[0], leaf_size, k, mac, split)
+    learned_capacity, learned_depth = LEARNED_CAPACITIES.get(key, (None, None))
     if capacity is None:
-        capacity = LEARNED_CAPACITIES.get(key, default_capacity(walk, positions.shape[0],
-                                                                leaf_size))
+        capacity = learned_capacity or default_capacity(walk, positions.shape[0], leaf_size)
+    if split == "com" and tree_depth is None:
+        tree_depth = learned_depth or gravity_layout(positions.shape[0], "phantom", leaf_size,
+                                                     "com").depth
     for _ in range(MAX_RETRIES + 1):
         acc, phi, needed, overflow = tree_gravity(positions, masses, h, theta, walk=walk,
                                                   kernel=k, leaf_size=leaf_size,
-                                                  capacity=capacity, mac=mac)
+                                                  capacity=capacity, mac=mac, split=split,
+                                                  tree_depth=tree_depth)
         if isinstance(overflow, jax.core.Tracer):
-            def _raise(flag, need, capacity=capacity):
+            def _raise(flag, need, capacity=capacity, tree_depth=tree_depth):
                 if flag:
                     raise RuntimeError(
-                        "fmmjax.gravity: interaction list overflow under an outer jit "
+                        "fmmjax.gravity: interaction list or tree overflow under an outer jit "
                         f"(far, near, candidate lists needed {[round(float(x), 2) for x in need]}"
-                        f" x the capacity {capacity}); call with "
-                        f"capacity={capacity.grown_to(need)}")
+                        f"[:3] x the capacity {capacity}; com tree {float(need[3]):.2f} x its "
+                        f"slots at tree_depth {tree_depth}); call with "
+                        f"capacity={capacity.grown_to(need)}"
+                        + (f", tree_depth={tree_depth + 1}" if need[3] > 1 else ""))
             jax.debug.callback(_raise, overflow, needed)
             return acc, phi
         if not bool(overflow):
             return acc, phi
-        capacity = capacity.grown_to(np.asarray(needed))
-        LEARNED_CAPACITIES.remember(key, capacity)
-    raise RuntimeError(f"fmmjax.gravity: interaction lists still overflow at {capacity}")
+        needed = np.asarray(needed)
+        capacity = capacity.grown_to(needed[:3])
+        if needed[3] > 1:
+            tree_depth += 1
+        LEARNED_CAPACITIES.remember(key, (capacity, tree_depth))
+    raise RuntimeError(f"fmmjax.gravity: interaction lists still overflow at {capacity}"
+                       + (f", tree_depth {tree_depth}" if split == "com" else ""))
 
 
 def _gravity_with_checks(positions, masses, h=None, **kwargs):

@@ -32,7 +32,8 @@ import jax.numpy as jnp
 from .green import monomials
 from .multiindex import num_components
 
-__all__ = ["TreeLayout", "Tree", "tree_layout", "build_tree", "DEFAULT_LEAF_SIZE", "to_slots",
+__all__ = ["TreeLayout", "Tree", "tree_layout", "build_tree", "DEFAULT_LEAF_SIZE", "SPLITS",
+           "median_depth", "near_field_leaves", "to_slots",
            "from_slots", "permute_to_slots", "permute_from_slots"]
 
 DEFAULT_LEAF_SIZE = 10  # PHANTOM's minpart
@@ -40,12 +41,15 @@ DEFAULT_LEAF_SIZE = 10  # PHANTOM's minpart
 
 @dataclasses.dataclass(frozen=True)
 class TreeLayout:
-    """Static shape of a tree: N, leaf size, depth D, padded slot count, leaf slot count."""
+    """Static shape of a tree: N, leaf size, depth D, padded slot count, and the split rule
+    ("median", or "com" with PHANTOM's ``minpart``: see :func:`tree_layout`)."""
 
     n: int
     leaf_size: int
     depth: int
     n_pad: int
+    split: str = "median"
+    minpart: int | None = None
 
     @property
     def leaf_slots(self) -> int:
@@ -58,18 +62,84 @@ class TreeLayout:
     def nodes(self, level: int) -> int:
         return 1 << level
 
+    @property
+    def com_depth(self) -> int | None:
+        """Depth of the levels that PHANTOM's rule splits (split "com"; None for "median"): the
+        depth itself for a tree of ``minpart`` leaves, less the ceil(log2 minpart) median levels
+        that take the leaves apart into single particles in a full-depth tree (leaf size 1)."""
+        if self.split != "com":
+            return None
+        if self.leaf_size == 1:
+            return self.depth - max(0, (self.minpart - 1).bit_length())
+        return self.depth
+
+
+def near_field_leaves(layout: TreeLayout, leaf_size: int = DEFAULT_LEAF_SIZE) -> tuple:
+    """(slots, level) of the near field's leaves of a tree of ``layout``: for a tree of
+    ``leaf_size`` leaves its leaf slots and depth; for a full-depth tree (leaf size 1) the
+    level whose nodes are the leaves of the ``leaf_size`` tree of the same split (median: the
+    balanced tree's depth, each node of at most ceil(N / 2^D) particles; com: the com levels'
+    depth, a node of at most ``minpart`` particles being a leaf wherever it sits)."""
+    if layout.leaf_size != 1:
+        return layout.leaf_slots, layout.depth
+    if layout.split == "com":
+        return layout.minpart, layout.com_depth
+    leaves = tree_layout(layout.n, leaf_size)
+    return leaves.leaf_slots, leaves.depth
+
+
+SPLITS = ("median", "com")  # equal counts (default) or PHANTOM's centre-of-mass split
+
+
+def median_depth(n: int, leaf_size: int = DEFAULT_LEAF_SIZE) -> int:
+    """The smallest d >= 0 with ceil(N / 2^d) <= leaf_size: the balanced tree's depth."""
+    depth = 0
+    while math.ceil(n / 2**depth) > leaf_size:
+        depth += 1
+    return depth
+
 
 @functools.lru_cache(maxsize=None)
-def tree_layout(n: int, leaf_size: int = DEFAULT_LEAF_SIZE) -> TreeLayout:
-    """The static layout for N particles and leaves of at most ``leaf_size`` particles."""
+def tree_layout(n: int, leaf_size: int = DEFAULT_LEAF_SIZE, *, split: str = "median",
+                depth: int | None = None, minpart: int = DEFAULT_LEAF_SIZE) -> TreeLayout:
+    """The static layout for N particles and leaves of at most ``leaf_size`` particles.
+
+    ``split="median"`` (default): the balanced tree of the module docstring (``depth`` and
+    ``minpart`` unused). ``split="com"``: PHANTOM's tree (``kdtree.F90``): a node of more
+    than ``minpart`` particles is split at its centre of mass along the longest side of its
+    bounding box (x <= pivot to the left), a node of at most ``minpart`` is a leaf. Its depth
+    depends on the particles, so the layout has a static ``depth`` (None: the balanced depth
+    + 1, enough for the polytropes measured at N = 1e3..1e4), every node of level l has
+    ``leaf_size`` 2^(depth - l) slots (``leaf_size`` = ``minpart``: a leaf's slots hold it
+    exactly), and a PHANTOM leaf above the deepest level is carried down as its own left
+    child (a right sibling left empty: the same cell for every walk). A node that needs more
+    levels than ``depth`` is *reported* (:func:`build_tree`'s ``overflow``), never cut:
+    redo with ``depth + 1``. ``leaf_size=1`` gives the full-depth com tree of the mutual
+    walk: ``depth`` com levels, then ceil(log2 minpart) median levels that take every leaf
+    apart into single particles."""
     if n < 1:
         raise ValueError(f"need at least one particle, got N = {n}")
     if leaf_size < 1:
         raise ValueError(f"leaf_size must be >= 1, got {leaf_size}")
-    depth = 0
-    while math.ceil(n / 2**depth) > leaf_size:
-        depth += 1
-    return TreeLayout(n, leaf_size, depth, math.ceil(n / 2**depth) * 2**depth)
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if split == "median":
+        d = median_depth(n, leaf_size)
+        return TreeLayout(n, leaf_size, d, math.ceil(n / 2**d) * 2**d)
+    if leaf_size not in (1, minpart):
+        raise ValueError(f"a com-split tree has leaves of minpart = {minpart} particles (or 1, "
+                         f"full depth), got leaf_size {leaf_size}")
+    if minpart < 1:
+        raise ValueError(f"minpart must be >= 1, got {minpart}")
+    com = median_depth(n, minpart) + 1 if depth is None else int(depth)
+    if com < 0 or (minpart << com) < n:
+        raise ValueError(f"a com tree of depth {depth} has room for {minpart} x 2^depth "
+                         f"particles, fewer than N = {n}: the depth must be >= "
+                         f"{median_depth(n, minpart)}")
+    if leaf_size == 1:
+        full = com + max(0, (minpart - 1).bit_length())
+        return TreeLayout(n, 1, full, 1 << full, "com", minpart)
+    return TreeLayout(n, minpart, com, minpart << com, "com", minpart)
 
 
 class Tree(NamedTuple):
@@ -81,7 +151,11 @@ class Tree(NamedTuple):
     count[l]: (2^l,) int; mass[l]: (2^l,); com[l]: (2^l, 3); size[l]: (2^l,);
     hmax[l]: (2^l,) (zeros when no h was given); split_axis[l]: (2^l,) int for l < D (-1 for
         levels taken from a coarse seed, see :func:`build_tree`);
-    moments[l]: (2^l, num_components(order)) or an empty tuple when no order was given.
+    moments[l]: (2^l, num_components(order)) or an empty tuple when no order was given;
+    needed: scalar, the largest child count / child slots of any split (com split only, 0 for
+        the median split): > 1 means the layout was too shallow for PHANTOM's rule and the tree
+        is not the one asked for (some node was split at its median instead): rebuild with a
+        deeper layout (:func:`tree_layout`'s ``depth``).
     """
 
     perm: jax.Array
@@ -93,17 +167,25 @@ class Tree(NamedTuple):
     hmax: tuple
     split_axis: tuple
     moments: tuple
+    needed: jax.Array | float = 0.0
 
 
-def _split_level(perm, valid, positions, level, layout: TreeLayout):
-    """One level of median splits for all 2^level nodes at once, on the flat slot arrays.
+def _split_level(perm, valid, positions, masses, level, layout: TreeLayout):
+    """One level of splits for all 2^level nodes at once, on the flat slot arrays.
 
     ``level`` may be traced: every array has the level-invariant shape (n_pad,) or
     (2^depth,) (node ids beyond 2^level are unused), so one traced body serves every level
     of a ``lax.scan``. Each node (a contiguous run of n_pad >> level slots) is split along its
-    longest extent: its real particles sorted by that coordinate (stable), the first
-    ceil(count / 2) to the left child, and its padding slots shared so that each child keeps
-    half the slots. Returns (perm, valid, split axis per node (2^depth,))."""
+    longest extent: its real particles sorted by that coordinate (stable), the first n_left to
+    the left child, and its padding slots shared so that each child keeps half the slots.
+    Median split: n_left = ceil(count / 2). Com split (``layout.split == "com"``): a node of
+    more than ``minpart`` particles sends those with x <= its centre of mass to the left
+    (PHANTOM's ``sort_particles_in_cell``), a node of at most ``minpart`` is split at the
+    median when the tree goes on to single particles (leaf size 1) and else kept whole in
+    its left child. A child with more particles than its slots cannot be placed: that node is
+    split at the median instead and counted in ``needed``.
+    Returns (perm, valid, split axis per node (2^depth,), needed: the largest child count /
+    child slots of this level (> 1: the layout is too shallow))."""
     n_pad, max_nodes = layout.n_pad, layout.nodes(layout.depth)
     slots = jnp.right_shift(n_pad, level)          # slots per node at this level
     slot = jnp.arange(n_pad)
@@ -115,13 +197,30 @@ def _split_level(perm, valid, positions, level, layout: TreeLayout):
     hi = jax.ops.segment_max(jnp.where(valid[:, None], x, -big), **kw)
     count = jax.ops.segment_sum(valid.astype(jnp.int32), **kw)
     axis = jnp.argmax(jnp.where((count > 0)[:, None], hi - lo, 0.0), axis=1)
-    key = jnp.where(valid, jnp.take_along_axis(x, axis[node][:, None], axis=1)[:, 0], big)
+    coord = jnp.take_along_axis(x, axis[node][:, None], axis=1)[:, 0]
+    key = jnp.where(valid, coord, big)
     order = jnp.lexsort((key, node))  # per node: real particles first, by coordinate (stable)
+    half = slots // 2
+    median = (count + 1) // 2
+    needed = jnp.zeros((), x.dtype)
+    if layout.split == "com":
+        mw = jnp.where(valid, masses[perm], 0.0)
+        mass = jax.ops.segment_sum(mw, **kw)
+        mean = jax.ops.segment_sum(jnp.where(valid, coord, 0.0), **kw) / jnp.maximum(count, 1)
+        pivot = jnp.where(mass > 0, jax.ops.segment_sum(mw * coord, **kw)
+                          / jnp.where(mass > 0, mass, 1.0), mean)
+        below = jax.ops.segment_sum((valid & (coord <= pivot[node])).astype(jnp.int32), **kw)
+        kept = median if layout.leaf_size == 1 else count
+        n_left = jnp.where(count > layout.minpart, below, kept)
+        largest = jnp.max(jnp.maximum(n_left, count - n_left))
+        needed = largest.astype(x.dtype) / jnp.maximum(half, 1).astype(x.dtype)
+        n_left = jnp.where(jnp.maximum(n_left, count - n_left) > half, median, n_left)
+    else:
+        n_left = median
     # destination of the j-th slot of a node after the sort: left child = its real particles,
     # then its padding; right child likewise
     j = slot - node * slots
-    c, n_left = count[node], (count[node] + 1) // 2
-    half = slots // 2
+    c, n_left = count[node], n_left[node]
     pad_rank = j - c
     pos = jnp.where(j < c,
                     jnp.where(j < n_left, j, half + j - n_left),
@@ -130,7 +229,7 @@ def _split_level(perm, valid, positions, level, layout: TreeLayout):
     dest = node * slots + pos
     new_perm = jnp.zeros_like(perm).at[dest].set(perm[order], unique_indices=True)
     new_valid = jnp.zeros_like(valid).at[dest].set(valid[order], unique_indices=True)
-    return new_perm, new_valid, axis
+    return new_perm, new_valid, axis, needed
 
 
 def _level_properties(x, m, h, v, level, layout: TreeLayout):
@@ -245,7 +344,8 @@ def _seeded_slots(coarse_perm, n: int, coarse_leaf_size: int, layout: TreeLayout
 
 def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
                multipole_order: int | None = None, moment_depth: int | None = None,
-               coarse_perm=None, coarse_leaf_size: int | None = None) -> Tree:
+               coarse_perm=None, coarse_leaf_size: int | None = None,
+               layout: TreeLayout | None = None) -> Tree:
     """Build the balanced kd-tree of (N, 3) ``positions`` with (N,) ``masses`` (and (N,) h).
 
     jit-able (``leaf_size``, ``multipole_order`` and ``moment_depth`` static) and vmap-able
@@ -262,9 +362,18 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     down to its leaf level, and only the levels below are split here; every per-node
     quantity is computed from the current positions, so the tree is valid for any seed (a
     stale one only makes nodes less compact). Without it every level is split here.
+
+    ``layout`` (static; default ``tree_layout(N, leaf_size)``, the balanced tree) selects the
+    split rule: a ``tree_layout(N, 10, split="com", depth=D)`` builds PHANTOM's
+    centre-of-mass tree (``tree.needed > 1`` when D was too shallow; no coarse seed).
     """
     n = positions.shape[0]
-    layout = tree_layout(n, leaf_size)
+    if layout is None:
+        layout = tree_layout(n, leaf_size)
+    elif layout.n != n:
+        raise ValueError(f"layout for N = {layout.n} given for {n} particles")
+    if layout.split != "median" and coarse_perm is not None:
+        raise ValueError("a coarse seed is a median tree's slot order: not for a com split")
     dtype = positions.dtype
     pad = layout.n_pad - n
     pos_pad = jnp.concatenate([positions, jnp.zeros((pad, 3), dtype)])
@@ -280,10 +389,11 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     # every level with one traced body (level-invariant shapes): compile time does not grow
     # with the depth (the unrolled levels took 3.3 s of compile at N = 2000, 8 levels)
     def split(carry, level):
-        perm, valid, axis = _split_level(*carry, pos_pad, level, layout)
-        return (perm, valid), axis
+        perm, valid, axis, needed = _split_level(*carry, pos_pad, m_pad, level, layout)
+        return (perm, valid), (axis, needed)
 
-    (perm, valid), axes = jax.lax.scan(split, (perm, valid), jnp.arange(first, layout.depth))
+    (perm, valid), (axes, needed) = jax.lax.scan(split, (perm, valid),
+                                                 jnp.arange(first, layout.depth))
     # the seeded levels' split axes are unknown: -1
     axes = jnp.concatenate([jnp.full((first, layout.nodes(layout.depth)), -1, axes.dtype),
                             axes])
@@ -304,4 +414,5 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     if multipole_order is not None:
         moments = _level_moments(x_s, jnp.where(valid, m_s, 0.0), com, mass, layout,
                                  multipole_order, moment_depth)
-    return Tree(perm, valid, count, mass, com, size, hmax, tuple(axes), moments)
+    needed = jnp.max(needed, initial=0.0) if layout.split == "com" else jnp.zeros((), dtype)
+    return Tree(perm, valid, count, mass, com, size, hmax, tuple(axes), moments, needed)

@@ -107,13 +107,26 @@ def _positive_int(value, name):
         raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
-def check_options(*, leaf_size=None, walk=None, mac=None, kernel=None, order=None):
+def check_options(*, leaf_size=None, walk=None, mac=None, kernel=None, order=None,
+                  split=None, tree_depth=None):
     """Static options of the tree solvers: leaf_size int >= 1, walk in
     :data:`fmmjax.walks.WALKS`, mac in :data:`fmmjax.walks.MACS` (and "source" unless the walk is
     "phantom": the mutual walk has one symmetric MAC), kernel name and order (through
-    :func:`fmmjax.kernels.get_kernel`). Raises ValueError naming them."""
+    :func:`fmmjax.kernels.get_kernel`), split in :data:`fmmjax.tree.SPLITS`, tree_depth an
+    int >= 0 (com split only). Raises ValueError naming them."""
     if leaf_size is not None:
         _positive_int(leaf_size, "leaf_size")
+    if split is not None:
+        from .tree import SPLITS
+
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if tree_depth is not None:
+        if split != "com":
+            raise ValueError("tree_depth applies to split='com' only (the median tree's depth "
+                             "follows from N and leaf_size)")
+        if isinstance(tree_depth, bool) or not isinstance(tree_depth, int) or tree_depth < 0:
+            raise ValueError(f"tree_depth must be an int >= 0, got {tree_depth!r}")
     if walk is not None and walk not in WALKS:
         raise ValueError(f"walk must be one of {WALKS}, got {walk!r}")
     if mac is not None:

@@ -38,7 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .tree import Tree, TreeLayout, tree_layout
+from .tree import Tree, TreeLayout, near_field_leaves
 
 __all__ = ["WalkCapacity", "InteractionLists", "DualLists", "MutualRules", "PhantomRules",
            "level_walk", "dual_walk", "mutual_walk", "phantom_walk", "WALKS", "MACS", "R_KERN",
@@ -352,8 +352,8 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     far pairs, 0.08M node and 0.07M node-body near pairs; p99 force error 1.6e-2 in 0.66 s
     against the same-level walk's (:func:`mutual_walk`) 2.7e-2 in 1.49 s. Every list reports
     what it requested; a list is never silently truncated (``overflow``)."""
-    leaves = tree_layout(layout.n, leaf_size)  # the near field's leaves
-    n_leaves, block = leaves.nodes(leaves.depth), leaves.leaf_slots
+    block, top = near_field_leaves(layout, leaf_size)  # the near field's leaves
+    n_leaves = 1 << top
     cap_far = capacity.far_per_node * n_leaves
     cap_near = capacity.near_per_leaf * n_leaves
     cap_cand = max(capacity.candidates_per_node * n_leaves, 8 * chunk)  # the stack
@@ -373,7 +373,11 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
                              for lv in range(layout.depth + 1)])
     # nodes below the leaves are far partners only as single particles (bodies): a node of 2-9
     # particles has them at its edge, the worst place for its local expansion
-    may_accept = (level <= leaves.depth) | (count == 1)
+    may_accept = (level <= top) | (count == 1)
+    if layout.split == "com":  # leaves sit at any level <= top: their parts are below them
+        parent_count = jnp.concatenate([jnp.full((1,), count[0] + 1, count.dtype),
+                                        count[(jnp.arange(1, count.shape[0]) - 1) // 2]])
+        may_accept = ((level <= top) & (parent_count > block)) | (count == 1)
     below = ~may_accept  # a part of a taken-apart leaf: split on, down to its particles
     is_body = count == 1
     fits_wide = count <= WIDE_LEAVES * block

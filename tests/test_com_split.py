@@ -1,0 +1,160 @@
+"""PHANTOM's centre-of-mass tree (``split="com"``): the leaves are exactly those of PHANTOM's
+recursive rule (kdtree.F90: a node of more than minpart particles split at its centre of mass
+along the longest side of its bounding box, x <= pivot to the left), a too-shallow layout is
+reported and deepened, never cut, and every walk and kernel runs on it."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fmmjax import gravity, scenes
+from fmmjax.direct import direct_gravity
+from fmmjax.metrics import momentum_residual, relative_force_errors
+from fmmjax.solver import LEARNED_CAPACITIES, gravity_layout
+from fmmjax.tree import build_tree, near_field_leaves, tree_layout
+
+
+def phantom_leaves(x, m, minpart=10):
+    """PHANTOM's recursive build in numpy: the leaves (sets of particle indices) and the
+    deepest leaf level."""
+    leaves, deepest, stack = set(), 0, [(np.arange(len(x)), 0)]
+    while stack:
+        idx, level = stack.pop()
+        if len(idx) <= minpart:
+            leaves.add(frozenset(idx.tolist()))
+            deepest = max(deepest, level)
+            continue
+        xs = x[idx]
+        axis = np.argmax(xs.max(0) - xs.min(0))
+        pivot = m[idx] @ xs[:, axis] / m[idx].sum()
+        left = xs[:, axis] <= pivot
+        stack += [(idx[left], level + 1), (idx[~left], level + 1)]
+    return leaves, deepest
+
+
+@functools.lru_cache(maxsize=None)
+def particles(n, seed=3):
+    rng = np.random.default_rng(seed)
+    x = rng.standard_t(3, size=(n, 3)) * np.array([2.0, 1.0, 0.7])  # heavy tails: deep branches
+    return x, rng.uniform(0.5, 1.5, n)
+
+
+def tree_leaves(tree, layout):
+    perm, valid, s = np.asarray(tree.perm), np.asarray(tree.valid), layout.leaf_slots
+    out = {frozenset(perm[k * s:(k + 1) * s][valid[k * s:(k + 1) * s]].tolist())
+           for k in range(layout.nodes(layout.depth))}
+    return out - {frozenset()}
+
+
+@pytest.mark.parametrize("n", [1, 10, 11, 400])
+def test_leaves_are_phantoms_and_a_shallow_layout_is_reported(n):
+    x, m = particles(n)
+    ref, deepest = phantom_leaves(x, m)
+    build = jax.jit(build_tree, static_argnames=("layout",))
+    layout = tree_layout(n, 10, split="com", depth=deepest)
+    tree = build(jnp.asarray(x), jnp.asarray(m), layout=layout)
+    assert tree_leaves(tree, layout) == ref and float(tree.needed) <= 1
+    assert np.asarray(tree.count[layout.depth]).max() <= 10
+    # every node's particles are its two children's, and its quantities are its particles'
+    perm, valid = np.asarray(tree.perm), np.asarray(tree.valid)
+    for level in range(layout.depth + 1):
+        s = layout.slots(level)
+        for k in range(layout.nodes(level)):
+            members = perm[k * s:(k + 1) * s][valid[k * s:(k + 1) * s]]
+            assert int(tree.count[level][k]) == len(members)
+            if len(members):
+                com = m[members] @ x[members] / m[members].sum()
+                np.testing.assert_allclose(np.asarray(tree.com[level][k]), com, atol=1e-12)
+                size = np.linalg.norm(x[members] - com, axis=1).max()
+                assert float(tree.size[level][k]) == pytest.approx(size, abs=1e-12)
+    if deepest > 0 and 10 << (deepest - 1) >= n:  # one level short: the tree is flagged, and still a permutation
+        short = tree_layout(n, 10, split="com", depth=deepest - 1)
+        tree = build(jnp.asarray(x), jnp.asarray(m), layout=short)
+        assert float(tree.needed) > 1
+        perm, valid = np.asarray(tree.perm), np.asarray(tree.valid)
+        assert sorted(perm[valid].tolist()) == list(range(n))
+
+
+def test_full_depth_tree_has_phantoms_leaves_at_its_com_levels():
+    x, m = particles(400)
+    ref, deepest = phantom_leaves(x, m)
+    layout = gravity_layout(400, "mutual", 10, "com", deepest)
+    assert layout.leaf_size == 1 and layout.com_depth == deepest
+    assert near_field_leaves(layout, 10) == (10, deepest)
+    tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1, layout=layout)
+    assert float(tree.needed) <= 1
+    assert np.asarray(tree.count[layout.depth]).max() == 1
+    # PHANTOM's leaves are the nodes of <= 10 particles whose parent has more
+    perm, valid = np.asarray(tree.perm), np.asarray(tree.valid)
+    found = set()
+    for level in range(deepest + 1):
+        s, counts = layout.slots(level), np.asarray(tree.count[level])
+        parents = np.asarray(tree.count[level - 1]) if level else np.array([401])
+        for k in range(layout.nodes(level)):
+            if 0 < counts[k] <= 10 < parents[k // 2]:
+                found.add(frozenset(perm[k * s:(k + 1) * s][valid[k * s:(k + 1) * s]].tolist()))
+    assert found == ref
+
+
+@functools.lru_cache(maxsize=None)
+def lattice_star():
+    star = scenes.neutron_star(600, lattice="closepacked")  # PHANTOM's start: not symmetric
+    return tuple(jnp.asarray(a) for a in (star.positions, star.masses, star.h))
+
+
+@pytest.mark.parametrize("walk,kernel", [("phantom", "stepwise"), ("mutual", "symmetric")])
+def test_gravity_on_the_com_tree(walk, kernel):
+    x, m, h = lattice_star()
+    exact, _ = direct_gravity(x, m, h)
+    a0, _ = gravity(x, m, h, theta=0.0, walk=walk, kernel=kernel, split="com")
+    assert float(jnp.max(relative_force_errors(a0, exact))) < 1e-12
+    med, _ = gravity(x, m, h, theta=0.5, walk=walk, kernel=kernel)
+    com, _ = gravity(x, m, h, theta=0.5, walk=walk, kernel=kernel, split="com")
+    e_med, e_com = (np.asarray(relative_force_errors(a, exact)) for a in (med, com))
+    # the star's accuracy is the same on either tree (measured N = 1e3: p99 2.5e-3 / 2.8e-3
+    # phantom stepwise, 2.5e-3 / 3.5e-3 mutual p3; heavy-tailed sets are worse on the com
+    # tree, ARCHITECTURE.md)
+    assert np.percentile(e_com, 99) < 2 * np.percentile(e_med, 99) < 2e-2
+    assert np.abs(np.asarray(com) - np.asarray(med)).max() > 0  # not the same tree
+    if walk == "mutual":
+        assert momentum_residual(m, com) < 1e-15
+    else:
+        assert momentum_residual(m, com) > 1e-9
+
+
+def test_a_too_shallow_start_is_deepened_and_remembered():
+    x, m = particles(400)
+    _, deepest = phantom_leaves(x, m)
+    LEARNED_CAPACITIES.clear()
+    args = (jnp.asarray(x), jnp.asarray(m), None)
+    good, _ = gravity(*args, theta=0.6, walk="phantom", split="com", tree_depth=deepest)
+    shallow, _ = gravity(*args, theta=0.6, walk="phantom", split="com", tree_depth=deepest - 2)
+    np.testing.assert_allclose(np.asarray(shallow), np.asarray(good), rtol=1e-13, atol=0)
+    learned = [v for k, v in LEARNED_CAPACITIES._store.items() if k[-1] == "com"]
+    assert learned and learned[0][1] == deepest
+
+
+def test_point_symmetric_start_has_no_net_force_on_the_com_tree():
+    """The random polytrope is built in +-x pairs: PHANTOM's com split keeps the mirror
+    symmetry (the pivot of a symmetric node is its centre), so even PHANTOM's one-sided walk
+    leaves no net force, to round-off; the median split's ceil(c/2) breaks it (measured N = 1e3:
+    1.6e-17 against 6.8e-6; a 1e-9 km perturbation gives 2e-14)."""
+    star = scenes.neutron_star(1000)  # (N = 300 happens to be symmetric on both trees)
+    x, m, h = (jnp.asarray(a) for a in (star.positions, star.masses, star.h))
+    com, _ = gravity(x, m, h, theta=0.5, walk="phantom", kernel="stepwise", split="com")
+    med, _ = gravity(x, m, h, theta=0.5, walk="phantom", kernel="stepwise")
+    assert momentum_residual(m, com) < 1e-15 < 1e-9 < momentum_residual(m, med)
+
+
+@pytest.mark.parametrize("kwargs,match", [(dict(split="kd"), "split must be"),
+                                          (dict(tree_depth=5), "split='com' only"),
+                                          (dict(split="com", tree_depth=-1), "tree_depth must")])
+def test_bad_tree_options(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gravity(np.zeros((4, 3)) + np.arange(4)[:, None], np.ones(4), **kwargs)
+    with pytest.raises(ValueError, match="leaves of minpart"):
+        tree_layout(100, 4, split="com")
+    with pytest.raises(ValueError, match="has room for 10 x 2"):
+        tree_layout(100, 10, split="com", depth=3)
