@@ -33,13 +33,16 @@ class Problems(NamedTuple):
     h_search: a solved smoothing length left its neighbour-search radius, or the h iteration
     did not converge;
     neighbour_spill_overflow: the SPH lists' spill tier was too small (more lists longer than
-    the dense tier than spill rows, or a list longer than both tiers; default False).
+    the dense tier than spill rows, or a list longer than both tiers; default False);
+    tree_overflow: PHANTOM's centre-of-mass gravity tree needed more levels than its layout
+    (``split="com"``; default False).
     """
 
     gravity_overflow: jax.Array
     neighbour_overflow: jax.Array
     h_search: jax.Array
     neighbour_spill_overflow: jax.Array = False
+    tree_overflow: jax.Array = False
 
     @classmethod
     def none(cls, shape=()) -> "Problems":
@@ -70,6 +73,7 @@ MESSAGES = {
     "neighbour_overflow": "an SPH neighbour list overflowed",
     "h_search": "a smoothing length outgrew its neighbour search or did not converge",
     "neighbour_spill_overflow": "the SPH neighbour lists' spill rows overflowed",
+    "tree_overflow": "the centre-of-mass gravity tree needed more levels",
 }
 
 

@@ -49,7 +49,7 @@ from .green import spline_potential_kernel
 from .kernels import Kernel, get_kernel
 from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity
 from .scenes import Scene
-from .solver import DEFAULT_CAPACITY, tree_gravity
+from .solver import DEFAULT_CAPACITY, gravity_layout, tree_gravity
 from .tree import tree_layout
 from .validation import (check_options, check_scene, check_step_factors, check_t_end,
                          check_theta)
@@ -89,12 +89,17 @@ class RunConfig:
     energy: str = "barotropic"   # or "adiabatic": PHANTOM's energy equation (ideal gas)
     viscosity: str = "constant"  # or "switch": PHANTOM's Cullen & Dehnen alpha per particle
     softening_grad_h: bool = False  # gravity's grad-h term of adaptive softening (PHANTOM's)
+    split: str = "median"        # or "com": PHANTOM's centre-of-mass gravity tree
+    tree_depth: int | None = None  # the com tree's levels (set for split "com")
 
     def grown(self, problems: Problems) -> "RunConfig":
         """The configuration for a redo after ``problems`` (host bools): the overflowed list
         capacities doubled (of the SPH lists only the part that overflowed: the search's tables
-        or the spill tier), the neighbour search radius x1.25 when an h outgrew it."""
+        or the spill tier), the neighbour search radius x1.25 when an h outgrew it, one more
+        level of the com gravity tree when it needed more."""
         changes = {}
+        if problems.tree_overflow:
+            changes["tree_depth"] = self.tree_depth + 1
         if problems.gravity_overflow:
             changes["gravity_capacity"] = self.gravity_capacity.grown(2)
         if problems.neighbour_overflow or problems.neighbour_spill_overflow:
@@ -196,13 +201,21 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
         # tree (built at the last search). PHANTOM's walk keeps a tree built at the current
         # positions every step, as PHANTOM does: its kicks depend on which cells meet, and a
         # partition held over many steps would give them a memory PHANTOM's have not
-        coarse = neighbours.perm if cfg.hydro and cfg.walk == "mutual" else None
-        acc_g, phi, _, g_bad = tree_gravity(x, m, h, theta, walk=cfg.walk, kernel=cfg.kernel,
-                                            leaf_size=cfg.leaf_size,
-                                            capacity=cfg.gravity_capacity, mac=cfg.mac,
-                                            coarse_perm=coarse)
+        # (a com tree, PHANTOM's, is split here: it has its own layout)
+        seeded = cfg.hydro and cfg.walk == "mutual" and cfg.split == "median"
+        coarse = neighbours.perm if seeded else None
+        acc_g, phi, g_needed, _ = tree_gravity(x, m, h, theta, walk=cfg.walk, kernel=cfg.kernel,
+                                               leaf_size=cfg.leaf_size,
+                                               capacity=cfg.gravity_capacity, mac=cfg.mac,
+                                               coarse_perm=coarse, split=cfg.split,
+                                               tree_depth=cfg.tree_depth)
+        g_bad = jnp.any(g_needed[:3] > 1)
+        tree_bad = g_needed[3] > 1
         acc = acc + acc_g
-    return Derivs(acc, acc_g, phi, h, rho, vsig, Problems(g_bad, nb_bad, h_bad, spill_bad),
+    else:
+        tree_bad = jnp.zeros((), bool)
+    return Derivs(acc, acc_g, phi, h, rho, vsig,
+                  Problems(g_bad, nb_bad, h_bad, spill_bad, tree_bad),
                   neighbours if cfg.hydro else None, searches, dudt, alpha_loc)
 
 
@@ -431,12 +444,20 @@ def learned_config(cfg: RunConfig, n: int) -> RunConfig:
 def run_config(*, hydro: bool, gravity: bool, walk: str = "mutual", kernel: str = "symmetric",
                order: int = 3, leaf_size: int = 10, mac: str = "source",
                c_cour: float = C_COUR, c_force: float = C_FORCE, energy: str = "barotropic",
-               viscosity: str = "constant", softening_grad_h: bool = False) -> RunConfig:
-    """The starting :class:`RunConfig` of a run (default capacities for the walk)."""
+               viscosity: str = "constant", softening_grad_h: bool = False,
+               split: str = "median", n: int | None = None) -> RunConfig:
+    """The starting :class:`RunConfig` of a run (default capacities for the walk; for
+    ``split="com"`` the com tree's default depth for ``n`` particles)."""
+    depth = None
+    if split == "com":
+        if n is None:
+            raise ValueError("run_config: split='com' needs n, the particle count")
+        depth = gravity_layout(n, "phantom", leaf_size, "com").depth
     return RunConfig(hydro=hydro, gravity=gravity, walk=walk, kernel=get_kernel(kernel, order),
                      leaf_size=leaf_size, mac=mac, gravity_capacity=DEFAULT_CAPACITY[walk],
                      c_cour=float(c_cour), c_force=float(c_force), energy=energy,
-                     viscosity=viscosity, softening_grad_h=bool(softening_grad_h))
+                     viscosity=viscosity, softening_grad_h=bool(softening_grad_h),
+                     split=split, tree_depth=depth)
 
 
 def _check_physics(scenes, energy: str, viscosity: str) -> None:
@@ -693,7 +714,8 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
              checkpoint: str | os.PathLike | None = None, c_cour: float = C_COUR,
              c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
              save_times=None, dumps=None, energy: str = "barotropic",
-             viscosity: str = "constant", softening_grad_h: bool = False):
+             viscosity: str = "constant", softening_grad_h: bool = False,
+             split: str = "median"):
     """Integrate ``scene`` to ``t_end``: returns (final State, diagnostics dict of per-step
     numpy arrays named as :data:`DIAGNOSTIC_NAMES`, row 0 = t = 0).
 
@@ -703,7 +725,9 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     particle between params.alpha_min and alpha_max); ``softening_grad_h``: add gravity's
     grad-h term of the adaptive softening (Price & Monaghan 2007; PHANTOM's ``gradsoft``,
     :func:`fmmjax.sph.softening_zeta`), without which the softened potential energy is not
-    conserved while h changes (SPH scenes with gravity).
+    conserved while h changes (SPH scenes with gravity); ``split``: the gravity tree, "median"
+    (balanced) or "com" (PHANTOM's centre-of-mass split, rebuilt every step; a chunk that
+    needs more levels is redone with one more).
 
     The run goes in chunks of ``steps_per_chunk`` steps (one compiled scan); a chunk whose lists
     overflowed or whose h outgrew its neighbour search is redone from its start with more room
@@ -724,13 +748,13 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     for its dumps, so a run with save times differs from one without at round-off level of the
     integrator's step choice (save_times are part of a checkpoint's identity)."""
     _check_run([scene], t_end, theta, c_cour, c_force,
-               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order),
-               energy, viscosity)
+               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order,
+                    split=split), energy, viscosity)
     save_times, writers = _save_plan(save_times, dumps, t_end, [scene], "simulate")
     start_cfg = run_config(hydro=scene.hydro, gravity=scene.gravity, walk=walk, kernel=kernel,
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
                            c_force=c_force, energy=energy, viscosity=viscosity,
-                           softening_grad_h=softening_grad_h)
+                           softening_grad_h=softening_grad_h, split=split, n=scene.n)
     u0 = initial_energies(scene, dtype) if energy == "adiabatic" else None
     m = jnp.asarray(scene.masses, dtype)
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
@@ -836,7 +860,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                    max_chunks: int | None = None, c_cour: float = C_COUR,
                    c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
                    save_times=None, dumps=None, energy: str = "barotropic",
-                   viscosity: str = "constant", softening_grad_h: bool = False):
+                   viscosity: str = "constant", softening_grad_h: bool = False,
+                   split: str = "median"):
     """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
     jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
     pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
@@ -847,16 +872,16 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     (a member that has arrived takes dt = 0 steps, which change nothing and are dropped). If
     any member overflows a list or outgrows its search radius, the chunk is redone for all with
     more room. ``checkpoint``, ``on_problem``, the step factors, ``save_times``, ``energy``,
-    ``viscosity`` and ``softening_grad_h`` as in :func:`simulate`; ``dumps`` is then one path prefix or writer per
-    scene.
+    ``viscosity``, ``softening_grad_h`` and ``split`` as in :func:`simulate`; ``dumps`` is
+    then one path prefix or writer per scene.
     Returns (final States stacked (B, ...), list of B diagnostics dicts as from
     :func:`simulate`)."""
     scenes = list(scenes)
     if not scenes:
         raise ValueError("simulate_batch needs at least one scene")
     _check_run(scenes, t_end, theta, c_cour, c_force,
-               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order),
-               energy, viscosity)
+               dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order,
+                    split=split), energy, viscosity)
     save_times, writers = _save_plan(save_times, dumps, t_end, scenes, "simulate_batch")
     first = scenes[0]
     for s in scenes:
@@ -881,7 +906,7 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     start_cfg = run_config(hydro=first.hydro, gravity=first.gravity, walk=walk, kernel=kernel,
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
                            c_force=c_force, energy=energy, viscosity=viscosity,
-                           softening_grad_h=softening_grad_h)
+                           softening_grad_h=softening_grad_h, split=split, n=first.n)
 
     def start_state(cfg):
         state = batched_unstarted_state(x0, v0, h0, cfg, u0, params.alpha_min)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmmjax import gravity, scenes
+from fmmjax import gravity, scenes, simulate
 from fmmjax.direct import direct_gravity
 from fmmjax.metrics import momentum_residual, relative_force_errors
 from fmmjax.solver import LEARNED_CAPACITIES, gravity_layout
@@ -158,3 +158,17 @@ def test_bad_tree_options(kwargs, match):
         tree_layout(100, 4, split="com")
     with pytest.raises(ValueError, match="has room for 10 x 2"):
         tree_layout(100, 10, split="com", depth=3)
+
+
+def test_a_run_on_the_com_tree_redoes_its_chunk_one_level_deeper():
+    """A Plummer sphere needs one level more than the default (balanced depth + 1): the
+    first chunk is redone with it, and the run goes on (PHANTOM's tree at every step)."""
+    plummer = scenes.plummer(300, seed=3).replace(h=np.full(300, 0.05))
+    _, deepest = phantom_leaves(np.asarray(plummer.positions), np.asarray(plummer.masses))
+    problems = []
+    state, diags = simulate(plummer, 0.5, walk="phantom", theta=0.5, split="com",
+                            progress=False,
+                            on_problem=lambda p, cfg: problems.append((p.on_host(), cfg)))
+    assert problems and problems[0][0].tree_overflow and not problems[0][0].gravity_overflow
+    assert problems[-1][1].tree_depth >= deepest > tree_layout(300, 10, split="com").depth
+    assert float(state.t) == pytest.approx(0.5) and len(diags["t"]) > 3

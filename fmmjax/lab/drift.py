@@ -147,7 +147,8 @@ class RunGroup:
     (P = K rho^gamma) or "adiabatic" (PHANTOM's energy equation, u from the entropy K at the
     first density); viscosity: "constant" (alpha_av) or "switch" (PHANTOM's Cullen & Dehnen
     alpha per particle); softening_grad_h: gravity's grad-h term of adaptive softening
-    (PHANTOM's gradsoft) -- :func:`fmmjax.integrator.simulate`. Every field is checked here
+    (PHANTOM's gradsoft); split: the gravity tree, "median" (balanced) or "com" (PHANTOM's
+    centre-of-mass split) -- :func:`fmmjax.integrator.simulate`. Every field is checked here
     (ValueError), before any work."""
 
     n: int
@@ -167,6 +168,7 @@ class RunGroup:
     energy: str = "barotropic"
     viscosity: str = "constant"
     softening_grad_h: bool = False
+    split: str = "median"
 
     def __post_init__(self):
         _int_tuple(self.n, "n", 2)
@@ -185,7 +187,7 @@ class RunGroup:
                              f"{self.viscosity!r}")
         check_t_end(self.t_end)
         check_options(leaf_size=self.leaf_size, walk=self.walk, mac=self.mac,
-                      kernel=self.kernel, order=self.order)
+                      kernel=self.kernel, order=self.order, split=self.split)
         thetas = (tuple(self.thetas) if isinstance(self.thetas, (tuple, list, np.ndarray))
                   else (self.thetas,))
         if not thetas:
@@ -219,10 +221,10 @@ class RunGroup:
     @property
     def options(self) -> dict:
         """The fields that differ from their defaults among leaf_size, mac, c_cour, c_force,
-        t_relax, lattice, energy and viscosity."""
+        t_relax, lattice, energy, viscosity, softening_grad_h and split."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                 if f.name in ("leaf_size", "mac", "c_cour", "c_force", "t_relax", "lattice",
-                              "energy", "viscosity", "softening_grad_h")
+                              "energy", "viscosity", "softening_grad_h", "split")
                 and getattr(self, f.name) != f.default}
 
     @property
@@ -236,7 +238,7 @@ class RunGroup:
         """The file name stem: ``<scene>_N<n>_<walk>_<kernel>_th<thetas>_s<seeds>_T<t_end>``,
         then one suffix per non-default option (``_L<leaf_size>``, ``_macpair``,
         ``_cc<c_cour>``, ``_cf<c_force>``, ``_relax<t_relax>``, ``_closepacked``,
-        ``_adiabatic``, ``_switch``, ``_gradh``). Numbers are written with 6
+        ``_adiabatic``, ``_switch``, ``_gradh``, ``_com``). Numbers are written with 6
         significant digits: two configurations can share a tag, which is why the file
         stores, and :func:`run_group` compares, the whole configuration."""
         th = "-".join(f"{t:g}" for t in self.thetas)
@@ -244,7 +246,7 @@ class RunGroup:
         tag = (f"{self.scene}_N{self.n}_{self.walk}_{self.kernel_label}_th{th}_s{sd}"
                f"_T{self.t_end:g}")
         short = dict(leaf_size="L", mac="mac", c_cour="cc", c_force="cf", t_relax="relax",
-                     lattice="", energy="", viscosity="")
+                     lattice="", energy="", viscosity="", split="")
         for k, v in self.options.items():
             if k == "softening_grad_h":
                 tag += "_gradh"
@@ -562,7 +564,7 @@ def run_group(group: RunGroup, out_dir, *, steps_per_chunk: int = 64, progress: 
                               c_force=group.c_force, steps_per_chunk=steps_per_chunk,
                               mesh=mesh, progress=progress, checkpoint=checkpoint,
                               energy=group.energy, viscosity=group.viscosity,
-                              softening_grad_h=group.softening_grad_h)
+                              softening_grad_h=group.softening_grad_h, split=group.split)
     wall = time.perf_counter() - t0
     ds = group_dataset(group, diags, scenes, wall, dtype=dtype, steps_per_chunk=steps_per_chunk,
                        devices=1 if mesh is None else mesh.size)

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..integrator import C_COUR, C_FORCE, ENERGY_EQUATIONS, VISCOSITIES
 from ..scenes import LATTICES, U_TIME_S
+from ..tree import SPLITS
 from .drift import (ON_MISMATCH, SCENES, RunFileError, RunGroup, StaleRunFile, displacement,
                     fit_power_law, group_runs, growth_exponents, list_census, load, net_force,
                     random_walk_prediction, read_group, run_group, run_summary, stale_reason,
@@ -464,7 +465,7 @@ SCAN_DEFAULTS = dict(scene="neutron_star", n=[500], t_end=400.0, walk=["phantom"
                      kernel="stepwise", order=3, theta=None, seeds=[0], leaf_size=10,
                      mac="source", c_cour=C_COUR, c_force=C_FORCE, t_relax=0.0,
                      lattice="random", energy="barotropic", viscosity="constant",
-                     softening_grad_h=None)
+                     softening_grad_h=None, split="median")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -530,6 +531,10 @@ def parser() -> argparse.ArgumentParser:
     scan.add_argument("--softening-grad-h", action="store_const", const=True, default=None,
                       help="add gravity's grad-h term of the adaptive softening (Price & "
                            "Monaghan 2007; PHANTOM's gradsoft). Default: off")
+    scan.add_argument("--split", choices=SPLITS, default=None,
+                      help="the gravity tree: median (balanced kd-tree) or com (PHANTOM's: "
+                           "nodes of more than leaf-size particles split at their centre of "
+                           "mass along the longest axis). Default: median")
     p.add_argument("--preset", choices=PRESETS, default=None,
                    help="a fixed set of groups at scale (not with --paper or scan options): "
                         "scale-1e4 = N 1e4 to t 2500 u_time (phantom and mutual at theta 0.5, "
@@ -622,7 +627,8 @@ def main(argv=None) -> int:
                                     c_cour=opt["c_cour"], c_force=opt["c_force"],
                                     t_relax=opt["t_relax"], lattice=opt["lattice"],
                                     energy=opt["energy"], viscosity=opt["viscosity"],
-                                    softening_grad_h=bool(opt["softening_grad_h"]))
+                                    softening_grad_h=bool(opt["softening_grad_h"]),
+                                    split=opt["split"])
     except ValueError as exc:
         p.error(str(exc))
     if args.dry_run:
