@@ -6,6 +6,8 @@ gradient reproduces a linear field, and the switch reads compression, not rotati
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+import fmmjax
 import pytest
 
 from fmmjax import sph
@@ -258,16 +260,37 @@ def test_softening_grad_h_makes_the_star_conserve_energy_at_second_order():
     (Price & Monaghan 2007): with softening_grad_h the total e_kin + e_therm + e_pot + e_self of
     an adiabatic star (theta = 0: no tree error) falls ~3x for half the step (measured N = 300:
     -7.1e-4 -> -2.5e-4), where without it the error stays at +0.8% for any step (+0.79%,
-    +0.84%)."""
+    +0.84%). The runs take every choice of fmmjax.PHANTOM but theta (PHANTOM's walk on its com
+    tree at theta = 0 is the direct sum), so the preset's test below reuses the first program."""
     from fmmjax import integrator, scenes
     star = scenes.neutron_star(300)
     errors = []
     for c in (0.3, 0.15):
-        _, d = integrator.simulate(star, 20.0, theta=0.0, energy="adiabatic",
-                                   viscosity="switch", softening_grad_h=True, c_cour=c,
-                                   c_force=c * 0.25 / 0.3, steps_per_chunk=64, progress=False)
+        _, d = integrator.simulate(star, 20.0, **{**fmmjax.PHANTOM, "theta": 0.0, "c_cour": c,
+                                                  "c_force": c * 0.25 / 0.3},
+                                   steps_per_chunk=64, progress=False)
         e = d["e_kin"] + d["e_therm"] + d["e_pot"] + d["e_self"]
         errors.append(abs(e[-1] - e[0]) / abs(e[0]))
         assert np.max(np.linalg.norm(d["momentum"], axis=1)) < 1e-15
     assert errors[0] < 3e-3
     assert errors[1] < 0.5 * errors[0]
+
+
+@pytest.mark.slow
+def test_a_run_with_every_phantom_choice():
+    """fmmjax.PHANTOM as it is (theta 0.5; the program of the test above): alpha stays in
+    [alpha_min, alpha_max] and u finite. The random star is built in +-x pairs, and PHANTOM's
+    com split keeps that mirror symmetry in every tree of the run (the median split does not:
+    tests/test_com_split.py), so even PHANTOM's one-sided walk leaves no net force beyond
+    round-off over these 64 steps (measured: median 2e-19 of sum m |a| ~ 1e-2)."""
+    from fmmjax import scenes
+    star = scenes.neutron_star(300)
+    state, d = fmmjax.simulate(star, 20.0, steps_per_chunk=64, max_chunks=1, progress=False,
+                               **fmmjax.PHANTOM)
+    assert state.u is not None and np.all(np.isfinite(d["e_therm"])) and len(d["t"]) > 10
+    alpha = np.asarray(state.alpha)
+    assert alpha.min() >= star.params.alpha_min and alpha.max() <= star.params.alpha_max
+    assert alpha.max() > alpha.min()
+    f = np.linalg.norm(d["net_force_gravity"][1:], axis=1)
+    scale = float(np.sum(np.asarray(star.masses) * np.linalg.norm(np.asarray(state.acc), axis=1)))
+    assert np.max(f) < 1e-14 * scale

@@ -337,3 +337,29 @@ def test_a_group_with_phantoms_equations_says_so_in_its_tag_and_config():
                              "softening_grad_h": True}
     assert drift.RunGroup.from_config(group.config()) == group
     assert drift.RunGroup(n=N, t_end=T_END).tag != group.tag
+
+
+def test_a_com_tree_group_says_so_and_the_factors_figure_plots_it(tmp_path):
+    group = drift.RunGroup(n=N, t_end=T_END, split="com", lattice="closepacked")
+    assert group.tag.endswith("_closepacked_com") and group.options["split"] == "com"
+    assert drift.RunGroup.from_config(group.config()) == group
+    with pytest.raises(ValueError, match="split must be"):
+        drift.RunGroup(n=N, t_end=T_END, split="kd")
+    # the factors figure from a synthetic group file (no run needed)
+    rng = np.random.default_rng(1)
+    rows = 6
+    diag = {k: rng.normal(size=(rows, 3) if k in drift.VECTORS else (rows,))
+            for k in DIAGNOSTIC_NAMES}
+    diag["t"] = np.linspace(0.0, T_END, rows)
+    star = types.SimpleNamespace(meta=dict(mass=1.0, radius=10.0), masses=np.ones(N))
+    path = drift.write_group(drift.group_dataset(group, [diag], [star], 1.0),
+                             tmp_path / f"{group.tag}.nc")
+    from fmmjax.lab import factors
+    n, curves = factors.read_curves(path)
+    assert n == N and len(curves) == 1
+    np.testing.assert_allclose(curves[0][1], np.linalg.norm(diag["com"] - diag["com"][0], axis=1))
+    out = tmp_path / "f.png"
+    assert cli.main(["factors", f"com tree={path}", "--out", str(out)]) == 0
+    assert out.stat().st_size > 1000
+    with pytest.raises(SystemExit):
+        factors.main(["no-label-here"])

@@ -468,6 +468,15 @@ SCAN_DEFAULTS = dict(scene="neutron_star", n=[500], t_end=400.0, walk=["phantom"
                      softening_grad_h=None, split="median")
 
 
+def phantom_scan_options() -> dict:
+    """The scan options that ``--phantom`` sets: :data:`fmmjax.presets.PHANTOM` (walk and
+    theta as one-element lists) and PHANTOM's close-packed lattice."""
+    from ..presets import PHANTOM
+
+    opt = {k: v for k, v in PHANTOM.items() if k not in ("walk", "theta")}
+    return dict(opt, walk=[PHANTOM["walk"]], theta=[PHANTOM["theta"]], lattice="closepacked")
+
+
 def parser() -> argparse.ArgumentParser:
     """The options of ``python -m fmmjax drift``."""
     p = argparse.ArgumentParser(prog="python -m fmmjax drift", description=__doc__,
@@ -541,6 +550,11 @@ def parser() -> argparse.ArgumentParser:
                         "theta 0 to t 250); scale-3e3 = N 3000 to t 1e4 (theta 0 to 1e3); "
                         "sigma = phantom theta 0.5, N 1e3, 3e3, 1e4, 3e4 to t 400. Long: "
                         "see docs/results.md for the measured wall times")
+    p.add_argument("--phantom", action="store_true",
+                   help="every choice of PHANTOM's run (fmmjax.PHANTOM: its walk at theta "
+                        "0.5 with the stepwise kernel, com tree, adiabatic, switch, grad-h "
+                        "softening, C_cour 0.3, C_force 0.25) from its close-packed lattice; "
+                        "with --n, --t-end (not with the options it sets)")
     p.add_argument("--paper", action="store_true",
                    help="the scaled reproduction of sections 5-6 instead (tens of minutes; its "
                         "runs are fixed: not with the options above)")
@@ -608,6 +622,14 @@ def main(argv=None) -> int:
         p.error(f"--steps-per-chunk must be >= 1, got {args.steps_per_chunk}")
     opt = {k: (SCAN_DEFAULTS[k] if getattr(args, k) is None else getattr(args, k))
            for k in SCAN_DEFAULTS}
+    if args.phantom:
+        if args.paper or args.preset is not None:
+            p.error("--phantom sets the options of a scan: not with --paper or --preset")
+        for name, value in phantom_scan_options().items():
+            if getattr(args, name) is not None and getattr(args, name) != value:
+                p.error(f"--phantom sets --{name.replace('_', '-')} {value}; "
+                        f"got {getattr(args, name)}")
+            opt[name] = value
 
     import jax
 

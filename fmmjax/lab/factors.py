@@ -1,0 +1,85 @@
+"""``python -m fmmjax factors``: the figure of docs/results.md "Which of PHANTOM's choices moves
+the drift" -- the centre-of-mass displacement |X_com(t) - X_com(0)| (km) and the net force
+|sum m a| / (M g_surface) of each drift run group named on the command line, one curve per
+run, on log axes.
+
+Each ``LABEL=FILE`` is a group file of ``python -m fmmjax drift`` (any layout: only ``t``,
+``com``, ``net_force`` and ``steps`` are read, so files of earlier layouts plot too); the
+label names the factor switched in that run (e.g. ``"com tree=..._com.nc"``). Files in one
+panel per N (the N of each file's first run).
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def read_curves(path):
+    """(n, [(t (S,), displacement (S,) km, net force |sum m a| (S,))] per run) of a group file."""
+    import numpy as np
+    import xarray as xr
+
+    ds = xr.load_dataset(path, engine="h5netcdf")
+    curves = []
+    for i in range(ds.sizes["run"]):
+        k = int(ds["steps"].values[i]) + 1
+        t = ds["t"].values[i, :k]
+        com = ds["com"].values[i, :k]
+        force = np.linalg.norm(ds["net_force"].values[i, :k], axis=1)
+        curves.append((t, np.linalg.norm(com - com[0], axis=1), force))
+    n = int(np.atleast_1d(ds["n"].values)[0]) if "n" in ds else int(ds.attrs.get("n", 0))
+    return n, curves
+
+
+def plot(entries, out) -> Path:
+    """Write the figure of ``entries`` [(label, path)] to ``out`` (a .png); returns its path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_n: dict = {}
+    for label, path in entries:
+        n, curves = read_curves(path)
+        by_n.setdefault(n, []).append((label, curves))
+    fig, axes = plt.subplots(1, len(by_n), figsize=(6.2 * len(by_n), 4.4), squeeze=False)
+    for ax, (n, groups) in zip(axes[0], sorted(by_n.items())):
+        for j, (label, curves) in enumerate(groups):
+            colour = f"C{j % 10}"
+            for r, (t, d, _) in enumerate(curves):
+                keep = t > 0
+                ax.loglog(t[keep], d[keep], color=colour, lw=1.2, alpha=0.9 if r == 0 else 0.5,
+                          label=label if r == 0 else None)
+        ax.set_title(f"N = {n}: PHANTOM's walk, theta 0.5")
+        ax.set_xlabel("t [u_time]")
+        ax.set_ylabel("|X_com(t) - X_com(0)| [km]")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m fmmjax factors", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", metavar="LABEL=FILE",
+                   help="a label and a drift group file (.nc)")
+    p.add_argument("--out", default="docs/figures/drift_factors.png",
+                   help="the figure (default: docs/figures/drift_factors.png)")
+    a = p.parse_args(argv)
+    entries = []
+    for item in a.runs:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not Path(path).is_file():
+            p.error(f"expected LABEL=FILE with an existing file, got {item!r}")
+        entries.append((label, path))
+    print(plot(entries, a.out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
