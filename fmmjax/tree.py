@@ -1,4 +1,6 @@
-"""Fixed-depth balanced kd-tree, built under ``jit`` with static shapes.
+"""Fixed-depth kd-trees, built under ``jit`` with static shapes: the balanced (median-split)
+tree described here, and PHANTOM's centre-of-mass tree (``split="com"``, :func:`tree_layout`)
+in the same slot layout.
 
 Layout (all static, from N and the leaf size; :func:`tree_layout`):
 
