@@ -7,6 +7,7 @@
   compare A.ev B.ev ... PHANTOM's and fmmjax's .ev files on one figure (drift, |P|, |L|, dE/E)
   sedov                 the Sedov-Taylor blast test of the energy equation and viscosity switch
   factors L=F.nc ...    the drift of several run groups on one figure (docs/results.md's factors)
+  worst-case            the worst asymmetric pair of section 4 by gradient ascent (a table)
   bench NAME            a benchmark table; NAME in gravity, stages, momentum, step, batch,
                         derivatives
 """
@@ -17,7 +18,8 @@ import sys
 
 COMMANDS = {"drift": "fmmjax.lab.drift_report", "pairs": "fmmjax.lab.pair_report",
             "stability": "fmmjax.lab.stability", "compare": "fmmjax.lab.compare",
-            "sedov": "fmmjax.lab.sedov", "factors": "fmmjax.lab.factors"}
+            "sedov": "fmmjax.lab.sedov", "factors": "fmmjax.lab.factors",
+            "worst-case": "fmmjax.lab.worst_case"}
 BENCHMARKS = {name: f"fmmjax.bench.{name}"
               for name in ("gravity", "stages", "momentum", "step", "batch", "derivatives")}
 

@@ -63,3 +63,9 @@ def test_the_search_beats_random_configurations_and_eq34():
     assert found.value > 2 * random.max()
     assert found.value > 1.5 * float(bound)
     assert found.history[-1] >= found.history[0] and len(found.per_start) == 2
+
+
+@pytest.mark.parametrize("argv", [["--theta", "0"], ["--steps", "0"], ["--theta", "1.5"]])
+def test_the_command_rejects_bad_options_before_any_work(argv):
+    with pytest.raises(SystemExit):
+        wc.main(argv)

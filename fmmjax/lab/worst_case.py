@@ -35,7 +35,8 @@ from ..kernels import Kernel
 from .pairs import batched_cell_forces, fig2_residual
 
 __all__ = ["Cells", "configuration", "relative_residual", "eq34_relative", "search",
-           "random_configurations", "SearchResult", "initial_parameters"]
+           "random_configurations", "SearchResult", "initial_parameters", "worst_case_rows",
+           "COLUMNS"]
 
 
 class Cells(NamedTuple):
@@ -174,3 +175,80 @@ def search(kernel: Kernel, cells: Cells, theta, *, starts: int = 4, steps: int =
         if top > best[0]:
             best = (top, top_params, np.asarray(history))
     return SearchResult(best[0], best[1], best[2], np.asarray(per_start))
+
+
+COLUMNS = [("theta", "theta", ".2g"), ("alpha", "alpha"), ("kernel", "kernel"),
+           ("random median", "random_median", ".2e"), ("random p99", "random_p99", ".2e"),
+           ("random max", "random_max", ".3f"), ("search", "worst", ".3f"),
+           ("eq. 34 at the worst", "eq34_at_worst", ".3f"),
+           ("eq. 34 max 4 theta^3 mu(1-mu)", "eq34_max", ".3f"), ("l / r at the worst", "l_r", ".3f"),
+           ("s_alpha / r", "s_alpha", ".3f")]
+
+
+def worst_case_rows(thetas, kernels=("stepwise", "p3"), starts: int = 4, steps: int = 300,
+                    random: int = 2000, cells: Cells | None = None) -> list[dict]:
+    """One row per theta, alpha kind (point, extended) and kernel: the random configurations'
+    relative residual (median, p99, max), the search's worst, eq. (34) at the worst
+    configuration and its largest value 4 theta^3 mu (1 - mu) (l <= s_beta <= theta r)."""
+    from ..kernels import get_kernel
+
+    if cells is None:
+        cells = Cells(jnp.full(6, 1 / 6), jnp.full(4, 1 / 12), jnp.full(4, 1 / 6))
+    mb1, mb2 = float(jnp.sum(cells.m_beta1)), float(jnp.sum(cells.m_beta2))
+    mu = min(mb1, mb2) / max(mb1, mb2)
+    rows = []
+    for theta in thetas:
+        for point in (True, False):
+            for name in kernels:
+                kernel = get_kernel("stepwise", 3) if name == "stepwise" else get_kernel(
+                    "symmetric", int(name[1:]))
+                rnd = random_configurations(kernel, cells, theta, random, point_alpha=point)
+                found = search(kernel, cells, theta, starts=starts, steps=steps,
+                               point_alpha=point)
+                config = configuration(found.params, cells, theta, point)
+                bound, _ = eq34_relative(config)
+                (pa, ma), (p1, m1), (p2, m2) = config
+                z = [centre_of_mass(p, m) for p, m in config]
+                zb = (mb1 * z[1] + mb2 * z[2]) / (mb1 + mb2)
+                light = z[1] if mb1 <= mb2 else z[2]
+                rows.append(dict(theta=theta, alpha="point" if point else "extended",
+                                 kernel=name, random_median=float(np.median(rnd)),
+                                 random_p99=float(np.percentile(rnd, 99)),
+                                 random_max=float(rnd.max()), worst=found.value,
+                                 eq34_at_worst=float(bound),
+                                 eq34_max=4 * theta**3 * mu * (1 - mu),
+                                 l_r=float(jnp.linalg.norm(light - zb)),
+                                 s_alpha=float(jnp.max(jnp.linalg.norm(pa - z[0], axis=1)))))
+    return rows
+
+
+def main(argv=None) -> int:
+    """``python -m fmmjax worst-case [--theta T ...] [--starts S] [--steps K] [--random R]``:
+    the table of docs/results.md "The worst asymmetric pair"."""
+    import argparse
+
+    from .tables import markdown_table
+    from ..bench.timing import machine_line
+
+    p = argparse.ArgumentParser(prog="python -m fmmjax worst-case", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--theta", type=float, nargs="+", default=[0.3, 0.5, 0.7],
+                   help="opening angles in (0, 1] (default: 0.3 0.5 0.7)")
+    p.add_argument("--starts", type=int, default=4, help="random starts (default 4)")
+    p.add_argument("--steps", type=int, default=300, help="Adam steps per start (default 300)")
+    p.add_argument("--random", type=int, default=2000,
+                   help="random configurations for the comparison (default 2000)")
+    a = p.parse_args(argv)
+    if any(not 0 < t <= 1 for t in a.theta) or min(a.starts, a.steps, a.random) < 1:
+        p.error("theta in (0, 1]; starts, steps, random >= 1")
+    jax.config.update("jax_enable_x64", True)
+    rows = worst_case_rows(a.theta, starts=a.starts, steps=a.steps, random=a.random)
+    print("cells: alpha 6, beta1 4, beta2 4 equal-mass particles, M_beta1 / M_beta2 = 1/2; "
+          "|F| / |F_(beta->alpha)| of eq. (32)\n")
+    print(machine_line() + "\n")
+    print(markdown_table(rows, COLUMNS))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
