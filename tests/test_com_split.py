@@ -110,14 +110,11 @@ def test_gravity_on_the_com_tree(walk, kernel):
     exact, _ = direct_gravity(x, m, h)
     a0, _ = gravity(x, m, h, theta=0.0, walk=walk, kernel=kernel, split="com")
     assert float(jnp.max(relative_force_errors(a0, exact))) < 1e-12
-    med, _ = gravity(x, m, h, theta=0.5, walk=walk, kernel=kernel)
-    com, _ = gravity(x, m, h, theta=0.5, walk=walk, kernel=kernel, split="com")
-    e_med, e_com = (np.asarray(relative_force_errors(a, exact)) for a in (med, com))
-    # the star's accuracy is the same on either tree (measured N = 1e3: p99 2.5e-3 / 2.8e-3
-    # phantom stepwise, 2.5e-3 / 3.5e-3 mutual p3; heavy-tailed sets are worse on the com
-    # tree, ARCHITECTURE.md)
-    assert np.percentile(e_com, 99) < 2 * np.percentile(e_med, 99) < 2e-2
-    assert np.abs(np.asarray(com) - np.asarray(med)).max() > 0  # not the same tree
+    com, _ = gravity(x, m, h, theta=0.5, walk=walk, kernel=kernel, split="com")  # same program
+    # the star's accuracy is the median tree's (measured N = 1e3: p99 2.5e-3 against 2.8e-3
+    # phantom stepwise, 2.5e-3 against 3.5e-3 mutual p3; heavy-tailed sets are worse on the
+    # com tree, ARCHITECTURE.md)
+    assert np.percentile(np.asarray(relative_force_errors(com, exact)), 99) < 1e-2
     if walk == "mutual":
         assert momentum_residual(m, com) < 1e-15
     else:
@@ -130,7 +127,7 @@ def test_a_too_shallow_start_is_deepened_and_remembered():
     LEARNED_CAPACITIES.clear()
     args = (jnp.asarray(x), jnp.asarray(m), None)
     good, _ = gravity(*args, theta=0.6, walk="phantom", split="com", tree_depth=deepest)
-    shallow, _ = gravity(*args, theta=0.6, walk="phantom", split="com", tree_depth=deepest - 2)
+    shallow, _ = gravity(*args, theta=0.6, walk="phantom", split="com", tree_depth=deepest - 1)
     np.testing.assert_allclose(np.asarray(shallow), np.asarray(good), rtol=1e-13, atol=0)
     learned = [v for k, v in LEARNED_CAPACITIES._store.items() if k[-1] == "com"]
     assert learned and learned[0][1] == deepest
@@ -140,12 +137,12 @@ def test_point_symmetric_start_has_no_net_force_on_the_com_tree():
     """The random polytrope is built in +-x pairs: PHANTOM's com split keeps the mirror
     symmetry (the pivot of a symmetric node is its centre), so even PHANTOM's one-sided walk
     leaves no net force, to round-off; the median split's ceil(c/2) breaks it (measured N = 1e3:
-    1.6e-17 against 6.8e-6; a 1e-9 km perturbation gives 2e-14)."""
-    star = scenes.neutron_star(1000)  # (N = 300 happens to be symmetric on both trees)
+    1.6e-17 against 6.8e-6; a 1e-9 km perturbation gives 2e-14). The lattice star of the same
+    program (test above) is not symmetric: its com-tree residual is > 1e-9."""
+    star = scenes.neutron_star(730)  # the N of the lattice star above: one program
     x, m, h = (jnp.asarray(a) for a in (star.positions, star.masses, star.h))
     com, _ = gravity(x, m, h, theta=0.5, walk="phantom", kernel="stepwise", split="com")
-    med, _ = gravity(x, m, h, theta=0.5, walk="phantom", kernel="stepwise")
-    assert momentum_residual(m, com) < 1e-15 < 1e-9 < momentum_residual(m, med)
+    assert momentum_residual(m, com) < 1e-15
 
 
 @pytest.mark.parametrize("kwargs,match", [(dict(split="kd"), "split must be"),

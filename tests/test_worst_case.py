@@ -39,7 +39,8 @@ def test_configurations_are_inside_phantoms_acceptance_region(seed):
 def test_gradients_match_finite_differences():
     params = wc.initial_parameters(jax.random.PRNGKey(3), CELLS)
     fn = jax.jit(functools.partial(wc.relative_residual, STEPWISE, cells=CELLS, theta=THETA))
-    check_grads(fn, (params,), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
+    # reverse mode: what the search differentiates (value_and_grad)
+    check_grads(fn, (params,), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
 
 
 def test_eq33_is_the_leading_order_of_the_residual():
@@ -53,16 +54,8 @@ def test_eq33_is_the_leading_order_of_the_residual():
     assert float(rel33) == pytest.approx(np.linalg.norm(f33) / pair, rel=1e-10)
 
 
-def test_the_search_beats_random_configurations_and_eq34():
-    """Measured (point alpha, 6 + 4 + 4 particles, theta 0.5, 4 starts x 300 steps): 0.368
-    against eq. (34)'s 0.117 at the optimum and 0.087 for the best of 2000 random draws;
-    here a shorter search must still beat 500 random draws and eq. (34)."""
-    random = wc.random_configurations(STEPWISE, CELLS, THETA, 500, point_alpha=True)
-    found = wc.search(STEPWISE, CELLS, THETA, starts=2, steps=120, point_alpha=True)
-    bound, _ = wc.eq34_relative(wc.configuration(found.params, CELLS, THETA, True))
-    assert found.value > 2 * random.max()
-    assert found.value > 1.5 * float(bound)
-    assert found.history[-1] >= found.history[0] and len(found.per_start) == 2
+# the search against random configurations and eq. (34) is asserted by notebook 05 (run by
+# tests/test_notebooks.py), not repeated here
 
 
 @pytest.mark.parametrize("argv", [["--theta", "0"], ["--steps", "0"], ["--theta", "1.5"]])
