@@ -8,6 +8,7 @@
   sedov                 the Sedov-Taylor blast test of the energy equation and viscosity switch
   factors L=F.nc ...    the drift of several run groups on one figure (docs/results.md's factors)
   worst-case            the worst asymmetric pair of section 4 by gradient ascent (a table)
+  angular               torque residual and angular momentum of the walks, star at rest and rotating
   bench NAME            a benchmark table; NAME in gravity, stages, momentum, step, batch,
                         derivatives
 """
@@ -19,7 +20,7 @@ import sys
 COMMANDS = {"drift": "fmmjax.lab.drift_report", "pairs": "fmmjax.lab.pair_report",
             "stability": "fmmjax.lab.stability", "compare": "fmmjax.lab.compare",
             "sedov": "fmmjax.lab.sedov", "factors": "fmmjax.lab.factors",
-            "worst-case": "fmmjax.lab.worst_case"}
+            "worst-case": "fmmjax.lab.worst_case", "angular": "fmmjax.lab.angular"}
 BENCHMARKS = {name: f"fmmjax.bench.{name}"
               for name in ("gravity", "stages", "momentum", "step", "batch", "derivatives")}
 

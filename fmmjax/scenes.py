@@ -30,7 +30,8 @@ import numpy as np
 
 from .sph import H_FACT, SPHParams
 
-__all__ = ["Scene", "U_TIME_S", "LATTICES", "lane_emden", "polytrope", "neutron_star", "white_dwarf",
+__all__ = ["Scene", "U_TIME_S", "LATTICES", "lane_emden", "polytrope", "neutron_star",
+           "rotating_star", "white_dwarf",
            "plummer", "uniform_ball_pairs", "plummer_positions", "polytrope_n1_positions",
            "sedov_blast", "SEDOV_XI"]
 
@@ -163,6 +164,23 @@ def neutron_star(n_particles: int, *, radius: float = 10.0, mass: float = 1.0,
     10659 as PHANTOM's run)."""
     return polytrope(n_particles, 1.0, mass=mass, radius=radius, gamma=2.0, seed=seed,
                      name="neutron star", lattice=lattice)
+
+
+def rotating_star(n_particles: int, *, omega: float = 0.3, radius: float = 10.0,
+                  mass: float = 1.0, seed: int = 0, lattice: str = "random") -> Scene:
+    """:func:`neutron_star` in rigid rotation about the z axis: v = Omega z_hat x x with
+    Omega = ``omega`` sqrt(G M / R^3) (``omega`` = 1 is the Keplerian rate at the surface), so
+    L = Omega sum m (-x z, -y z, x^2 + y^2) and P = 0 (the +-x pairs). Not an equilibrium (no
+    centrifugal flattening): a scene for angular-momentum bookkeeping, whose L every pairwise
+    central force conserves exactly."""
+    if not (np.isfinite(omega) and omega >= 0):
+        raise ValueError(f"omega must be finite and >= 0, got {omega!r}")
+    star = neutron_star(n_particles, radius=radius, mass=mass, seed=seed, lattice=lattice)
+    rate = omega * np.sqrt(mass / radius**3)
+    x = np.asarray(star.positions)
+    v = rate * np.stack([-x[:, 1], x[:, 0], np.zeros(len(x))], axis=1)
+    return star.replace(velocities=v, name="rotating neutron star",
+                        meta=dict(star.meta, omega=float(omega), rotation_rate=float(rate)))
 
 
 def white_dwarf(n_particles: int, *, stretch: float = 600.0, mass: float = 1.0,

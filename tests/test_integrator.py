@@ -283,3 +283,27 @@ def test_a_chunk_that_breaks_or_stalls_raises(monkeypatch, failure):
     monkeypatch.setattr(integrator, "run_chunk", fake_chunk)
     with pytest.raises(RuntimeError, match="non-finite" if failure == "nan" else "did not advance"):
         integrator.simulate(star, 10.0, steps_per_chunk=4, progress=False)
+
+
+@pytest.mark.slow
+def test_angular_momentum_is_kept_at_theta_zero_and_leaks_through_the_tree():
+    """The rotating star (rigid rotation, omega 0.3): pairwise central forces (theta = 0, SPH)
+    and the global-step leapfrog keep L at round-off; the mutual walk's truncated cell forces
+    are not central, so L leaks although P stays at round-off. The mutual_run program (theta
+    is traced)."""
+    star = scenes.rotating_star(N_STAR)
+    x, v, m = star.positions, star.velocities, star.masses
+    l0 = m @ np.cross(x, v)
+    rate = 0.3 * np.sqrt(1.0 / 10.0**3)
+    np.testing.assert_allclose(l0[2], rate * np.sum(m * (x[:, 0] ** 2 + x[:, 1] ** 2)),
+                               rtol=1e-13)
+    assert np.linalg.norm(m @ v) < 1e-15
+    leaks = {}
+    for theta in (0.0, 0.5):
+        _, d = fmmjax.simulate(star, T_SHORT, theta=theta, steps_per_chunk=8, progress=False)
+        dl = np.linalg.norm(d["angular_momentum"] - d["angular_momentum"][0], axis=1).max()
+        leaks[theta] = dl / np.linalg.norm(l0)
+        assert np.linalg.norm(d["momentum"], axis=1).max() < 1e-15
+    assert leaks[0.0] < 1e-13 < 1e-9 < leaks[0.5]
+    with pytest.raises(ValueError, match="omega"):
+        scenes.rotating_star(10, omega=-1.0)

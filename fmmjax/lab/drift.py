@@ -56,7 +56,8 @@ __all__ = ["RunGroup", "run_group", "load", "load_runs", "read_group", "group_ru
            "net_force", "run_summary", "growth_exponents", "list_census", "fit_power_law",
            "random_walk_prediction", "synthetic_kicks", "SCENES"]
 
-SCENES = {"neutron_star": scene_lib.neutron_star, "white_dwarf": scene_lib.white_dwarf}
+SCENES = {"neutron_star": scene_lib.neutron_star, "white_dwarf": scene_lib.white_dwarf,
+          "rotating_star": scene_lib.rotating_star}
 
 # the value of the ``fmmjax_run_file`` attribute of every group file; a change of the layout
 # changes it, and read_group refuses files of another layout
