@@ -25,8 +25,8 @@ COLUMNS = [("scene", "scene"), ("walk", "walk"), ("kernel", "kernel"), ("theta",
            ("N", "n"), ("T", "t_end", ".4g"), ("steps", "steps"),
            ("torque residual (t = 0)", "torque", ".2e"),
            ("momentum residual (t = 0)", "momentum", ".2e"),
-           ("max \\|dL\\| / M sqrt(GMR)", "dl", ".2e"), ("max \\|dL\\| / \\|L(0)\\|", "dl_rel", ".2e"),
-           ("max \\|P\\| / M sqrt(GM/R)", "p", ".2e")]
+           ("max |dL| / M sqrt(GMR)", "dl", ".2e"), ("max |dL| / |L(0)|", "dl_rel", ".2e"),
+           ("max |P| / M sqrt(GM/R)", "p", ".2e")]
 
 
 def angular_rows(n: int, t_end: float, omega: float = 0.3, seed: int = 0,
