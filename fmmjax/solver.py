@@ -32,7 +32,7 @@ import numpy as np
 from .capacity import CapacityCache
 from .direct import pair_interaction_r2
 from . import expansion
-from .kernels import Kernel, get_kernel
+from .kernels import Kernel, angular_corrections, get_kernel
 from .multiindex import sum_of_products
 from .tree import (DEFAULT_LEAF_SIZE, SPLITS, Tree, TreeLayout, build_tree, near_field_leaves,
                    to_slots, tree_layout)
@@ -53,6 +53,7 @@ LEARNED_CAPACITIES = CapacityCache("gravity (list capacities, com tree depth) pe
                                    "leaf_size, kernel, mac, split)")
 
 MAX_RETRIES = 6
+ANGULAR_CHUNK = 2048  # far pairs per step of the angular-momentum correction (an M2L + 2 grads)
 
 
 def default_capacity(walk: str, n: int, leaf_size: int = DEFAULT_LEAF_SIZE) -> WalkCapacity:
@@ -367,10 +368,39 @@ def interaction_lists(tree: Tree, layout: TreeLayout, theta, walk: str, capacity
     return phantom_walk(tree, layout, theta, capacity, mac=mac)
 
 
-def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk: str):
+def _angular_locals(kernel: Kernel, com, moments, pairs, valid, local, chunk: int):
+    """``local`` (n_nodes, num_locals) with each mutual far pair's
+    :func:`fmmjax.kernels.angular_corrections` added to both nodes' order-1 coefficients (a
+    uniform acceleration c is phi -= c . y, and L2L passes it down exactly). Unused list slots
+    get a unit separation and unit mass (their results are masked out)."""
+    unit = jnp.array([1.0, 0.0, 0.0], com.dtype)
+
+    def step(local, xs):
+        a, b, v = xs
+        z_a = com[a]
+        z_b = jnp.where(v[:, None], com[b], z_a - unit)
+        m_a, m_b = moments[a], moments[b]
+        safe = lambda mo: mo.at[:, 0].set(jnp.where(v, mo[:, 0], 1.0))  # noqa: E731
+        c_a, c_b = jax.vmap(functools.partial(angular_corrections, kernel))(
+            z_a, safe(m_a), z_b, safe(m_b))
+        w = v[:, None].astype(com.dtype)
+        local = local.at[a, 1:4].add(-c_a * w).at[b, 1:4].add(-c_b * w)
+        return local, None
+
+    def body(local, xs):
+        return jax.lax.cond(jnp.any(xs[2]), step, lambda c, _: (c, None), local, xs)
+
+    local, _ = jax.lax.scan(body, local, _chunked((pairs[:, 0], pairs[:, 1], valid), chunk))
+    return local
+
+
+def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk: str,
+                     angular: bool = False):
     """The M2L stage: local coefficients (n_nodes, num_locals) of every node (heap order:
     level l at offset 2^l - 1). Mutual walk: one mutual M2L per far pair, both nodes receive;
-    phantom walk: one-sided M2L, only the leaves receive."""
+    phantom walk: one-sided M2L, only the leaves receive. ``angular`` (mutual walk, symmetric
+    kernel): every far pair's forces made the gradient of its truncated pair energy
+    (:func:`_angular_locals`), which conserves angular momentum as well as linear."""
     com, moments = jnp.concatenate(tree.com), jnp.concatenate(tree.moments)
     dtype = com.dtype
     fold = jnp.asarray(expansion.harmonic_fold(kernel.multipole_order), dtype)
@@ -381,7 +411,12 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
                             lists.far_valid, True, FAR_CHUNK)
         local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
                             lists.far_body_valid, True, FAR_CHUNK, local, cell_body=True)
-        return local @ expand
+        local = local @ expand
+        if angular:
+            for valid in (lists.far_valid, lists.far_body_valid):
+                local = _angular_locals(kernel, com, moments, lists.far, valid, local,
+                                        ANGULAR_CHUNK)
+        return local
     offsets = _level_offsets(layout)
     receiver = jnp.concatenate([f[:, 0] + offsets[layout.depth] for f in lists.far])
     source = jnp.concatenate([f[:, 1] + o for f, o in zip(lists.far, offsets)])
@@ -469,10 +504,11 @@ class GravityResult(NamedTuple):
 
 
 @functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac",
-                                             "split", "tree_depth"))
+                                             "split", "tree_depth", "angular"))
 def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf_size: int,
                  capacity: WalkCapacity, mac: str = "source", coarse_perm=None,
-                 split: str = "median", tree_depth: int | None = None) -> GravityResult:
+                 split: str = "median", tree_depth: int | None = None,
+                 angular: bool = False) -> GravityResult:
     """One evaluation with fixed list capacities, for use inside a caller's own ``jit``,
     ``scan`` or ``vmap``: a :class:`GravityResult` (acc (N, 3), phi (N,), needed (3,), overflow).
 
@@ -507,6 +543,10 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     None: the balanced depth + 1; no ``coarse_perm``). When the tree needed more levels,
     ``needed[3] > 1`` and ``overflow`` is set: redo with ``tree_depth=`` one more (for the
     median split needed[3] is 0).
+
+    ``angular=True`` (mutual walk, symmetric kernel): each far pair's forces are the gradient
+    of its truncated pair energy (:func:`fmmjax.kernels.angular_corrections`), so the walk
+    conserves angular momentum as well as linear (near pairs are exact central forces).
     """
     n = positions.shape[0]
     tree, layout = walk_tree(positions, masses, h, walk=walk, kernel=kernel, leaf_size=leaf_size,
@@ -515,7 +555,7 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
                              split=split, tree_depth=tree_depth)
     lists = interaction_lists(tree, layout, theta, walk, capacity, mac, leaf_size)
     slots = slot_arrays(positions, masses, h, tree, layout, walk)
-    local = far_field_locals(tree, layout, lists, kernel, walk)
+    local = far_field_locals(tree, layout, lists, kernel, walk, angular)
     acc_far, phi_far = evaluate_locals(local, tree, layout, slots, kernel, walk, leaf_size)
     acc_near, phi_near = near_field(slots, layout, lists, walk, leaf_size)
     acc = to_particle_order(acc_far + acc_near, slots, n)
@@ -527,7 +567,7 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
 def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
             kernel: str = "symmetric", order: int = 3, leaf_size: int = DEFAULT_LEAF_SIZE,
             mac: str = "source", capacity: WalkCapacity | None = None, split: str = "median",
-            tree_depth: int | None = None):
+            tree_depth: int | None = None, angular: bool = False):
     """Self-gravitational accelerations (N, 3) and potentials (N,) of N particles; G = 1.
 
     positions (N, 3), masses (N,) >= 0, h None (Newtonian) or (N,)/scalar M4 softening lengths
@@ -540,6 +580,8 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     ``leaf_size`` particles split at their centre of mass along the longest axis;
     ``tree_depth`` its starting number of levels, None: the balanced depth + 1, deepened by
     one level per retry when the particles need more). Every walk works on either tree.
+    ``angular=True`` (mutual walk, symmetric kernel): conserve angular momentum too (each far
+    pair's forces are the gradient of its truncated pair energy; :func:`tree_gravity`).
 
     The computation runs in the dtype of ``positions`` (masses and h are cast to it).
     jit-able and differentiable in positions, masses and h. Interaction lists that overflow are
@@ -549,7 +591,7 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     """
     # every check before the first jnp call (jnp.asarray itself compiles a conversion)
     check_options(leaf_size=leaf_size, walk=walk, mac=mac, kernel=kernel, order=order,
-                  split=split, tree_depth=tree_depth)
+                  split=split, tree_depth=tree_depth, angular=angular)
     check_particles(positions, masses, h, theta)
     k = get_kernel(kernel, order)
     positions = jnp.asarray(positions)
@@ -558,7 +600,7 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     masses = jnp.asarray(masses, positions.dtype)
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
-    key = (walk, positions.shape[0], leaf_size, k, mac, split)
+    key = (walk, positions.shape[0], leaf_size, k, mac, split)  # the lists: angular or not
     learned_capacity, learned_depth = LEARNED_CAPACITIES.get(key, (None, None))
     if capacity is None:
         capacity = learned_capacity or default_capacity(walk, positions.shape[0], leaf_size)
@@ -569,7 +611,7 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
         acc, phi, needed, overflow = tree_gravity(positions, masses, h, theta, walk=walk,
                                                   kernel=k, leaf_size=leaf_size,
                                                   capacity=capacity, mac=mac, split=split,
-                                                  tree_depth=tree_depth)
+                                                  tree_depth=tree_depth, angular=angular)
         if isinstance(overflow, jax.core.Tracer):
             def _raise(flag, need, capacity=capacity, tree_depth=tree_depth):
                 if flag:

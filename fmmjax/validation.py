@@ -108,12 +108,19 @@ def _positive_int(value, name):
 
 
 def check_options(*, leaf_size=None, walk=None, mac=None, kernel=None, order=None,
-                  split=None, tree_depth=None):
+                  split=None, tree_depth=None, angular=False):
     """Static options of the tree solvers: leaf_size int >= 1, walk in
     :data:`fmmjax.walks.WALKS`, mac in :data:`fmmjax.walks.MACS` (and "source" unless the walk is
     "phantom": the mutual walk has one symmetric MAC), kernel name and order (through
     :func:`fmmjax.kernels.get_kernel`), split in :data:`fmmjax.tree.SPLITS`, tree_depth an
-    int >= 0 (com split only). Raises ValueError naming them."""
+    int >= 0 (com split only), angular a bool and only with the mutual walk and the symmetric
+    kernel (the stepwise kernel's pair energy differs between the two sides; PHANTOM's walk
+    has no pairs). Raises ValueError naming them."""
+    if not isinstance(angular, bool):
+        raise ValueError(f"angular must be True or False, got {angular!r}")
+    if angular and (walk not in (None, "mutual") or kernel not in (None, "symmetric")):
+        raise ValueError("angular=True needs walk='mutual' and kernel='symmetric' (got "
+                         f"walk={walk!r}, kernel={kernel!r})")
     if leaf_size is not None:
         _positive_int(leaf_size, "leaf_size")
     if split is not None:
