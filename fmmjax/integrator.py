@@ -91,6 +91,7 @@ class RunConfig:
     softening_grad_h: bool = False  # gravity's grad-h term of adaptive softening (PHANTOM's)
     split: str = "median"        # or "com": PHANTOM's centre-of-mass gravity tree
     tree_depth: int | None = None  # the com tree's levels (set for split "com")
+    angular: bool = False        # the mutual walk's angular-momentum-conserving far field
 
     def grown(self, problems: Problems) -> "RunConfig":
         """The configuration for a redo after ``problems`` (host bools): the overflowed list
@@ -208,7 +209,7 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
                                                leaf_size=cfg.leaf_size,
                                                capacity=cfg.gravity_capacity, mac=cfg.mac,
                                                coarse_perm=coarse, split=cfg.split,
-                                               tree_depth=cfg.tree_depth)
+                                               tree_depth=cfg.tree_depth, angular=cfg.angular)
         g_bad = jnp.any(g_needed[:3] > 1)
         tree_bad = g_needed[3] > 1
         acc = acc + acc_g
@@ -445,7 +446,8 @@ def run_config(*, hydro: bool, gravity: bool, walk: str = "mutual", kernel: str 
                order: int = 3, leaf_size: int = 10, mac: str = "source",
                c_cour: float = C_COUR, c_force: float = C_FORCE, energy: str = "barotropic",
                viscosity: str = "constant", softening_grad_h: bool = False,
-               split: str = "median", n: int | None = None) -> RunConfig:
+               split: str = "median", n: int | None = None, angular: bool = False
+               ) -> RunConfig:
     """The starting :class:`RunConfig` of a run (default capacities for the walk; for
     ``split="com"`` the com tree's default depth for ``n`` particles)."""
     depth = None
@@ -457,7 +459,7 @@ def run_config(*, hydro: bool, gravity: bool, walk: str = "mutual", kernel: str 
                      leaf_size=leaf_size, mac=mac, gravity_capacity=DEFAULT_CAPACITY[walk],
                      c_cour=float(c_cour), c_force=float(c_force), energy=energy,
                      viscosity=viscosity, softening_grad_h=bool(softening_grad_h),
-                     split=split, tree_depth=depth)
+                     split=split, tree_depth=depth, angular=bool(angular))
 
 
 def _check_physics(scenes, energy: str, viscosity: str) -> None:
@@ -715,7 +717,7 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
              c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
              save_times=None, dumps=None, energy: str = "barotropic",
              viscosity: str = "constant", softening_grad_h: bool = False,
-             split: str = "median"):
+             split: str = "median", angular: bool = False):
     """Integrate ``scene`` to ``t_end``: returns (final State, diagnostics dict of per-step
     numpy arrays named as :data:`DIAGNOSTIC_NAMES`, row 0 = t = 0).
 
@@ -727,7 +729,8 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     :func:`fmmjax.sph.softening_zeta`), without which the softened potential energy is not
     conserved while h changes (SPH scenes with gravity); ``split``: the gravity tree, "median"
     (balanced) or "com" (PHANTOM's centre-of-mass split, rebuilt every step; a chunk that
-    needs more levels is redone with one more).
+    needs more levels is redone with one more); ``angular``: the mutual walk's far field made
+    angular-momentum conserving (symmetric kernel; :func:`fmmjax.tree_gravity`).
 
     The run goes in chunks of ``steps_per_chunk`` steps (one compiled scan); a chunk whose lists
     overflowed or whose h outgrew its neighbour search is redone from its start with more room
@@ -749,12 +752,13 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     integrator's step choice (save_times are part of a checkpoint's identity)."""
     _check_run([scene], t_end, theta, c_cour, c_force,
                dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order,
-                    split=split), energy, viscosity)
+                    split=split, angular=angular), energy, viscosity)
     save_times, writers = _save_plan(save_times, dumps, t_end, [scene], "simulate")
     start_cfg = run_config(hydro=scene.hydro, gravity=scene.gravity, walk=walk, kernel=kernel,
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
                            c_force=c_force, energy=energy, viscosity=viscosity,
-                           softening_grad_h=softening_grad_h, split=split, n=scene.n)
+                           softening_grad_h=softening_grad_h, split=split, n=scene.n,
+                           angular=angular)
     u0 = initial_energies(scene, dtype) if energy == "adiabatic" else None
     m = jnp.asarray(scene.masses, dtype)
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
@@ -861,7 +865,7 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
                    c_force: float = C_FORCE, dtype=jnp.float64, on_problem=None,
                    save_times=None, dumps=None, energy: str = "barotropic",
                    viscosity: str = "constant", softening_grad_h: bool = False,
-                   split: str = "median"):
+                   split: str = "median", angular: bool = False):
     """Integrate a batch of B scenes of equal N and equal physics switches to ``t_end`` in one
     jitted, vmapped computation. ``theta`` is a scalar or one value per scene (a theta scan:
     pass the same scene B times). With ``mesh`` (:func:`batch_mesh`) the batch is split over its
@@ -872,7 +876,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     (a member that has arrived takes dt = 0 steps, which change nothing and are dropped). If
     any member overflows a list or outgrows its search radius, the chunk is redone for all with
     more room. ``checkpoint``, ``on_problem``, the step factors, ``save_times``, ``energy``,
-    ``viscosity``, ``softening_grad_h`` and ``split`` as in :func:`simulate`; ``dumps`` is
+    ``viscosity``, ``softening_grad_h``, ``split`` and ``angular`` as in :func:`simulate`;
+    ``dumps`` is
     then one path prefix or writer per scene.
     Returns (final States stacked (B, ...), list of B diagnostics dicts as from
     :func:`simulate`)."""
@@ -881,7 +886,7 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
         raise ValueError("simulate_batch needs at least one scene")
     _check_run(scenes, t_end, theta, c_cour, c_force,
                dict(walk=walk, mac=mac, leaf_size=leaf_size, kernel=kernel, order=order,
-                    split=split), energy, viscosity)
+                    split=split, angular=angular), energy, viscosity)
     save_times, writers = _save_plan(save_times, dumps, t_end, scenes, "simulate_batch")
     first = scenes[0]
     for s in scenes:
@@ -906,7 +911,8 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     start_cfg = run_config(hydro=first.hydro, gravity=first.gravity, walk=walk, kernel=kernel,
                            order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
                            c_force=c_force, energy=energy, viscosity=viscosity,
-                           softening_grad_h=softening_grad_h, split=split, n=first.n)
+                           softening_grad_h=softening_grad_h, split=split, n=first.n,
+                           angular=angular)
 
     def start_state(cfg):
         state = batched_unstarted_state(x0, v0, h0, cfg, u0, params.alpha_min)

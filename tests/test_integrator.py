@@ -289,8 +289,9 @@ def test_a_chunk_that_breaks_or_stalls_raises(monkeypatch, failure):
 def test_angular_momentum_is_kept_at_theta_zero_and_leaks_through_the_tree():
     """The rotating star (rigid rotation, omega 0.3): pairwise central forces (theta = 0, SPH)
     and the global-step leapfrog keep L at round-off; the mutual walk's truncated cell forces
-    are not central, so L leaks although P stays at round-off. The mutual_run program (theta
-    is traced)."""
+    are not central, so L leaks although P stays at round-off -- unless angular=True makes each
+    far pair's forces the gradient of its pair energy. The mutual_run program (theta is
+    traced) for theta 0 and 0.5."""
     star = scenes.rotating_star(N_STAR)
     x, v, m = star.positions, star.velocities, star.masses
     l0 = m @ np.cross(x, v)
@@ -304,6 +305,12 @@ def test_angular_momentum_is_kept_at_theta_zero_and_leaks_through_the_tree():
         dl = np.linalg.norm(d["angular_momentum"] - d["angular_momentum"][0], axis=1).max()
         leaks[theta] = dl / np.linalg.norm(l0)
         assert np.linalg.norm(d["momentum"], axis=1).max() < 1e-15
+    # the angular-momentum-conserving far field (one more program)
+    _, d = fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False,
+                           angular=True)
+    leaks["angular"] = np.linalg.norm(d["angular_momentum"] - d["angular_momentum"][0],
+                                      axis=1).max() / np.linalg.norm(l0)
     assert leaks[0.0] < 1e-13 < 1e-9 < leaks[0.5]
+    assert leaks["angular"] < 1e-13
     with pytest.raises(ValueError, match="omega"):
         scenes.rotating_star(10, omega=-1.0)

@@ -1,7 +1,8 @@
 """``python -m fmmjax angular``: angular momentum as a measurement (issue: conserve angular
 momentum too). For the neutron star at rest and in rigid rotation
 (:func:`fmmjax.scenes.rotating_star`), under PHANTOM's walk (stepwise kernel), the mutual walk
-(symmetric p = 3), both at theta = 0.5, and theta = 0 (direct summation):
+(symmetric p = 3), both at theta = 0.5, the mutual walk with ``angular=True`` (each far pair's
+forces the gradient of its truncated pair energy), and theta = 0 (direct summation):
 
 * the torque residual of one gravity call at t = 0, |sum m x cross a| / sum m |x| |a|
   (:func:`fmmjax.metrics.torque_residual`), beside the momentum residual;
@@ -12,7 +13,7 @@ momentum too). For the neutron star at rest and in rigid rotation
 Pairwise central forces (direct summation, SPH pressure and viscosity along r_ij) conserve L,
 and the leapfrog with one global step keeps it, so theta = 0 is the round-off floor; a tree's
 truncated cell-cell forces are not central and leak L, the mutual walk included (it keeps only
-Newton's third law).
+Newton's third law) unless ``angular=True``.
 """
 from __future__ import annotations
 
@@ -20,8 +21,10 @@ import argparse
 
 import numpy as np
 
-CONFIGS = (("phantom", "stepwise", 0.5), ("mutual", "symmetric", 0.5), ("mutual", "symmetric", 0.0))
-COLUMNS = [("scene", "scene"), ("walk", "walk"), ("kernel", "kernel"), ("theta", "theta", ".2g"),
+CONFIGS = (("phantom", "stepwise", 0.5, False), ("mutual", "symmetric", 0.5, False),
+           ("mutual", "symmetric", 0.5, True), ("mutual", "symmetric", 0.0, False))
+COLUMNS = [("scene", "scene"), ("walk", "walk"), ("kernel", "kernel"), ("angular", "angular"),
+           ("theta", "theta", ".2g"),
            ("N", "n"), ("T", "t_end", ".4g"), ("steps", "steps"),
            ("torque residual (t = 0)", "torque", ".2e"),
            ("momentum residual (t = 0)", "momentum", ".2e"),
@@ -44,13 +47,15 @@ def angular_rows(n: int, t_end: float, omega: float = 0.3, seed: int = 0,
         l_unit = mass * np.sqrt(mass * radius)
         p_unit = mass * np.sqrt(mass / radius)
         x, m, h = (jnp.asarray(a) for a in (scene.positions, scene.masses, scene.h))
-        for walk, kernel, theta in CONFIGS:
-            acc, _ = gravity(x, m, h, theta=theta, walk=walk, kernel=kernel, order=3)
+        for walk, kernel, theta, angular in CONFIGS:
+            acc, _ = gravity(x, m, h, theta=theta, walk=walk, kernel=kernel, order=3,
+                             angular=angular)
             _, d = simulate(scene, t_end, walk=walk, kernel=kernel, order=3, theta=theta,
-                            steps_per_chunk=steps_per_chunk, progress=False)
+                            steps_per_chunk=steps_per_chunk, progress=False, angular=angular)
             dl = np.linalg.norm(d["angular_momentum"] - d["angular_momentum"][0], axis=1).max()
             l0 = np.linalg.norm(d["angular_momentum"][0])
-            rows.append(dict(scene=scene.name, walk=walk, kernel=kernel, theta=theta, n=scene.n,
+            rows.append(dict(scene=scene.name, walk=walk, kernel=kernel, angular=angular,
+                             theta=theta, n=scene.n,
                              t_end=t_end, steps=len(d["t"]) - 1,
                              torque=torque_residual(x, m, acc), momentum=momentum_residual(m, acc),
                              dl=dl / l_unit, dl_rel=dl / l0 if l0 > 0 else float("nan"),
