@@ -600,7 +600,7 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     masses = jnp.asarray(masses, positions.dtype)
     if h is not None:
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
-    key = (walk, positions.shape[0], leaf_size, k, mac, split)  # the lists: angular or not
+    key = (walk, positions.shape[0], leaf_size, k, mac, split)  # angular changes no list size
     learned_capacity, learned_depth = LEARNED_CAPACITIES.get(key, (None, None))
     if capacity is None:
         capacity = learned_capacity or default_capacity(walk, positions.shape[0], leaf_size)
