@@ -43,9 +43,12 @@ def plot(entries, out) -> Path:
         n, curves = read_curves(path)
         by_n.setdefault(n, []).append((label, curves))
     fig, axes = plt.subplots(1, len(by_n), figsize=(6.2 * len(by_n), 4.4), squeeze=False)
+    colours: dict = {}  # one colour per label in every panel, in the order given
+    for label, _ in entries:
+        colours.setdefault(label, f"C{len(colours) % 10}")
     for ax, (n, groups) in zip(axes[0], sorted(by_n.items())):
-        for j, (label, curves) in enumerate(groups):
-            colour = f"C{j % 10}"
+        for label, curves in groups:
+            colour = colours[label]
             for r, (t, d, _) in enumerate(curves):
                 keep = t > 0
                 ax.loglog(t[keep], d[keep], color=colour, lw=1.2, alpha=0.9 if r == 0 else 0.5,
