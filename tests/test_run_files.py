@@ -358,6 +358,7 @@ def test_a_com_tree_group_says_so_and_the_factors_figure_plots_it(tmp_path):
     n, curves = factors.read_curves(path)
     assert n == N and len(curves) == 1
     np.testing.assert_allclose(curves[0][1], np.linalg.norm(diag["com"] - diag["com"][0], axis=1))
+    np.testing.assert_allclose(curves[0][2], np.linalg.norm(diag["momentum"], axis=1))
     out = tmp_path / "f.png"
     assert cli.main(["factors", f"com tree={path}", "--out", str(out)]) == 0
     assert out.stat().st_size > 1000

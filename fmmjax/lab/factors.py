@@ -1,12 +1,12 @@
 """``python -m fmmjax factors``: the figure of docs/results.md "Which of PHANTOM's choices moves
-the drift" -- the centre-of-mass displacement |X_com(t) - X_com(0)| (km) and the net force
-|sum m a| / (M g_surface) of each drift run group named on the command line, one curve per
-run, on log axes.
+the drift" -- the centre-of-mass displacement |X_com(t) - X_com(0)| (km, top row) and the
+total momentum |P|(t) (M_sun km / u_time, bottom row) of each drift run group named on the
+command line, one curve per run, on log axes.
 
 Each ``LABEL=FILE`` is a group file of ``python -m fmmjax drift`` (any layout: only ``t``,
 ``com``, ``net_force`` and ``steps`` are read, so files of earlier layouts plot too); the
-label names the factor switched in that run (e.g. ``"com tree=..._com.nc"``). Files in one
-panel per N (the N of each file's first run).
+label names the factor switched in that run (e.g. ``"com tree=..._com.nc"``). One column of
+panels per N (the N of each file's first run); a label keeps its colour in every panel.
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 def read_curves(path):
-    """(n, [(t (S,), displacement (S,) km, net force |sum m a| (S,))] per run) of a group file."""
+    """(n, [(t (S,), displacement (S,) km, |P| (S,))] per run) of a group file."""
     import numpy as np
     import xarray as xr
 
@@ -25,8 +25,8 @@ def read_curves(path):
         k = int(ds["steps"].values[i]) + 1
         t = ds["t"].values[i, :k]
         com = ds["com"].values[i, :k]
-        force = np.linalg.norm(ds["net_force"].values[i, :k], axis=1)
-        curves.append((t, np.linalg.norm(com - com[0], axis=1), force))
+        momentum = np.linalg.norm(ds["momentum"].values[i, :k], axis=1)
+        curves.append((t, np.linalg.norm(com - com[0], axis=1), momentum))
     n = int(np.atleast_1d(ds["n"].values)[0]) if "n" in ds else int(ds.attrs.get("n", 0))
     return n, curves
 
@@ -34,6 +34,7 @@ def read_curves(path):
 def plot(entries, out) -> Path:
     """Write the figure of ``entries`` [(label, path)] to ``out`` (a .png); returns its path."""
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -42,22 +43,26 @@ def plot(entries, out) -> Path:
     for label, path in entries:
         n, curves = read_curves(path)
         by_n.setdefault(n, []).append((label, curves))
-    fig, axes = plt.subplots(1, len(by_n), figsize=(6.2 * len(by_n), 4.4), squeeze=False)
+    fig, axes = plt.subplots(2, len(by_n), figsize=(6.2 * len(by_n), 8.4), squeeze=False,
+                             sharex="col")
     colours: dict = {}  # one colour per label in every panel, in the order given
     for label, _ in entries:
         colours.setdefault(label, f"C{len(colours) % 10}")
-    for ax, (n, groups) in zip(axes[0], sorted(by_n.items())):
+    for col, (n, groups) in enumerate(sorted(by_n.items())):
+        top, bottom = axes[0, col], axes[1, col]
         for label, curves in groups:
-            colour = colours[label]
-            for r, (t, d, _) in enumerate(curves):
+            for r, (t, d, p) in enumerate(curves):
                 keep = t > 0
-                ax.loglog(t[keep], d[keep], color=colour, lw=1.2, alpha=0.9 if r == 0 else 0.5,
-                          label=label if r == 0 else None)
-        ax.set_title(f"N = {n}: PHANTOM's walk, theta 0.5")
-        ax.set_xlabel("t [u_time]")
-        ax.set_ylabel("|X_com(t) - X_com(0)| [km]")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
+                style = dict(color=colours[label], lw=1.2, alpha=0.9 if r == 0 else 0.5)
+                top.loglog(t[keep], d[keep], label=label if r == 0 else None, **style)
+                bottom.loglog(t[keep], np.maximum(p[keep], 1e-300), **style)
+        top.set_title(f"N = {n}: PHANTOM's walk, theta 0.5")
+        top.set_ylabel("|X_com(t) - X_com(0)| [km]")
+        bottom.set_ylabel("|P|(t) [M_sun km / u_time]")
+        bottom.set_xlabel("t [u_time]")
+        for ax in (top, bottom):
+            ax.grid(True, which="both", alpha=0.3)
+        top.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
