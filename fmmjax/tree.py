@@ -7,7 +7,8 @@ Layout (all static, from N and the leaf size; :func:`tree_layout`):
 * depth D = the smallest d >= 0 with ceil(N / 2^d) <= leaf_size, so there are 2^D leaves;
 * particles are permuted into ``n_pad = ceil(N / 2^D) 2^D`` slots; node k of level l owns the
   contiguous slots [k S_l, (k+1) S_l) with S_l = n_pad / 2^l, and its children are nodes 2k and
-  2k+1 of level l+1. Inside a node the real particles come first, then padding slots;
+  2k+1 of level l+1. Inside a leaf the real particles come first, then its padding slots (each
+  child keeps its own padding, so an inner node's real particles are not contiguous);
 * every split is at the median along the longest side of the bounding box of the node's own
   particles: the left child takes the ceil(c/2) particles with the smallest coordinate, the right
   the other floor(c/2) (ties broken by index). Particle counts at level l are therefore
