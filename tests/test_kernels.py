@@ -15,19 +15,22 @@ from fmmjax.lab.pairs import convergence_in_p, random_cluster_pair
 from _shared import KERNEL_IDS, KERNELS, field_fn, max_rel, residual_fn
 
 N_CLUSTER = 12
+N_DRAWN_KERNELS = 7  # stepwise and p 1-6 (KERNELS order)
 
 
 @pytest.mark.slow
 @settings(max_examples=12, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1), separation=st.floats(3.0, 40.0),
-       kernel_i=st.integers(0, len(KERNELS) - 1), n_live_a=st.integers(1, N_CLUSTER),
+       kernel_i=st.integers(0, N_DRAWN_KERNELS - 1), n_live_a=st.integers(1, N_CLUSTER),
        n_live_b=st.integers(1, N_CLUSTER), mass_spread=st.floats(0.0, 0.99))
 def test_mutual_pair_conserves_momentum(seed, separation, kernel_i, n_live_a, n_live_b,
                                         mass_spread):
     """|F_A + F_B| / |F| at float64 round-off for random well-separated clusters, any kernel.
 
-    Cluster sizes vary by giving trailing particles zero mass (fixed shapes: one compile).
+    Cluster sizes vary by giving trailing particles zero mass (fixed shapes: one compile per
+    kernel). Drawn from stepwise and p 1-6: p 7 and 8 compile in 7 and 15 s, and their
+    symmetry is the same construction (test_kept_sets_are_symmetric_in_force_orders).
     """
     pa, ma, pb, mb = random_cluster_pair(jax.random.PRNGKey(seed), N_CLUSTER, N_CLUSTER,
                                          separation)
@@ -36,6 +39,16 @@ def test_mutual_pair_conserves_momentum(seed, separation, kernel_i, n_live_a, n_
     res, f_a, f_b = residual_fn(KERNELS[kernel_i])(pa, ma, pb, mb)
     assert float(res) < 1e-14, (KERNEL_IDS[kernel_i], float(res))
     assert float(jnp.linalg.norm(f_a)) > 0
+
+
+@pytest.mark.parametrize("kernel", KERNELS, ids=KERNEL_IDS)
+def test_kept_sets_are_symmetric_in_force_orders(kernel):
+    """The kept set in force orders (n = |k| - 1, m) is symmetric under n <-> m for every
+    kernel: the structural reason for Newton's third law of a mutual pair (module docstring
+    of fmmjax.kernels), checked without compiling the pair."""
+    force_orders = {(k - 1, m) for k, m in kernel.allowed if k >= 1}
+    assert force_orders == {(m, n) for n, m in force_orders}
+    assert (0, 0) in force_orders
 
 
 @pytest.mark.parametrize("kernel", KERNELS, ids=KERNEL_IDS)
