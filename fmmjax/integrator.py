@@ -877,8 +877,7 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     any member overflows a list or outgrows its search radius, the chunk is redone for all with
     more room. ``checkpoint``, ``on_problem``, the step factors, ``save_times``, ``energy``,
     ``viscosity``, ``softening_grad_h``, ``split`` and ``angular`` as in :func:`simulate`;
-    ``dumps`` is
-    then one path prefix or writer per scene.
+    ``dumps`` is then one path prefix or writer per scene.
     Returns (final States stacked (B, ...), list of B diagnostics dicts as from
     :func:`simulate`)."""
     scenes = list(scenes)

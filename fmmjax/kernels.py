@@ -175,9 +175,12 @@ def angular_corrections(kernel: Kernel, z_a, moments_a, z_b, moments_b):
     sides (measured: -16.4949 against -16.5016 for two random clusters 4 apart). The
     correction is of the truncation order (|c| / |a| ~ 2e-3 at separation 4 for p = 3, where
     it cuts the pair's torque 1.7e-3 -> 3e-17; Marcello 2017 gives another correction)."""
-    # E depends on z_a - z_b only: dE/dz_b = -dE/dz_a
-    g_a = jax.grad(pair_energy, argnums=1)(kernel, z_a, moments_a, z_b, moments_b)
-    local_a = kernel.m2l(kernel.derivatives(z_a - z_b), moments_b)
+    def energy_and_local(r):  # E(r = z_a - z_b) and A's local coefficients (one M2L)
+        local = kernel.m2l(kernel.derivatives(r), moments_b)
+        return local[: moments_a.shape[0]] @ moments_a, local
+
+    # E depends on z_a - z_b only: dE/dz_a = dE/dr, dE/dz_b = -dE/dr
+    g_a, local_a = jax.grad(energy_and_local, has_aux=True)(z_a - z_b)
     local_b = kernel.m2l(kernel.derivatives(z_b - z_a), moments_a)
 
     def l2p_force(local, moments):  # sum_i m_i a(y_i) = -d/ds sum_i m_i phi(y_i + s) at s = 0

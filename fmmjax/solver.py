@@ -603,10 +603,11 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     key = (walk, positions.shape[0], leaf_size, k, mac, split)  # angular changes no list size
     learned_capacity, learned_depth = LEARNED_CAPACITIES.get(key, (None, None))
     if capacity is None:
-        capacity = learned_capacity or default_capacity(walk, positions.shape[0], leaf_size)
+        capacity = (learned_capacity if learned_capacity is not None
+                    else default_capacity(walk, positions.shape[0], leaf_size))
     if split == "com" and tree_depth is None:
-        tree_depth = learned_depth or gravity_layout(positions.shape[0], "phantom", leaf_size,
-                                                     "com").depth
+        tree_depth = (learned_depth if learned_depth is not None
+                      else gravity_layout(positions.shape[0], "phantom", leaf_size, "com").depth)
     for _ in range(MAX_RETRIES + 1):
         acc, phi, needed, overflow = tree_gravity(positions, masses, h, theta, walk=walk,
                                                   kernel=k, leaf_size=leaf_size,

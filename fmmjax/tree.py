@@ -73,8 +73,14 @@ class TreeLayout:
         if self.split != "com":
             return None
         if self.leaf_size == 1:
-            return self.depth - max(0, (self.minpart - 1).bit_length())
+            return self.depth - _take_apart_levels(self.minpart)
         return self.depth
+
+
+def _take_apart_levels(minpart: int) -> int:
+    """ceil(log2 minpart): the median levels that take a leaf of at most ``minpart``
+    particles apart into single particles (the full-depth com tree)."""
+    return max(0, (minpart - 1).bit_length())
 
 
 def near_field_leaves(layout: TreeLayout, leaf_size: int = DEFAULT_LEAF_SIZE) -> tuple:
@@ -116,7 +122,7 @@ def tree_layout(n: int, leaf_size: int = DEFAULT_LEAF_SIZE, *, split: str = "med
     ``leaf_size`` 2^(depth - l) slots (``leaf_size`` = ``minpart``: a leaf's slots hold it
     exactly), and a PHANTOM leaf above the deepest level is carried down as its own left
     child (a right sibling left empty: the same cell for every walk). A node that needs more
-    levels than ``depth`` is *reported* (:func:`build_tree`'s ``overflow``), never cut:
+    levels than ``depth`` is *reported* (the built tree's ``needed`` > 1), never cut:
     redo with ``depth + 1``. ``leaf_size=1`` gives the full-depth com tree of the mutual
     walk: ``depth`` com levels, then ceil(log2 minpart) median levels that take every leaf
     apart into single particles."""
@@ -140,7 +146,7 @@ def tree_layout(n: int, leaf_size: int = DEFAULT_LEAF_SIZE, *, split: str = "med
                          f"particles, fewer than N = {n}: the depth must be >= "
                          f"{median_depth(n, minpart)}")
     if leaf_size == 1:
-        full = com + max(0, (minpart - 1).bit_length())
+        full = com + _take_apart_levels(minpart)
         return TreeLayout(n, 1, full, 1 << full, "com", minpart)
     return TreeLayout(n, minpart, com, minpart << com, "com", minpart)
 
@@ -215,9 +221,10 @@ def _split_level(perm, valid, positions, masses, level, layout: TreeLayout):
         below = jax.ops.segment_sum((valid & (coord <= pivot[node])).astype(jnp.int32), **kw)
         kept = median if layout.leaf_size == 1 else count
         n_left = jnp.where(count > layout.minpart, below, kept)
-        largest = jnp.max(jnp.maximum(n_left, count - n_left))
-        needed = largest.astype(x.dtype) / jnp.maximum(half, 1).astype(x.dtype)
-        n_left = jnp.where(jnp.maximum(n_left, count - n_left) > half, median, n_left)
+        larger_child = jnp.maximum(n_left, count - n_left)
+        needed = (jnp.max(larger_child).astype(x.dtype)
+                  / jnp.maximum(half, 1).astype(x.dtype))
+        n_left = jnp.where(larger_child > half, median, n_left)
     else:
         n_left = median
     # destination of the j-th slot of a node after the sort: left child = its real particles,

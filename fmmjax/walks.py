@@ -373,11 +373,12 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
                              for lv in range(layout.depth + 1)])
     # nodes below the leaves are far partners only as single particles (bodies): a node of 2-9
     # particles has them at its edge, the worst place for its local expansion
-    may_accept = (level <= top) | (count == 1)
     if layout.split == "com":  # leaves sit at any level <= top: their parts are below them
         parent_count = jnp.concatenate([jnp.full((1,), count[0] + 1, count.dtype),
                                         count[(jnp.arange(1, count.shape[0]) - 1) // 2]])
         may_accept = ((level <= top) & (parent_count > block)) | (count == 1)
+    else:
+        may_accept = (level <= top) | (count == 1)
     below = ~may_accept  # a part of a taken-apart leaf: split on, down to its particles
     is_body = count == 1
     fits_wide = count <= WIDE_LEAVES * block

@@ -19,6 +19,8 @@ def read_curves(path):
     import numpy as np
     import xarray as xr
 
+    from .drift import displacement
+
     ds = xr.load_dataset(path, engine="h5netcdf")
     curves = []
     for i in range(ds.sizes["run"]):
@@ -26,7 +28,7 @@ def read_curves(path):
         t = ds["t"].values[i, :k]
         com = ds["com"].values[i, :k]
         momentum = np.linalg.norm(ds["momentum"].values[i, :k], axis=1)
-        curves.append((t, np.linalg.norm(com - com[0], axis=1), momentum))
+        curves.append((t, displacement({"com": com}), momentum))
     n = int(np.atleast_1d(ds["n"].values)[0]) if "n" in ds else int(ds.attrs.get("n", 0))
     return n, curves
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..expansion import centre_of_mass
 from ..kernels import Kernel
-from .pairs import batched_cell_forces, fig2_residual
+from .pairs import batched_cell_forces
 
 __all__ = ["Cells", "configuration", "relative_residual", "eq34_relative", "search",
            "random_configurations", "SearchResult", "initial_parameters", "worst_case_rows",
@@ -75,11 +75,12 @@ def configuration(params, cells: Cells, theta, point_alpha: bool = False):
 
 def relative_residual(kernel: Kernel, params, cells: Cells, theta, point_alpha: bool = False):
     """|F| / |F_(beta->alpha)| of eq. (32) for the configuration of ``params`` (scalar)."""
-    config = configuration(params, cells, theta, point_alpha)
-    alpha, beta1, beta2 = config
+    alpha, beta1, beta2 = configuration(params, cells, theta, point_alpha)
     beta = (jnp.concatenate([beta1[0], beta2[0]]), jnp.concatenate([beta1[1], beta2[1]]))
-    pair = batched_cell_forces(kernel, [(alpha, beta)])[0]
-    return jnp.linalg.norm(fig2_residual(kernel, config)) / jnp.linalg.norm(pair)
+    # the three forces of eq. (32) once (fmmjax.lab.pairs.fig2_residual sums the same list);
+    # the first is the pair force F_(beta->alpha)
+    forces = batched_cell_forces(kernel, [(alpha, beta), (beta1, alpha), (beta2, alpha)])
+    return jnp.linalg.norm(jnp.sum(forces, axis=0)) / jnp.linalg.norm(forces[0])
 
 
 def eq34_relative(config):
