@@ -155,45 +155,52 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
     pairs of the phantom walk.
 
     Each pair (a, b) sums the S x S particle interactions on leaf a from leaf b with the
-    symmetrised softened kernel (eq. 18). A ``lax.scan`` over chunks of pairs keeps memory at
-    O(chunk S^2), never O(pairs S^2)."""
+    symmetrised softened kernel (eq. 18), as matrix products in coordinates relative to leaf
+    a's first slot (:func:`_near_field_nodes`: a_i = sum_j G_ij m_j (y_j - y_i)); each leaf's
+    S slots are one row of (n_leaves, S) views, so a pair gathers two rows and adds one (S, 4)
+    block (measured: 0.16 -> 0.12 s at N = 1e4 against S separate element scatters and four
+    reductions). A ``lax.scan`` over chunks of pairs keeps memory at O(chunk S^2), never
+    O(pairs S^2)."""
     s = leaf_slots
-    n = x_slots.shape[0]
+    n_leaves = x_slots.shape[0] // s
     dtype = x_slots.dtype
+    x_leaf = x_slots.reshape(n_leaves, s, 3)
+    m_leaf = m_slots.reshape(n_leaves, s)
+    valid_leaf = valid.reshape(n_leaves, s)
+    h_leaf = None if h_slots is None else h_slots.reshape(n_leaves, s)
     diag = jnp.eye(s, dtype=bool)[None]
 
-    def pairs(carry, xs):
-        acc, pot = carry
+    def pairs(out, xs):
         pair, pv = xs
         a, b = pair[:, 0], pair[:, 1]
-        idx_a = a[:, None] * s + jnp.arange(s)[None, :]
-        idx_b = b[:, None] * s + jnp.arange(s)[None, :]
-        xa, xb = x_slots[idx_a], x_slots[idx_b]
-        wb = jnp.where(valid[idx_b] & pv[:, None], m_slots[idx_b], 0.0)
+        xa = x_leaf[a]
+        origin = xa[:, :1, :]
+        ya, yb = xa - origin, x_leaf[b] - origin
+        wb = jnp.where(valid_leaf[b] & pv[:, None], m_leaf[b], 0.0)
         # component-wise (P, S, S) arrays: 1.7x faster on CPU than one (P, S, S, 3) array
         # with einsum contractions (ARCHITECTURE.md)
-        dxs = [xa[:, :, None, k] - xb[:, None, :, k] for k in range(3)]
+        dxs = [ya[:, :, None, k] - yb[:, None, :, k] for k in range(3)]
         r2 = dxs[0] * dxs[0] + dxs[1] * dxs[1] + dxs[2] * dxs[2]
-        if h_slots is None:
+        if h_leaf is None:
             g, phi = pair_interaction_r2(r2)
         else:
-            g, phi = pair_interaction_r2(r2, h_slots[idx_a][:, :, None],
-                                         h_slots[idx_b][:, None, :])
-        same = (a == b)[:, None, None]
-        keep = ~(same & diag)
+            g, phi = pair_interaction_r2(r2, h_leaf[a][:, :, None], h_leaf[b][:, None, :])
+        keep = ~((a == b)[:, None, None] & diag)
         g = jnp.where(keep, g, 0.0)
         phi = jnp.where(keep, phi, 0.0)
-        gb = wb[:, None, :] * g
-        acc = acc.at[idx_a].add(jnp.stack([-jnp.sum(gb * d, axis=2) for d in dxs], axis=-1))
-        pot = pot.at[idx_a].add(jnp.sum(wb[:, None, :] * phi, axis=2))
-        return (acc, pot), None
+        rhs = jnp.concatenate([wb[:, :, None] * yb, wb[:, :, None]], axis=2)
+        t = jnp.einsum("pij,pjc->pic", g, rhs)
+        p = jnp.einsum("pij,pj->pi", phi, wb)
+        rows = jnp.concatenate([t[:, :, :3] - ya * t[:, :, 3:], p[:, :, None]], axis=2)
+        return out.at[a].add(rows), None
 
-    def body(carry, xs):  # lists are compacted: chunks past the requested count are skipped
-        return jax.lax.cond(jnp.any(xs[1]), pairs, lambda c, _: (c, None), carry, xs)
+    def body(out, xs):  # lists are compacted: chunks past the requested count are skipped
+        return jax.lax.cond(jnp.any(xs[1]), pairs, lambda c, _: (c, None), out, xs)
 
-    init = (jnp.zeros((n, 3), dtype), jnp.zeros((n,), dtype))
-    (acc, pot), _ = jax.lax.scan(body, init, _chunked((near, near_valid), chunk))
-    return acc, pot
+    out = jnp.zeros((n_leaves, s, 4), dtype)
+    out, _ = jax.lax.scan(body, out, _chunked((near, near_valid), chunk))
+    out = out.reshape(n_leaves * s, 4)
+    return out[:, :3], out[:, 3]
 
 
 def _near_field_nodes(x, m, h, near, near_valid, start, count, block: int, chunk: int,
@@ -480,9 +487,19 @@ def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
                                 near_chunk(block))
         out = _near_field_nodes(*args, lists.near_body_valid, slots.start, slots.count, block,
                                 near_chunk(block) * block, block_b=1, out=out)
-        out = _near_field_nodes(*args[:3], lists.near_wide, lists.near_wide_valid, slots.start,
-                                slots.count, block, max(1, near_chunk(block) // WIDE_LEAVES),
-                                block_b=WIDE_LEAVES * block, out=out)
+        # wide tiles in two widths: the second node has 2 or 4 leaves' particles (a binary
+        # tree has no other), and a 4-leaf-wide tile for a 2-leaf node is half padding
+        # (measured, N = 1e4 star: 69% of the wide pairs; 14.6M -> 9.5M slot pairs). The
+        # pairs are partitioned by width (stably) so that each scan skips the other's chunks.
+        wide, wide_valid = lists.near_wide, lists.near_wide_valid
+        narrow = slots.count[wide[:, 1]] <= (WIDE_LEAVES // 2) * block
+        key = jnp.where(wide_valid, jnp.where(narrow, 0, 1), 2)
+        order = jnp.argsort(key, stable=True)
+        wide, key = wide[order], key[order]
+        for width, k in ((WIDE_LEAVES // 2, 0), (WIDE_LEAVES, 1)):
+            out = _near_field_nodes(*args[:3], wide, key == k, slots.start, slots.count,
+                                    block, max(1, near_chunk(block) // width),
+                                    block_b=width * block, out=out)
         return out[:, :3], out[:, 3]
     return _near_field(slots.x, slots.m, slots.h, slots.valid, lists.near, lists.near_valid,
                        layout.leaf_slots, near_chunk(layout.leaf_slots))
