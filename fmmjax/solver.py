@@ -37,7 +37,7 @@ from .multiindex import sum_of_products
 from .tree import (DEFAULT_LEAF_SIZE, SPLITS, Tree, TreeLayout, build_tree, near_field_leaves,
                    to_slots, tree_layout)
 from .validation import check_options, check_particles
-from .walks import WIDE_LEAVES, WalkCapacity, dual_walk, phantom_walk
+from .walks import WIDE_LEAVES, WalkCapacity, compact, dual_walk, phantom_walk
 
 __all__ = ["gravity", "checked_gravity", "tree_gravity", "GravityResult", "DEFAULT_CAPACITY",
            "default_capacity", "LEARNED_CAPACITIES", "Slots", "slot_arrays", "to_particle_order",
@@ -427,8 +427,13 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
     offsets = _level_offsets(layout)
     receiver = jnp.concatenate([f[:, 0] + offsets[layout.depth] for f in lists.far])
     source = jnp.concatenate([f[:, 1] + o for f, o in zip(lists.far, offsets)])
-    return _far_locals(kernel, com, reduced, receiver, source, jnp.concatenate(lists.far_valid),
-                       False, FAR_CHUNK) @ expand
+    valid = jnp.concatenate(lists.far_valid)
+    # each level's list is compacted, their concatenation is not: packed (order kept, so every
+    # receiver's sum runs in the same order), the scan skips the chunks past the pairs
+    # (measured, N = 1e4 star: 178579 pairs in 33 of 64 chunks of 8192 -> 22)
+    pairs, valid, _ = compact(jnp.stack([receiver, source], axis=1), valid, valid.shape[0])
+    return _far_locals(kernel, com, reduced, pairs[:, 0], pairs[:, 1], valid, False,
+                       FAR_CHUNK) @ expand
 
 
 def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel: Kernel,
