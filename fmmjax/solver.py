@@ -150,17 +150,21 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
     return local
 
 
-def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, chunk: int):
+def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, chunk: int,
+                group: int = WIDE_LEAVES):
     """Accelerations (n_pad, 3) and potentials (n_pad,) per slot from the one-sided near leaf
     pairs of the phantom walk.
 
     Each pair (a, b) sums the S x S particle interactions on leaf a from leaf b with the
-    symmetrised softened kernel (eq. 18), as matrix products in coordinates relative to leaf
-    a's first slot (:func:`_near_field_nodes`: a_i = sum_j G_ij m_j (y_j - y_i)); each leaf's
-    S slots are one row of (n_leaves, S) views, so a pair gathers two rows and adds one (S, 4)
-    block (measured: 0.16 -> 0.12 s at N = 1e4 against S separate element scatters and four
-    reductions). A ``lax.scan`` over chunks of pairs keeps memory at O(chunk S^2), never
-    O(pairs S^2)."""
+    symmetrised softened kernel (eq. 18). The walk lists the pairs receiver by receiver (its
+    near pairs all come from the leaf level, in candidate order; tested), so up to ``group``
+    consecutive sources of one receiver form one (S x group S) tile, summed as matrix
+    products in coordinates relative to leaf a's first slot (:func:`_near_field_nodes`:
+    a_i = sum_j G_ij m_j (y_j - y_i)), and each tile adds one (S, 4) block to its receiver
+    (each leaf's S slots are one row of (n_leaves, S) views). Measured at N = 1e4 (star):
+    one pair per tile with S separate element scatters and four reductions 0.16 s, one pair
+    per tile as matrix products 0.12 s, four pairs per tile 0.09 s. A ``lax.scan`` over chunks
+    of tiles keeps memory at O(chunk group S^2), never O(pairs S^2)."""
     s = leaf_slots
     n_leaves = x_slots.shape[0] // s
     dtype = x_slots.dtype
@@ -168,24 +172,40 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
     m_leaf = m_slots.reshape(n_leaves, s)
     valid_leaf = valid.reshape(n_leaves, s)
     h_leaf = None if h_slots is None else h_slots.reshape(n_leaves, s)
-    diag = jnp.eye(s, dtype=bool)[None]
+    # tiles: the entries whose rank among their receiver's is a multiple of ``group`` start
+    # one, (receiver a, first entry e0); at most capacity / group + n_leaves of them
+    capacity = near.shape[0]
+    receiver = near[:, 0]
+    count = jax.ops.segment_sum(near_valid.astype(jnp.int32), receiver, n_leaves)
+    first = jnp.cumsum(count) - count
+    entry = jnp.arange(capacity, dtype=jnp.int32)
+    starts = near_valid & ((entry - first[receiver]) % group == 0)
+    tiles, tile_valid, _ = compact(jnp.stack([receiver, entry], axis=1), starts,
+                                   min(capacity, capacity // group + n_leaves))
+    lane = jnp.arange(group)
+    diag = jnp.eye(s, dtype=bool)[None, :, None, :]  # (1, S, 1, S)
 
     def pairs(out, xs):
-        pair, pv = xs
-        a, b = pair[:, 0], pair[:, 1]
+        tile, tv = xs
+        a, e = tile[:, 0], tile[:, 1][:, None] + lane[None, :]        # (P,), (P, group)
+        ok = (e < (first[a] + count[a])[:, None]) & tv[:, None]
+        b = near[jnp.minimum(e, capacity - 1), 1]
         xa = x_leaf[a]
         origin = xa[:, :1, :]
-        ya, yb = xa - origin, x_leaf[b] - origin
-        wb = jnp.where(valid_leaf[b] & pv[:, None], m_leaf[b], 0.0)
-        # component-wise (P, S, S) arrays: 1.7x faster on CPU than one (P, S, S, 3) array
+        ya = xa - origin
+        yb = (x_leaf[b] - origin[:, None]).reshape(-1, group * s, 3)
+        wb = jnp.where(valid_leaf[b] & ok[:, :, None], m_leaf[b], 0.0).reshape(-1, group * s)
+        # component-wise (P, S, group S) arrays: 1.7x faster on CPU than one (..., 3) array
         # with einsum contractions (ARCHITECTURE.md)
         dxs = [ya[:, :, None, k] - yb[:, None, :, k] for k in range(3)]
         r2 = dxs[0] * dxs[0] + dxs[1] * dxs[1] + dxs[2] * dxs[2]
         if h_leaf is None:
             g, phi = pair_interaction_r2(r2)
         else:
-            g, phi = pair_interaction_r2(r2, h_leaf[a][:, :, None], h_leaf[b][:, None, :])
-        keep = ~((a == b)[:, None, None] & diag)
+            g, phi = pair_interaction_r2(r2, h_leaf[a][:, :, None],
+                                         h_leaf[b].reshape(-1, group * s)[:, None, :])
+        self_pair = (b == a[:, None])[:, None, :, None]               # (P, 1, group, 1)
+        keep = ~(self_pair & diag).reshape(-1, s, group * s)
         g = jnp.where(keep, g, 0.0)
         phi = jnp.where(keep, phi, 0.0)
         rhs = jnp.concatenate([wb[:, :, None] * yb, wb[:, :, None]], axis=2)
@@ -194,11 +214,11 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
         rows = jnp.concatenate([t[:, :, :3] - ya * t[:, :, 3:], p[:, :, None]], axis=2)
         return out.at[a].add(rows), None
 
-    def body(out, xs):  # lists are compacted: chunks past the requested count are skipped
+    def body(out, xs):  # tiles are compacted: chunks past the last tile are skipped
         return jax.lax.cond(jnp.any(xs[1]), pairs, lambda c, _: (c, None), out, xs)
 
     out = jnp.zeros((n_leaves, s, 4), dtype)
-    out, _ = jax.lax.scan(body, out, _chunked((near, near_valid), chunk))
+    out, _ = jax.lax.scan(body, out, _chunked((tiles, tile_valid), max(1, chunk // group)))
     out = out.reshape(n_leaves * s, 4)
     return out[:, :3], out[:, 3]
 

@@ -9,7 +9,7 @@ import pytest
 
 from fmmjax import scenes
 from fmmjax.tree import build_tree, tree_layout
-from fmmjax.walks import WIDE_LEAVES, WalkCapacity, dual_walk
+from fmmjax.walks import WIDE_LEAVES, WalkCapacity, dual_walk, phantom_walk
 
 # one jitted walk for every test (theta traced), so equal N, leaf size and capacity share a
 # compiled program
@@ -93,3 +93,23 @@ def test_dual_walk_flags_every_overflow():
                  else roomy.near_valid.sum() + roomy.near_body_valid.sum()
                  + roomy.near_wide_valid.sum())
         assert round(float(lists.needed[kind]) * n_leaves) == int(found)
+
+
+@pytest.mark.parametrize("split", ["median", "com"])
+def test_phantom_walk_lists_near_pairs_receiver_by_receiver(split):
+    """The phantom near field groups consecutive sources of one receiver into tiles
+    (fmmjax.solver._near_field): the walk must list its valid near pairs first, sorted by
+    receiving leaf (they all come from the leaf level, in candidate order)."""
+    x, m = scenes.plummer_positions(400, seed=3)
+    layout = tree_layout(400, 10, split=split)
+    tree = build_tree(jnp.asarray(x), jnp.asarray(m), jnp.full(400, 0.05), layout=layout)
+    lists = phantom_walk(tree, layout, 0.5, WalkCapacity(96, 96, 192))
+    assert not bool(lists.overflow)
+    valid = np.asarray(lists.near_valid)
+    k = int(valid.sum())
+    assert k > 0 and valid[:k].all() and not valid[k:].any()
+    receivers = np.asarray(lists.near)[:k, 0]
+    assert np.all(np.diff(receivers) >= 0)
+    # every leaf's self pair is there, so every receiver appears
+    assert set(receivers) == set(range(layout.nodes(layout.depth))) - set(
+        np.flatnonzero(np.asarray(tree.count[layout.depth]) == 0))
