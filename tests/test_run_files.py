@@ -11,6 +11,7 @@ import datetime
 import json
 import shutil
 import types
+import warnings
 
 import jax
 import jaxlib
@@ -115,12 +116,17 @@ def test_shorter_runs_are_padded_with_nan_and_trimmed_back(tmp_path):
     rng = np.random.default_rng(0)
     diags = [{k: rng.normal(size=(rows, 3) if k in VECTORS else (rows,))
               for k in DIAGNOSTIC_NAMES} for rows in (3, 5)]
+    for d in diags:  # as a run returns it: the search counts are int32
+        d["neighbour_searches"] = rng.integers(0, 3, len(d["t"])).astype(np.int32)
     star = types.SimpleNamespace(meta=dict(mass=1.0, radius=10.0), masses=np.ones(N))
-    path = drift.write_group(drift.group_dataset(group, diags, [star, star], 1.5),
-                             tmp_path / f"{group.tag}.nc")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # NaN cast into an int array warned and left garbage
+        dataset = drift.group_dataset(group, diags, [star, star], 1.5)
+    path = drift.write_group(dataset, tmp_path / f"{group.tag}.nc")
     ds = drift.read_group(path)
     np.testing.assert_array_equal(ds["steps"], [2, 4])
     assert np.all(np.isnan(ds["com"].values[0, 3:])) and np.all(np.isnan(ds["t"].values[0, 3:]))
+    assert np.all(np.isnan(ds["neighbour_searches"].values[0, 3:]))
     assert not np.any(np.isnan(ds["com"].values[1]))
     for run, d in zip(drift.group_runs(ds), diags):
         for k in DIAGNOSTIC_NAMES:

@@ -306,7 +306,8 @@ def group_dataset(group: RunGroup, diags, scenes, wall_s: float, *, dtype: str |
     run's steps + 1; row 0 is t = 0) and ``xyz`` (3). Variables: every per-step diagnostic of
     :data:`fmmjax.integrator.DIAGNOSTIC_NAMES`, (run, step) or (run, step, xyz) for the
     vectors, with ``units`` (:data:`UNITS`) and ``long_name`` attributes; a run with fewer steps
-    is padded with NaN; ``steps`` (run,): the leapfrog steps of each run (rows 0..steps are
+    is padded with NaN (integer diagnostics, the search counts, are stored as float64 so that
+    their padding is NaN too); ``steps`` (run,): the leapfrog steps of each run (rows 0..steps are
     real); ``wall_s`` (run,): the group's wall time in seconds, compilation included.
     Per-run coordinates: theta, seed, n, walk, kernel (label: "stepwise" or "p<order>"),
     order, scene, mass (M_sun), radius (km), t_end and t_relax (u_time), leaf_size, mac,
@@ -335,6 +336,8 @@ def group_dataset(group: RunGroup, diags, scenes, wall_s: float, *, dtype: str |
                 raise ValueError(f"group_dataset: diagnostic {name!r} has shape {a.shape}, "
                                  f"expected {(r,) + shape[1:]}")
         dt = np.result_type(*arrays)
+        if not np.issubdtype(dt, np.floating):  # counts (searches): exact in float64, and
+            dt = np.float64                      # the padding stays NaN, not a cast of NaN
         padded = np.full((b,) + shape, np.nan, dt)
         for i, (a, r) in enumerate(zip(arrays, rows)):
             padded[i, :r] = a
