@@ -163,7 +163,7 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
     a_i = sum_j G_ij m_j (y_j - y_i)), and each tile adds one (S, 4) block to its receiver
     (each leaf's S slots are one row of (n_leaves, S) views). Measured at N = 1e4 (star):
     one pair per tile with S separate element scatters and four reductions 0.16 s, one pair
-    per tile as matrix products 0.12 s, four pairs per tile 0.09 s. A ``lax.scan`` over chunks
+    per tile as matrix products 0.12 s, four pairs per tile 0.075 s. A ``lax.scan`` over chunks
     of tiles keeps memory at O(chunk group S^2), never O(pairs S^2)."""
     s = leaf_slots
     n_leaves = x_slots.shape[0] // s
