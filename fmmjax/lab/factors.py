@@ -4,7 +4,7 @@ total momentum |P|(t) (M_sun km / u_time, bottom row) of each drift run group na
 command line, one curve per run, on log axes.
 
 Each ``LABEL=FILE`` is a group file of ``python -m fmmjax drift`` (any layout: only ``t``,
-``com``, ``net_force`` and ``steps`` are read, so files of earlier layouts plot too); the
+``com``, ``momentum`` and ``steps`` are read, so files of earlier layouts plot too); the
 label names the factor switched in that run (e.g. ``"com tree=..._com.nc"``). One column of
 panels per N (the N of each file's first run); a label keeps its colour in every panel.
 """
