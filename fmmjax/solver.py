@@ -512,8 +512,9 @@ def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
                                 near_chunk(block))
         out = _near_field_nodes(*args, lists.near_body_valid, slots.start, slots.count, block,
                                 near_chunk(block) * block, block_b=1, out=out)
-        # wide tiles in two widths: the second node has 2 or 4 leaves' particles (a binary
-        # tree has no other), and a 4-leaf-wide tile for a 2-leaf node is half padding
+        # wide tiles in two widths, for second nodes of at most 2 and at most 4 leaves'
+        # particles (the median tree's 2- and 4-leaf nodes): a 4-leaf-wide tile for a 2-leaf
+        # node is half padding
         # (measured, N = 1e4 star: 69% of the wide pairs; 14.6M -> 9.5M slot pairs). The
         # pairs are partitioned by width (stably) so that each scan skips the other's chunks.
         wide, wide_valid = lists.near_wide, lists.near_wide_valid
