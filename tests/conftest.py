@@ -27,9 +27,13 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # gradient 13.1 -> 9.0 s; run time at N = 2e4 0.80 -> 1.15 s (mutual), SPH step +17%. A test
 # compares results within one run, so both settings test the same code; unset by passing
 # XLA_FLAGS with another value of the flag.
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_cpu_use_fusion_emitters=false").strip()
+# LLVM's optimisation level 0 for the same reason (tenth session, 2-core AMD EPYC with AVX2,
+# fresh cache, both flags against the first alone: whole suite 1231 -> 868 s, 2336 -> 1633
+# CPU-s; test_energy_equation.py alone 228 -> 172 s, its backend compile 177 -> 95 s and its
+# run time 15 -> 43 s; level 1 gained nothing). Results differ from level 2 at round-off only.
+for flag in ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0"):
+    if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

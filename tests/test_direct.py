@@ -47,7 +47,10 @@ def test_matches_brute_force(softened):
     resid = np.linalg.norm(MASS @ np.asarray(acc)) / np.sum(MASS * np.linalg.norm(acc, axis=1))
     assert resid < 1e-15
     acc2, phi2 = direct_gravity(POS, MASS, h, block=N)
-    np.testing.assert_allclose(acc2, acc, rtol=1e-13, atol=1e-15)
+    # another block size sums in another order: equal to the round-off of the sum, whose terms
+    # are as large as the largest force (a component that cancels to 0.07 of forces ~10 moved
+    # by 1e-14 on an AVX2 CPU: 1.5e-13 of itself)
+    np.testing.assert_allclose(acc2, acc, rtol=1e-13, atol=1e-14 * np.max(np.abs(acc)))
 
 
 def test_gradient_of_energy_is_force():

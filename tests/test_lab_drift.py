@@ -29,16 +29,28 @@ def phantom_batch():
 
 @pytest.mark.slow
 def test_batch_members_equal_single_runs(phantom_batch):
-    """vmap over (realisation, theta) == one simulate() per member, to the last bit."""
+    """vmap over (realisation, theta) == one simulate() per member, to round-off: the vmapped
+    program is another XLA program, which may order a sum differently (bitwise equal with
+    XLA's default optimisation, 1 ulp apart in dt at the suite's -O0 on an AVX2 CPU), so each
+    quantity is compared at 1e-12 of its natural scale (a centre of mass at the star's radius,
+    a momentum at M max|v|, a net force at M max|a|)."""
     stars, thetas, state, diags = phantom_batch
     for i, (star, th) in enumerate(zip(stars, thetas)):
         single_state, single = fmmjax.simulate(star, T_BATCH, theta=th, walk="phantom",
                                                kernel="stepwise", steps_per_chunk=STEPS,
                                                progress=False)
         assert len(single["t"]) == len(diags[i]["t"])
+        x, v, a = (np.abs(np.asarray(q)).max() for q in (single_state.x, single_state.v,
+                                                          single_state.acc))
+        mass = float(np.sum(star.masses))
+        natural = dict(com=x, com_velocity=v, momentum=mass * v, angular_momentum=mass * x * v,
+                       net_force=mass * a, net_force_gravity=mass * a)
         for k in single:
-            np.testing.assert_array_equal(diags[i][k], single[k], err_msg=k)
-        np.testing.assert_array_equal(np.asarray(state.x[i]), np.asarray(single_state.x))
+            scale = natural.get(k, np.abs(single[k]).max())
+            np.testing.assert_allclose(diags[i][k], single[k], rtol=1e-12, atol=1e-12 * scale,
+                                       err_msg=k)
+        np.testing.assert_allclose(np.asarray(state.x[i]), np.asarray(single_state.x),
+                                   rtol=0, atol=1e-12 * x)
     # the two members really differ (another seed and theta): not one run copied twice
     assert not np.array_equal(diags[0]["com"][-1], diags[1]["com"][-1])
 
