@@ -30,12 +30,14 @@ class Problems(NamedTuple):
     gravity_overflow: a gravity interaction list (far, near or candidate pairs) was too short;
     neighbour_overflow: a table of the SPH neighbour search (leaf pairs, source leaves or
     trial neighbours per leaf) was too short;
-    h_search: a solved smoothing length left its neighbour-search radius, or the h iteration
-    did not converge;
+    h_search: a solved smoothing length was still outside its neighbour-search radius after
+    the step's last search;
     neighbour_spill_overflow: the SPH lists' spill tier was too small (more lists longer than
     the dense tier than spill rows, or a list longer than both tiers; default False);
     tree_overflow: PHANTOM's centre-of-mass gravity tree needed more levels than its layout
-    (``split="com"``; default False).
+    (``split="com"``; default False);
+    h_unconverged: the Newton iteration for h did not meet its tolerance within its iterations
+    on complete lists (default False; before the tenth session one flag with h_search).
     """
 
     gravity_overflow: jax.Array
@@ -43,6 +45,7 @@ class Problems(NamedTuple):
     h_search: jax.Array
     neighbour_spill_overflow: jax.Array = False
     tree_overflow: jax.Array = False
+    h_unconverged: jax.Array = False
 
     @classmethod
     def none(cls, shape=()) -> "Problems":
@@ -71,9 +74,10 @@ class Problems(NamedTuple):
 MESSAGES = {
     "gravity_overflow": "a gravity interaction list overflowed",
     "neighbour_overflow": "an SPH neighbour list overflowed",
-    "h_search": "a smoothing length outgrew its neighbour search or did not converge",
+    "h_search": "a smoothing length outgrew its neighbour search",
     "neighbour_spill_overflow": "the SPH neighbour lists' spill rows overflowed",
     "tree_overflow": "the centre-of-mass gravity tree needed more levels",
+    "h_unconverged": "the smoothing-length iteration did not converge",
 }
 
 

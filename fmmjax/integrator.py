@@ -84,6 +84,7 @@ class RunConfig:
     gravity_capacity: WalkCapacity = DEFAULT_CAPACITY["mutual"]
     neighbour_capacity: NeighbourCapacity = DEFAULT_NEIGHBOUR_CAPACITY
     search_factor: float = 1.15  # SPH search radii / h: 0.15 is the neighbour lists' skin
+    max_searches: int = 6        # neighbour searches allowed in one evaluation
     c_cour: float = C_COUR
     c_force: float = C_FORCE
     energy: str = "barotropic"   # or "adiabatic": PHANTOM's energy equation (ideal gas)
@@ -96,8 +97,14 @@ class RunConfig:
     def grown(self, problems: Problems) -> "RunConfig":
         """The configuration for a redo after ``problems`` (host bools): the overflowed list
         capacities doubled (of the SPH lists only the part that overflowed: the search's tables
-        or the spill tier), the neighbour search radius x1.25 when an h outgrew it, one more
-        level of the com gravity tree when it needed more."""
+        or the spill tier), twice the searches per evaluation when an h was still outside its
+        search after the last one, one more level of the com gravity tree when it needed more.
+
+        An h that outgrows its search is a transient (an unrelaxed start): a skin grown for
+        the rest of the run (search_factor x1.25 per redo until the tenth session; 1.15 -> 2.25
+        after three redos of the N = 3e4 star's first chunk) lengthens every list of every
+        later step and overflowed the spill tier there; more searches cost only in the steps
+        that need them (a ``while_loop``)."""
         changes = {}
         if problems.tree_overflow:
             changes["tree_depth"] = self.tree_depth + 1
@@ -107,7 +114,7 @@ class RunConfig:
             changes["neighbour_capacity"] = self.neighbour_capacity.grown_parts(
                 bool(problems.neighbour_overflow), bool(problems.neighbour_spill_overflow))
         if problems.h_search:
-            changes["search_factor"] = self.search_factor * 1.25
+            changes["max_searches"] = 2 * self.max_searches
         return dataclasses.replace(self, **changes)
 
 
@@ -174,14 +181,14 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
     vsig = jnp.zeros((n,), dtype)
     nb_bad = jnp.zeros((), bool)
     spill_bad = jnp.zeros((), bool)
-    h_bad = jnp.zeros((), bool)
+    h_bad = h_unconverged = jnp.zeros((), bool)
     searches = jnp.zeros((), jnp.int32)
     dudt = alpha_loc = None
     if cfg.hydro:  # one tree and one neighbour list serve density, h and the hydro forces
         neighbours = _usable_cache(neighbours, n, cfg, dtype)
         f, neighbours = sph.sph_forces_cached(
             x, v, m, h, params, cfg.search_factor, neighbours, leaf_size=cfg.leaf_size,
-            capacity=cfg.neighbour_capacity,
+            capacity=cfg.neighbour_capacity, max_searches=cfg.max_searches,
             u=u if cfg.energy == "adiabatic" else None,
             alpha=alpha if cfg.viscosity == "switch" else None, acc_prev=acc_prev,
             conductivity_speed="projected" if cfg.gravity else "pressure",
@@ -193,7 +200,8 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
         vsig = f.vsig
         nb_bad = jnp.any(f.needed[:5] > 1)      # the search's tables
         spill_bad = jnp.any(f.needed[5:] > 1)   # the lists' spill tier
-        h_bad = ~(f.converged & f.list_ok)
+        h_bad = ~f.list_ok
+        h_unconverged = ~f.converged
     acc_g = jnp.zeros((n, 3), dtype)
     phi = jnp.zeros((n,), dtype)
     g_bad = jnp.zeros((), bool)
@@ -216,7 +224,7 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
     else:
         tree_bad = jnp.zeros((), bool)
     return Derivs(acc, acc_g, phi, h, rho, vsig,
-                  Problems(g_bad, nb_bad, h_bad, spill_bad, tree_bad),
+                  Problems(g_bad, nb_bad, h_bad, spill_bad, tree_bad, h_unconverged),
                   neighbours if cfg.hydro else None, searches, dudt, alpha_loc)
 
 
@@ -602,7 +610,8 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
     start_cfg) and runs chunks until every member reached t_end (or ``max_chunks``): a chunk
     with any problem flag is redone from its start with
     ``cfg.grown(problems)`` (``on_problem(problems, grown_cfg)`` is told), at most MAX_REDOS
-    times. Each chunk must advance t with finite values; with ``checkpoint`` the run is saved
+    times; a problem that grows nothing (an unconverged h iteration) raises RuntimeError at
+    once, as a redo would repeat it bit for bit. Each chunk must advance t with finite values; with ``checkpoint`` the run is saved
     after each chunk and resumed from an existing file (``check_state`` vets its shape).
 
     ``chunk`` runs to its target time ``t_stop`` (traced, so no recompile): the next of the
@@ -621,6 +630,9 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
             grown = cfg.grown(problems)
             if on_problem is not None:
                 on_problem(problems, grown)
+            if grown == cfg:  # nothing to grow (an unconverged h iteration): a redo repeats it
+                raise RuntimeError(f"fmmjax.{label}: {problems.describe()}, which no larger "
+                                   f"capacity cures; configuration {cfg}")
             cfg = grown
         raise RuntimeError(f"fmmjax.{label}: {what} after {MAX_REDOS} tries ("
                            f"{problems.describe()}); last configuration {cfg}")

@@ -207,17 +207,21 @@ def solve_density(x, m, slot_valid, h_guess, h_search, lists: NeighbourList, h_f
 
     f(h) = rho_sum(h) - m (h_fact/h)^3, f' = drho_sum/dh + 3 m h_fact^3 / h^4 (the fixed-point step
     h_fact (m/rho_sum)^(1/3) where f' <= 0); a step is limited to a factor in [0.8, 1.2] (PHANTOM's
-    safeguard); the iteration stops early once an h leaves its search radius and stops when
-    |dh| / h < tol for every real particle. The distances to the listed neighbours are computed
-    once (:func:`neighbour_distances`); an iteration is one elementwise pass over (n_pad, K)
-    and the spill rows (R, K_x).
-    Padding slots keep h = 1 and rho = 1."""
+    safeguard). rho_i depends on h_i alone, so each particle iterates on its own: one whose h
+    leaves its search radius is frozen at that h (its list is incomplete; iterating on could
+    run h away, e.g. for a lone outer particle that sees only itself) and the others go on,
+    until |dh| / h < tol for every real particle not frozen. The caller searches again from the
+    frozen h, all of them at once (stopping every particle at the first one that left, as
+    before the tenth session, needed one search per successive leaver: at N = 3e4 more than six
+    in one step). The distances to the listed neighbours are computed once
+    (:func:`neighbour_distances`); an iteration is one elementwise pass over (n_pad, K) and the
+    spill rows (R, K_x). Padding slots keep h = 1 and rho = 1."""
     mm = jnp.where(slot_valid, m, 1.0)
     m_self = jnp.where(slot_valid, m, 0.0)
     dist = neighbour_distances(x, m, lists)
 
     def step(state):
-        h, _, it, _ = state
+        h, _, it, frozen = state
         rho, drho = _density_sums(h, dist, m_self)
         f = rho - mm * (h_fact / h) ** 3
         df = drho + 3.0 * mm * h_fact**3 / h**4
@@ -227,21 +231,18 @@ def solve_density(x, m, slot_valid, h_guess, h_search, lists: NeighbourList, h_f
         newton = h - f / jnp.where(df > 0, df, 1.0)
         fixed = h_fact * (mm / jnp.maximum(rho, jnp.finfo(x.dtype).tiny)) ** (1.0 / 3.0)
         h_new = jnp.clip(jnp.where(df > 0, newton, fixed), 0.8 * h, 1.2 * h)
-        h_new = jnp.where(slot_valid, h_new, h)
-        change = jnp.max(jnp.where(slot_valid, jnp.abs(h_new - h) / h, 0.0))
-        outgrown = jnp.any(slot_valid & (h_new > h_search))
-        return h_new, change, it + 1, outgrown
+        h_new = jnp.where(slot_valid & ~frozen, h_new, h)
+        left = slot_valid & (h_new > h_search)  # sticky: a frozen h stays outside its radius
+        change = jnp.max(jnp.where(slot_valid & ~left, jnp.abs(h_new - h) / h, 0.0))
+        return h_new, change, it + 1, left
 
     def cond(state):
-        # stop as soon as an h leaves its search radius: its neighbours are incomplete, the
-        # caller redoes the search from this h (iterating on would run h away, e.g. for a lone
-        # outer particle that sees only itself)
-        _, change, it, outgrown = state
-        return (change > tol) & (it < max_iter) & ~outgrown
+        _, change, it, _ = state
+        return (change > tol) & (it < max_iter)
 
     h0 = jnp.where(slot_valid, h_guess, 1.0)
     init = (h0, jnp.asarray(jnp.inf, x.dtype), jnp.asarray(0, jnp.int32),
-            jnp.zeros((), bool))
+            jnp.zeros(h0.shape, bool))
     h, change, iterations, _ = jax.lax.while_loop(cond, step, init)
     rho, drho = _density_sums(h, dist, m_self)
     rho = jnp.where(slot_valid, rho, 1.0)
@@ -729,6 +730,9 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
         h_stop = jnp.where(empty & (searches == 0), h_guess, h_stop)
         # a first search sizes every radius afresh; a later one (after the solve left some
         # radii) grows only the radii that were left, so it cannot re-inflate the others
+        # (a skin widening with each search, search_factor^(1 + searches), was tried in the
+        # tenth session: the N = 400 star's edge lists then outgrew both tiers -- a spill
+        # overflow and a redo -- where the plain skin fits)
         grown = jnp.where(searches == 0, search_factor * jnp.maximum(h_guess, h_stop),
                           jnp.where(h_stop >= h_search, search_factor * h_stop, h_search))
         # after an overflowing search (radii too large for the capacity, e.g. a first guess of

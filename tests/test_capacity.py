@@ -19,6 +19,11 @@ def test_problems_merge_any_and_describe():
     assert both.on_host() == Problems(True, False, True)
     assert "gravity" in both.describe() and "smoothing length" in both.describe()
     assert "neighbour list" not in both.describe()
+    # an h outside its search and an unconverged h iteration are told apart
+    outside = Problems(False, False, True).describe()
+    unconverged = Problems(False, False, False, h_unconverged=True).describe()
+    assert "outgrew" in outside and "converge" not in outside
+    assert "converge" in unconverged and "outgrew" not in unconverged
 
 
 def test_problems_is_a_pytree_through_scan_and_vmap():
@@ -62,7 +67,13 @@ def test_run_config_grows_only_what_overflowed(flags):
     assert ((ng.spill_per_row, ng.spill_fraction) != (nb.spill_per_row, nb.spill_fraction)
             ) == flags[3]
     assert ng.per_particle == nb.per_particle
-    assert (grown.search_factor > cfg.search_factor) == flags[2]
+    # an h outside its search gets more searches per evaluation, never a wider skin for the
+    # rest of the run
+    assert (grown.max_searches > cfg.max_searches) == flags[2]
+    assert grown.search_factor == cfg.search_factor
+    # an unconverged h iteration grows nothing (the driver stops with the message, rather
+    # than redo an identical chunk)
+    assert cfg.grown(Problems(False, False, False, h_unconverged=True)) == cfg
     if flags[0]:
         assert grown.gravity_capacity == cfg.gravity_capacity.grown(2)
     assert grown.walk == cfg.walk and grown.kernel == cfg.kernel

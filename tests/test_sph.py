@@ -123,3 +123,36 @@ def test_edge_particle_with_far_too_large_guess_converges():
     rho, h, _ = sph.density(star.positions, star.masses, star.h)
     np.testing.assert_allclose(h, sph.H_FACT * (star.masses / rho) ** (1 / 3), rtol=1e-5)
     assert float(jnp.max(h)) < 5.0
+
+
+def test_a_particle_that_leaves_its_search_does_not_stop_the_others():
+    """rho_i depends on h_i alone: one particle whose h leaves its search radius is frozen
+    there (list_ok False) while every other particle's iteration goes on to its root (the
+    solve used to stop everyone at the first leaver: one more search per leaver)."""
+    from fmmjax.neighbours import DEFAULT_NEIGHBOUR_CAPACITY
+
+    rng = np.random.default_rng(11)
+    pos = rng.uniform(-1.0, 1.0, (300, 3))
+    m = np.full(300, 1.0 / 300)
+    _, h_true, _ = sph.density(pos, m, np.full(300, 0.3))
+    h_true = np.asarray(h_true)
+    leaver = int(np.argmax(h_true))
+    h_search = 1.2 * h_true
+    h_search[leaver] = 0.9 * h_true[leaver]  # its root lies outside its search
+
+    @jax.jit
+    def solve(x, mm, hs, h0):
+        tree, lists = sph.neighbour_lists(x, mm, hs, leaf_size=10,
+                                          capacity=DEFAULT_NEIGHBOUR_CAPACITY)
+        p = tree.perm
+        res = sph.solve_density(sph.permute_to_slots(x, p), sph.permute_to_slots(mm, p),
+                                tree.valid, sph.permute_to_slots(h0, p, 1.0),
+                                sph.permute_to_slots(hs, p, 1.0), lists)
+        return res, sph.permute_from_slots(res.h, p, x.shape[0])
+
+    res, h = solve(pos, m, h_search, 0.85 * h_true)
+    h = np.asarray(h)
+    assert not bool(res.list_ok) and bool(res.converged)
+    assert h[leaver] > h_search[leaver]
+    others = np.arange(300) != leaver
+    np.testing.assert_allclose(h[others], h_true[others], rtol=1e-5)
