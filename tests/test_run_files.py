@@ -84,6 +84,12 @@ def test_group_file_describes_itself(written):
         ds.attrs["created"])
     assert datetime.timedelta(0) <= age < datetime.timedelta(hours=1)
     assert "2.745e-06 s" in ds.attrs["units"]
+    # the configuration the run ended with (what a redo grew) and what each redo reported
+    final = json.loads(ds.attrs["run_config"])
+    assert final["walk"] == "phantom" and final["max_searches"] >= 6
+    assert final["leaf_size"] == GROUP.leaf_size and "per_particle" in str(
+        final["neighbour_capacity"])
+    assert isinstance(json.loads(ds.attrs["redos"]), list)
     # the values are the run's, member by member; and the physics is in them: theta = 0
     # (direct sum) has a round-off net force, theta = 0.5 under the phantom walk does not
     for i, run in enumerate(runs):

@@ -47,7 +47,7 @@ import numpy as np
 
 from .. import scenes as scene_lib
 from ..integrator import (C_COUR, C_FORCE, DIAGNOSTIC_NAMES, ENERGY_EQUATIONS, VISCOSITIES,
-                          relax, simulate_batch)
+                          learned_config, relax, run_config, simulate_batch)
 from ..validation import check_options, check_step_factors, check_t_end, check_theta
 
 __all__ = ["RunGroup", "run_group", "load", "load_runs", "read_group", "group_runs",
@@ -299,7 +299,8 @@ def _run_dtype() -> str:
 
 
 def group_dataset(group: RunGroup, diags, scenes, wall_s: float, *, dtype: str | None = None,
-                  steps_per_chunk: int | None = None, devices: int = 1):
+                  steps_per_chunk: int | None = None, devices: int = 1, final_config=None,
+                  redos=()):
     """The group as an :class:`xarray.Dataset` (what :func:`write_group` writes).
 
     Dimensions ``run`` (B members, in :attr:`RunGroup.members` order), ``step`` (the longest
@@ -314,7 +315,11 @@ def group_dataset(group: RunGroup, diags, scenes, wall_s: float, *, dtype: str |
     c_cour, c_force and group (the tag). Global attributes: ``config`` (the group's JSON,
     :meth:`RunGroup.config`), ``tag``, ``fmmjax_version``, ``jax_version``,
     ``jaxlib_version``, ``created`` (UTC, ISO 8601), ``dtype``, ``platform``, ``devices``,
-    ``steps_per_chunk``, ``units`` and ``fmmjax_run_file`` (:data:`FILE_FORMAT`).
+    ``steps_per_chunk``, ``units`` and ``fmmjax_run_file`` (:data:`FILE_FORMAT`); with
+    ``final_config`` (the :class:`fmmjax.integrator.RunConfig` the run ended with: capacities,
+    searches, tree depth it grew to) ``run_config`` as JSON, and ``redos``: JSON list of what
+    each redone chunk reported (:meth:`fmmjax.capacity.Problems.describe`; [] for none; a resumed
+    run: those of the process that finished it).
 
     ``diags``: one dict per member of per-step numpy arrays (as from simulate_batch);
     ``scenes``: the member scenes (their ``meta`` gives mass and radius)."""
@@ -386,7 +391,10 @@ def group_dataset(group: RunGroup, diags, scenes, wall_s: float, *, dtype: str |
                  platform=jax.devices()[0].platform, devices=int(devices),
                  steps_per_chunk=-1 if steps_per_chunk is None else int(steps_per_chunk),
                  units=UNIT_SYSTEM,
-                 source="Potashov (2024), Keldysh Institute Preprint 43, sections 5-6")
+                 source="Potashov (2024), Keldysh Institute Preprint 43, sections 5-6",
+                 redos=json.dumps(list(redos)))
+    if final_config is not None:
+        attrs["run_config"] = json.dumps(dataclasses.asdict(final_config), default=str)
     return xr.Dataset(data, coords=coords, attrs=attrs)
 
 
@@ -561,17 +569,24 @@ def run_group(group: RunGroup, out_dir, *, steps_per_chunk: int = 64, progress: 
                   "type (or of the old layout) is not resumed")
     scenes = _group_scenes(group, steps_per_chunk=steps_per_chunk, progress=progress)
     thetas = [th for th, _ in group.members]
+    options = dict(walk=group.walk, kernel=group.kernel, order=group.order,
+                   leaf_size=group.leaf_size, mac=group.mac, c_cour=group.c_cour,
+                   c_force=group.c_force, energy=group.energy, viscosity=group.viscosity,
+                   softening_grad_h=group.softening_grad_h, split=group.split)
+    redos = []
     t0 = time.perf_counter()
-    _, diags = simulate_batch(scenes, group.t_end, theta=thetas, walk=group.walk,
-                              kernel=group.kernel, order=group.order,
-                              leaf_size=group.leaf_size, mac=group.mac, c_cour=group.c_cour,
-                              c_force=group.c_force, steps_per_chunk=steps_per_chunk,
-                              mesh=mesh, progress=progress, checkpoint=checkpoint,
-                              energy=group.energy, viscosity=group.viscosity,
-                              softening_grad_h=group.softening_grad_h, split=group.split)
+    _, diags = simulate_batch(scenes, group.t_end, theta=thetas,
+                              steps_per_chunk=steps_per_chunk, mesh=mesh, progress=progress,
+                              checkpoint=checkpoint,
+                              on_problem=lambda problems, _: redos.append(problems.describe()),
+                              **options)
     wall = time.perf_counter() - t0
+    scene = scenes[0]
+    final = learned_config(run_config(hydro=scene.hydro, gravity=scene.gravity, n=scene.n,
+                                      **options), scene.n)
     ds = group_dataset(group, diags, scenes, wall, dtype=dtype, steps_per_chunk=steps_per_chunk,
-                       devices=1 if mesh is None else mesh.size)
+                       devices=1 if mesh is None else mesh.size, final_config=final,
+                       redos=redos)
     write_group(ds, path)
     if checkpoint.exists():
         checkpoint.unlink()
