@@ -611,8 +611,9 @@ def _drive(label: str, desc: str, n: int, n_members: int, start_cfg: RunConfig, 
     with any problem flag is redone from its start with
     ``cfg.grown(problems)`` (``on_problem(problems, grown_cfg)`` is told), at most MAX_REDOS
     times; a problem that grows nothing (an unconverged h iteration) raises RuntimeError at
-    once, as a redo would repeat it bit for bit. Each chunk must advance t with finite values; with ``checkpoint`` the run is saved
-    after each chunk and resumed from an existing file (``check_state`` vets its shape).
+    once, as a redo would repeat it bit for bit. Each chunk must advance t with finite values;
+    with ``checkpoint`` the run is saved after each chunk and resumed from an existing file
+    (``check_state`` vets its shape).
 
     ``chunk`` runs to its target time ``t_stop`` (traced, so no recompile): the next of the
     sorted ``save_times`` not yet reached, else t_end. On reaching a save time (relative

@@ -212,8 +212,8 @@ def solve_density(x, m, slot_valid, h_guess, h_search, lists: NeighbourList, h_f
     run h away, e.g. for a lone outer particle that sees only itself) and the others go on,
     until |dh| / h < tol for every real particle not frozen. The caller searches again from the
     frozen h, all of them at once (stopping every particle at the first one that left, as
-    before the tenth session, needed one search per successive leaver: at N = 3e4 more than six
-    in one step). The distances to the listed neighbours are computed once
+    before the tenth session, needed one search per successive leaver: the N = 3e4 star's first
+    evaluation used all six it was allowed, with the freeze four). The distances to the listed neighbours are computed once
     (:func:`neighbour_distances`); an iteration is one elementwise pass over (n_pad, K) and the
     spill rows (R, K_x). Padding slots keep h = 1 and rho = 1."""
     mm = jnp.where(slot_valid, m, 1.0)
