@@ -213,9 +213,9 @@ def solve_density(x, m, slot_valid, h_guess, h_search, lists: NeighbourList, h_f
     until |dh| / h < tol for every real particle not frozen. The caller searches again from the
     frozen h, all of them at once (stopping every particle at the first one that left, as
     before the tenth session, needed one search per successive leaver: the N = 3e4 star's first
-    evaluation used all six it was allowed, with the freeze four). The distances to the listed neighbours are computed once
-    (:func:`neighbour_distances`); an iteration is one elementwise pass over (n_pad, K) and the
-    spill rows (R, K_x). Padding slots keep h = 1 and rho = 1."""
+    evaluation used all six it was allowed, with the freeze four). The distances to the listed
+    neighbours are computed once (:func:`neighbour_distances`); an iteration is one elementwise
+    pass over (n_pad, K) and the spill rows (R, K_x). Padding slots keep h = 1 and rho = 1."""
     mm = jnp.where(slot_valid, m, 1.0)
     m_self = jnp.where(slot_valid, m, 0.0)
     dist = neighbour_distances(x, m, lists)
