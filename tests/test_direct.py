@@ -16,24 +16,24 @@ H = RNG.uniform(0.2, 0.6, N)
 
 
 def brute(pos, m, h):
-    acc = np.zeros_like(pos)
-    phi = np.zeros(len(m))
-    for i in range(len(m)):
-        for j in range(len(m)):
-            if i == j:
-                continue
-            d = pos[i] - pos[j]
-            r = np.linalg.norm(d)
-            if h is None:
-                g, p = 1 / r**3, -1 / r
-            else:
-                fi = float(spline_force_kernel(jnp.asarray(r / h[i]))) / h[i] ** 2
-                fj = float(spline_force_kernel(jnp.asarray(r / h[j]))) / h[j] ** 2
-                pi = float(spline_potential_kernel(jnp.asarray(r / h[i]))) / h[i]
-                pj = float(spline_potential_kernel(jnp.asarray(r / h[j]))) / h[j]
-                g, p = 0.5 * (fi + fj) / r, 0.5 * (pi + pj)
-            acc[i] -= m[j] * g * d
-            phi[i] += m[j] * p
+    """Every pair (i, j != i) summed in numpy, the spline kernels evaluated once on the whole
+    (N, N) matrix of r / h (a Python double loop of scalar jnp calls took 40 s)."""
+    d = pos[:, None, :] - pos[None, :, :]
+    r = np.linalg.norm(d, axis=-1)
+    np.fill_diagonal(r, 1.0)  # the i = j term is masked below
+    if h is None:
+        g, p = 1 / r**3, -1 / r
+    else:
+        hi, hj = h[:, None], h[None, :]
+        fi = np.asarray(spline_force_kernel(jnp.asarray(r / hi))) / hi**2
+        fj = np.asarray(spline_force_kernel(jnp.asarray(r / hj))) / hj**2
+        pi = np.asarray(spline_potential_kernel(jnp.asarray(r / hi))) / hi
+        pj = np.asarray(spline_potential_kernel(jnp.asarray(r / hj))) / hj
+        g, p = 0.5 * (fi + fj) / r, 0.5 * (pi + pj)
+    off = ~np.eye(len(m), dtype=bool)
+    w = np.where(off, m[None, :], 0.0)
+    acc = -np.einsum("ij,ij,ijk->ik", w, g, d)
+    phi = np.sum(w * p, axis=1)
     return acc, phi
 
 
