@@ -49,7 +49,7 @@ from .green import spline_potential_kernel
 from .kernels import Kernel, get_kernel
 from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity
 from .scenes import Scene
-from .solver import DEFAULT_CAPACITY, gravity_layout, tree_gravity
+from .solver import BATCH_AXIS, DEFAULT_CAPACITY, gravity_layout, tree_gravity
 from .tree import tree_layout
 from .validation import (check_options, check_scene, check_step_factors, check_t_end,
                          check_theta)
@@ -848,7 +848,13 @@ def _build_batched_programs(cfg: RunConfig, steps: int, mesh):
 
     def chunk(state, m, theta, params, damping, t_end, start):
         member = functools.partial(run_chunk, cfg=cfg, steps=steps)
-        return jax.vmap(member, in_axes=(0, 0, 0, 0, 0, None, None))(
+        if state.x.shape[0] == 1:  # one member (per device): the single run's program
+            first = lambda tree: jax.tree.map(lambda a: a[0], tree)  # noqa: E731
+            out = member(*first((state, m, theta, params, damping)), t_end, start)
+            return jax.tree.map(lambda a: a[None], out)
+        # the axis name makes the gravity scans skip empty chunks for the whole batch
+        # (solver.any_in_batch): with per-member predicates every chunk was computed
+        return jax.vmap(member, in_axes=(0, 0, 0, 0, 0, None, None), axis_name=BATCH_AXIS)(
             state, m, theta, params, damping, t_end, start)
 
     if mesh is not None and mesh.size > 1:

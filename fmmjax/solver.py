@@ -53,7 +53,26 @@ LEARNED_CAPACITIES = CapacityCache("gravity (list capacities, com tree depth) pe
                                    "leaf_size, kernel, mac, split)")
 
 MAX_RETRIES = 6
+BATCH_AXIS = "fmmjax_members"  # vmap axis name under which empty chunks are skipped batch-wide
 ANGULAR_CHUNK = 2048  # far pairs per step of the angular-momentum correction (an M2L + 2 grads)
+
+
+def any_in_batch(valid) -> jax.Array:
+    """``jnp.any(valid)`` (a bool scalar); traced inside a ``vmap`` whose ``axis_name`` is
+    :data:`BATCH_AXIS`, whether any member of the batch has a valid entry (a ``psum`` over that
+    axis, the same for every member).
+
+    The pair scans below skip a chunk of compacted lists that holds no valid pair with
+    ``lax.cond``. Under a plain ``vmap`` the predicate is per member, and a batched ``cond``
+    becomes a ``select`` that computes the pairs of every chunk for every member, the empty
+    capacity included; with the batch-wide predicate it stays a branch. A member whose chunk
+    is empty while another's is not then runs the branch on its invalid pairs, whose
+    contributions are zero (the same masking as in a partly filled chunk)."""
+    found = jnp.any(valid)
+    try:
+        return jax.lax.psum(found.astype(jnp.int32), BATCH_AXIS) > 0
+    except NameError:  # not inside such a vmap
+        return found
 
 
 def default_capacity(walk: str, n: int, leaf_size: int = DEFAULT_LEAF_SIZE) -> WalkCapacity:
@@ -142,7 +161,7 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
         return local.at[a].add(la * w), None
 
     def body(local, xs):  # lists are compacted: chunks without a valid pair are skipped
-        return jax.lax.cond(jnp.any(xs[2]), pairs, lambda c, _: (c, None), local, xs)
+        return jax.lax.cond(any_in_batch(xs[2]), pairs, lambda c, _: (c, None), local, xs)
 
     if local is None:
         local = jnp.zeros((com.shape[0], n_locals), dtype)
@@ -215,7 +234,7 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
         return out.at[a].add(rows), None
 
     def body(out, xs):  # tiles are compacted: chunks past the last tile are skipped
-        return jax.lax.cond(jnp.any(xs[1]), pairs, lambda c, _: (c, None), out, xs)
+        return jax.lax.cond(any_in_batch(xs[1]), pairs, lambda c, _: (c, None), out, xs)
 
     out = jnp.zeros((n_leaves, s, 4), dtype)
     out, _ = jax.lax.scan(body, out, _chunked((tiles, tile_valid), max(1, chunk // group)))
@@ -284,7 +303,7 @@ def _near_field_nodes(x, m, h, near, near_valid, start, count, block: int, chunk
         return out.at[idx].add(rows), None
 
     def body(out, xs):  # lists are compacted: chunks past the requested count are skipped
-        return jax.lax.cond(jnp.any(xs[1]), pairs, lambda c, _: (c, None), out, xs)
+        return jax.lax.cond(any_in_batch(xs[1]), pairs, lambda c, _: (c, None), out, xs)
 
     if out is None:
         out = jnp.zeros((n, 4), dtype)
@@ -415,7 +434,7 @@ def _angular_locals(kernel: Kernel, com, moments, pairs, valid, local, chunk: in
         return local, None
 
     def body(local, xs):
-        return jax.lax.cond(jnp.any(xs[2]), step, lambda c, _: (c, None), local, xs)
+        return jax.lax.cond(any_in_batch(xs[2]), step, lambda c, _: (c, None), local, xs)
 
     local, _ = jax.lax.scan(body, local, _chunked((pairs[:, 0], pairs[:, 1], valid), chunk))
     return local

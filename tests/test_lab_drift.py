@@ -129,6 +129,21 @@ def test_batch_split_over_two_devices_equals_one_device():
     assert "OK" in out.stdout
 
 
+def test_a_batch_of_one_runs_the_single_run_program():
+    """A batch of one member (a drift group with one theta) runs simulate's step, not a vmap
+    of one, whose gravity scans computed every chunk of the list capacity (N = 500 phantom
+    walk: 6.0 s against 4.0 s per run on the 2-core EPYC): the same steps, at round-off."""
+    star = scenes.plummer(64, seed=0).replace(h=np.full(64, 0.05))
+    kw = dict(walk="mutual", kernel="symmetric", order=2, steps_per_chunk=4, progress=False)
+    single_state, single = integrator.simulate(star, 0.05, theta=0.5, **kw)
+    state, (diag,) = integrator.simulate_batch([star], 0.05, theta=[0.5], **kw)
+    assert len(diag["t"]) == len(single["t"]) > 2
+    for k in single:
+        np.testing.assert_allclose(diag[k], single[k], rtol=1e-13,
+                                   atol=1e-13 * np.abs(single[k]).max(), err_msg=k)
+    np.testing.assert_allclose(np.asarray(state.x[0]), np.asarray(single_state.x), rtol=1e-14)
+
+
 def test_synthetic_kicks_follow_the_integrated_law_not_eq37():
     """The process of eq. (36): rms velocity = eq. (38); rms displacement = (F/M) sqrt(dt/9)
     T^(3/2) (velocity integrated), which is eq. (37) / sqrt(3). 4000 realisations: the rms has

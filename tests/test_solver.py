@@ -231,3 +231,34 @@ def test_default_capacity_grows_with_the_particles_per_leaf():
     assert (grown.far_per_node, grown.near_per_leaf) == (333, 104)
     assert grown.candidates_per_node == DEFAULT_CAPACITY["mutual"].candidates_per_node
     assert default_capacity("phantom", 100000, 16) == DEFAULT_CAPACITY["phantom"]
+
+
+@pytest.mark.parametrize("walk,kernel", [("mutual", "symmetric"), ("phantom", "stepwise")])
+def test_a_named_batch_axis_keeps_the_empty_chunk_skips_branches(walk, kernel):
+    """Under ``vmap`` a ``lax.cond`` with a per-member predicate becomes a select that computes
+    both branches: every chunk of the list capacity for every member. With the axis named
+    ``solver.BATCH_AXIS`` (the batched chunk programs) the scans' predicates are batch-wide
+    (a psum) and stay branches; the forces are those of the members run one by one."""
+    from fmmjax import scenes
+    from fmmjax.solver import BATCH_AXIS, any_in_batch, default_capacity
+
+    pos = [jnp.asarray(scenes.plummer(200, seed=s).positions) for s in (0, 1)]
+    x, m = jnp.stack(pos), jnp.full((2, 200), 1 / 200)
+    k = get_kernel(kernel, 3)
+    cap = default_capacity(walk, 200, 10)
+
+    def forces(x, m):
+        return tree_gravity(x, m, None, 0.5, walk=walk, kernel=k, leaf_size=10, capacity=cap)[0]
+
+    for name, branches in ((None, 0), (BATCH_AXIS, None)):
+        text = str(jax.make_jaxpr(jax.vmap(forces, axis_name=name))(x, m))
+        assert (text.count("cond[") == 0) if branches == 0 else text.count("cond[") >= 2
+    batched = jax.jit(jax.vmap(forces, axis_name=BATCH_AXIS))(x, m)
+    for i in range(2):
+        one = jax.jit(forces)(x[i], m[i])
+        np.testing.assert_allclose(batched[i], one, rtol=1e-13, atol=1e-13 * np.abs(one).max())
+    # the predicate itself: per member without the name, batch-wide with it
+    valid = jnp.array([[True, False], [False, False]])
+    np.testing.assert_array_equal(jax.vmap(any_in_batch)(valid), [True, False])
+    np.testing.assert_array_equal(jax.vmap(any_in_batch, axis_name=BATCH_AXIS)(valid),
+                                  [True, True])
