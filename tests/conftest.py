@@ -56,3 +56,33 @@ def _release_compiled_programs():
     _clear_fmmjax_caches()
     jax.clear_caches()
     gc.collect()
+
+
+@pytest.fixture(autouse=True)
+def _optimised_compiles(request):
+    """Tests marked ``optimised`` spend their time running programs, not compiling them (long
+    SPH runs): their programs compile at XLA's default LLVM optimisation level instead of the
+    suite's -O0 (above), through the per-compile overrides that JAX hands to XLA. Measured on
+    the 2-core EPYC: the relaxed star's 179-step run 39 s at -O0, 10 s at the default level.
+    Results differ between the levels at round-off only. With a JAX that has no such hook the
+    test runs at -O0, only slower."""
+    if request.node.get_closest_marker("optimised") is None:
+        yield
+        return
+    try:
+        from jax._src import compiler
+        original = compiler.get_compile_options
+    except (ImportError, AttributeError):
+        yield
+        return
+
+    def at_default_level(*args, env_options_overrides=None, **kwargs):
+        options = dict(env_options_overrides or {})
+        options.setdefault("xla_backend_optimization_level", 2)
+        return original(*args, env_options_overrides=options, **kwargs)
+
+    compiler.get_compile_options = at_default_level
+    try:
+        yield
+    finally:
+        compiler.get_compile_options = original

@@ -220,6 +220,7 @@ def test_adiabatic_checkpoint_resume_gives_the_same_run(adiabatic_run, tmp_path)
                             checkpoint=path)
 
 
+@pytest.mark.optimised
 def test_sedov_blast_shock_radius_and_energy():
     """The Sedov-Taylor blast (hydro only, adiabatic, switch): the shock at the analytic
     R_s = xi_0 (E t^2 / rho_0)^(1/5) = 0.6 R within two radial bins (measured 0.6125 at
