@@ -2,8 +2,10 @@
 
 Table 1 (fixed N): time per leapfrog step of a vmapped batch of B neutron-star runs (one
 program, :func:`fmmjax.integrator.simulate_batch`'s chunk) against B single runs one after the
-other; vmap turns the lists' ``lax.cond`` chunk skips into selects, so a member may do more work
-than alone -- the ratio says whether batching pays on this machine.
+other. The lists' ``lax.cond`` chunk skips are batch-wide (``solver.any_in_batch``): a chunk is
+computed for every member when any member has a pair in it, so a member may do more work than
+alone -- the ratio says whether batching pays on this machine. B = 1 runs the single run's
+program.
 
 Table 2 (over N): compile seconds and seconds per step for each N. A run over several N either
 compiles once per N (cost: sum over N of compile + steps x t(N)) or pads every member to the
