@@ -127,6 +127,11 @@ def main(argv=None):
                         "(default: 1000 10000 50000)")
     p.add_argument("--walk", choices=["mutual", "phantom"], default="mutual",
                    help="gravity walk (default: mutual)")
+    p.add_argument("--kernel", choices=["symmetric", "stepwise"], default="symmetric",
+                   help="gravity kernel (default: symmetric; the drift runs' phantom walk "
+                        "uses stepwise, PHANTOM's)")
+    p.add_argument("--order", type=int, default=3,
+                   help="expansion order of the symmetric kernel (default: 3)")
     p.add_argument("--repeats", type=int, default=3,
                    help="timed calls per stage; the table gives their median (default: 3)")
     p.add_argument("--settle", type=int, default=0,
@@ -143,12 +148,14 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     for n in a.n:
-        rows = step_table(n, walk=a.walk, repeats=a.repeats, settle=a.settle, energy=a.energy,
-                          viscosity=a.viscosity)
+        rows = step_table(n, walk=a.walk, kernel=a.kernel, order=a.order, repeats=a.repeats,
+                          settle=a.settle, energy=a.energy, viscosity=a.viscosity)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        what = ("" if a.settle == 0 else f", after {-(-a.settle // CHUNK_STEPS) * CHUNK_STEPS} "
-                "steps") + ("" if (a.energy, a.viscosity) == ("barotropic", "constant")
-                            else f", {a.energy}, viscosity {a.viscosity}")
+        what = f", {a.walk} walk, {a.kernel} kernel"
+        if a.settle:
+            what += f", after {-(-a.settle // CHUNK_STEPS) * CHUNK_STEPS} steps"
+        if (a.energy, a.viscosity) != ("barotropic", "constant"):
+            what += f", {a.energy}, viscosity {a.viscosity}"
         print_stage_table(f"neutron star N = {n}{what}; peak RSS so far {rss:.0f} MiB", rows)
     return 0
 
