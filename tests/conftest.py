@@ -63,9 +63,11 @@ def _optimised_compiles(request):
     """Tests marked ``optimised`` spend their time running programs, not compiling them (long
     SPH runs): their programs compile at XLA's default LLVM optimisation level instead of the
     suite's -O0 (above), through the per-compile overrides that JAX hands to XLA. Measured on
-    the 2-core EPYC: the relaxed star's 179-step run 39 s at -O0, 10 s at the default level.
-    Results differ between the levels at round-off only. With a JAX that has no such hook the
-    test runs at -O0, only slower."""
+    the 2-core EPYC, whole suite from an empty cache: the Sedov test 47.6 -> 29.4 s. A program
+    that another test compiled earlier in the same process is reused as it was compiled (the
+    relaxed star's free run is test_integrator's fixture program: marking it gained nothing,
+    58.6 -> 59.9 s). Results differ between the levels at round-off only. With a JAX that has
+    no such hook the test runs at -O0, only slower."""
     if request.node.get_closest_marker("optimised") is None:
         yield
         return

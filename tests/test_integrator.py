@@ -209,7 +209,6 @@ T_DYN = float(np.sqrt(10.0**3 / 1.0))  # sqrt(R^3 / G M) = 31.6 for the R = 10, 
 
 
 @pytest.mark.slow
-@pytest.mark.optimised
 def test_relaxed_star_stays_in_equilibrium_and_conserves_energy():
     """Relax the N = 400 neutron star for 3 t_dyn (damping rate 1/t_dyn), then run it freely
     for 10 t_dyn (mutual walk, theta 0.5). Measured (this configuration): E drifts by 1.7e-3 of

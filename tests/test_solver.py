@@ -238,7 +238,9 @@ def test_a_named_batch_axis_keeps_the_empty_chunk_skips_branches(walk, kernel):
     """Under ``vmap`` a ``lax.cond`` with a per-member predicate becomes a select that computes
     both branches: every chunk of the list capacity for every member. With the axis named
     ``solver.BATCH_AXIS`` (the batched chunk programs) the scans' predicates are batch-wide
-    (a psum) and stay branches; the forces are those of the members run one by one."""
+    (a psum) and stay branches (checked on the traced program, nothing compiled here; that
+    the members' forces are then still their own is test_lab_drift's
+    test_batch_members_equal_single_runs, two members of another seed and theta)."""
     from fmmjax import scenes
     from fmmjax.solver import BATCH_AXIS, any_in_batch, default_capacity
 
@@ -250,13 +252,10 @@ def test_a_named_batch_axis_keeps_the_empty_chunk_skips_branches(walk, kernel):
     def forces(x, m):
         return tree_gravity(x, m, None, 0.5, walk=walk, kernel=k, leaf_size=10, capacity=cap)[0]
 
-    for name, branches in ((None, 0), (BATCH_AXIS, None)):
-        text = str(jax.make_jaxpr(jax.vmap(forces, axis_name=name))(x, m))
-        assert (text.count("cond[") == 0) if branches == 0 else text.count("cond[") >= 2
-    batched = jax.jit(jax.vmap(forces, axis_name=BATCH_AXIS))(x, m)
-    for i in range(2):
-        one = jax.jit(forces)(x[i], m[i])
-        np.testing.assert_allclose(batched[i], one, rtol=1e-13, atol=1e-13 * np.abs(one).max())
+    plain = str(jax.make_jaxpr(jax.vmap(forces))(x, m))
+    named = str(jax.make_jaxpr(jax.vmap(forces, axis_name=BATCH_AXIS))(x, m))
+    assert plain.count("cond[") == 0 and named.count("cond[") >= 2
+    assert named.count("cond[") == named.count("psum")
     # the predicate itself: per member without the name, batch-wide with it
     valid = jnp.array([[True, False], [False, False]])
     np.testing.assert_array_equal(jax.vmap(any_in_batch)(valid), [True, False])
