@@ -38,6 +38,8 @@ for flag in ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+from _compile import optimised_compiles  # noqa: E402
+
 jax.config.update("jax_enable_x64", True)
 
 
@@ -50,41 +52,44 @@ def _clear_fmmjax_caches():
             obj.cache_clear()
 
 
+def _memory_maps():
+    """(maps this process holds, the kernel's vm.max_map_count), or None off Linux."""
+    try:
+        with open("/proc/self/maps") as maps, open("/proc/sys/vm/max_map_count") as limit:
+            return sum(1 for _ in maps), int(limit.read())
+    except (OSError, ValueError):
+        return None
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
+    """Drop the compiled programs when a module ends, once the process holds a third of the
+    maps it may: until then a later module reuses the traced and compiled programs (and the
+    hundreds of small eager-op programs) of earlier ones instead of tracing and compiling them
+    again. Where the count cannot be read, every module drops its programs."""
     yield
-    _clear_fmmjax_caches()
-    jax.clear_caches()
-    gc.collect()
+    maps = _memory_maps()
+    if maps is None or maps[0] > maps[1] // 3:
+        _clear_fmmjax_caches()
+        jax.clear_caches()
+        gc.collect()
+    if os.environ.get("FMMJAX_LOG_MAPS"):
+        with open(os.environ["FMMJAX_LOG_MAPS"], "a") as log:
+            import resource
+            log.write(f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')} {maps} "
+                      f"{_memory_maps()} maxrss_MB "
+                      f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024}\n")
 
 
 @pytest.fixture(autouse=True)
 def _optimised_compiles(request):
-    """Tests marked ``optimised`` spend their time running programs, not compiling them (long
-    SPH runs): their programs compile at XLA's default LLVM optimisation level instead of the
-    suite's -O0 (above), through the per-compile overrides that JAX hands to XLA. Measured on
-    the 2-core EPYC, whole suite from an empty cache: the Sedov test 47.6 -> 29.4 s. A program
-    that another test compiled earlier in the same process is reused as it was compiled (the
-    relaxed star's free run is test_integrator's fixture program: marking it gained nothing,
-    58.6 -> 59.9 s). Results differ between the levels at round-off only. With a JAX that has
-    no such hook the test runs at -O0, only slower."""
+    """Tests marked ``optimised`` compile inside :func:`optimised_compiles`. Measured on the
+    2-core EPYC, whole suite from an empty cache: the Sedov test 47.6 -> 29.4 s. (A module
+    fixture whose program a marked test reuses must compile in the block itself: the relaxed
+    star's free run is test_integrator's fixture program, and marking the test alone gained
+    nothing, 58.6 -> 59.9 s.)"""
     if request.node.get_closest_marker("optimised") is None:
         yield
         return
-    try:
-        from jax._src import compiler
-        original = compiler.get_compile_options
-    except (ImportError, AttributeError):
+    with optimised_compiles():
         yield
-        return
-
-    def at_default_level(*args, env_options_overrides=None, **kwargs):
-        options = dict(env_options_overrides or {})
-        options.setdefault("xla_backend_optimization_level", 2)
-        return original(*args, env_options_overrides=options, **kwargs)
-
-    compiler.get_compile_options = at_default_level
-    try:
-        yield
-    finally:
-        compiler.get_compile_options = original

@@ -82,12 +82,17 @@ def test_direct_gravity_rejects_bad_input(args, match):
 
 @pytest.mark.slow
 def test_gravity_gradient_in_masses_only():
-    """Value checks skip traced arrays: grad with respect to the masses alone works."""
+    """Value checks skip traced arrays: grad with respect to the masses alone works, and at
+    theta = 0 (every pair near: direct summation) equals the direct sum's gradient. The scene,
+    h and walk of notebook 04's tree-code gradient (theta is traced: the same compiled
+    programs, which the notebook's kernel then finds in the suite's compilation cache)."""
     from fmmjax import gravity
+    from fmmjax.scenes import plummer
 
-    rng = np.random.default_rng(4)
-    pos = jnp.asarray(rng.uniform(-1, 1, (40, 3)))
-    m = jnp.asarray(rng.uniform(0.5, 1.5, 40))
-    g = jax.grad(lambda mm: jnp.sum(direct_gravity(pos, mm)[1] * mm))(m)
-    g2 = jax.grad(lambda mm: jnp.sum(gravity(pos, mm, theta=0.0)[1] * mm))(m)
+    s = plummer(300, seed=2)
+    pos, m = jnp.asarray(s.positions), jnp.asarray(s.masses)
+    h = jnp.full(300, 0.05)
+    g = jax.grad(lambda mm: 0.5 * jnp.sum(mm * direct_gravity(pos, mm, h)[1]))(m)
+    g2 = jax.grad(lambda mm: 0.5 * jnp.sum(mm * gravity(pos, mm, h, theta=0.0,
+                                                         walk="mutual")[1]))(m)
     np.testing.assert_allclose(g2, g, rtol=1e-12)

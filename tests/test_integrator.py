@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from _compile import optimised_compiles
 
 import fmmjax
 from fmmjax import scenes
@@ -33,8 +34,14 @@ def test_neutron_star_scene():
 
 @pytest.fixture(scope="module")
 def mutual_run():
+    """The module's SPH program (N_STAR, mutual walk, theta traced), compiled at XLA's default
+    level: the relaxed star, the save times and the resume run it for hundreds of steps
+    (measured, test_integrator.py alone on the 2-core EPYC: -O0 147 s, all at -O2 132 s; the
+    relaxed star 50 -> 26 s)."""
     star = scenes.neutron_star(N_STAR)
-    return star, fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8, progress=False)
+    with optimised_compiles():
+        return star, fmmjax.simulate(star, T_SHORT, theta=0.5, steps_per_chunk=8,
+                                     progress=False)
 
 
 @pytest.mark.slow

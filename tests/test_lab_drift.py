@@ -66,6 +66,10 @@ def _batch_programs():
 def test_new_theta_values_do_not_recompile(phantom_batch):
     stars, _, _, _ = phantom_batch
     before = len(integrator.BATCHED_PROGRAMS)
+    # an earlier module of this process may have run the same program with other argument
+    # types: count this call's compiles, not the process's
+    sizes = [program._cache_size() for program in _batch_programs()]
+    assert min(sizes) >= 1  # the fixture's run compiled it
     saved = ([], [])  # per member: (index, t, x) of each snapshot
 
     def writer(member):
@@ -76,9 +80,8 @@ def test_new_theta_values_do_not_recompile(phantom_batch):
                                          progress=False, save_times=[1.0],
                                          dumps=[writer(0), writer(1)])
     assert len(integrator.BATCHED_PROGRAMS) == before
-    for program in _batch_programs():
-        # compiled once: theta, t_end and the save times (the chunk's stop time) are traced
-        assert program._cache_size() == 1
+    # not compiled again: theta, t_end and the save times (the chunk's stop time) are traced
+    assert [program._cache_size() for program in _batch_programs()] == sizes
     for member in range(2):
         assert [(i, t) for i, t, _ in saved[member]] == [(0, 1.0), (1, 2.0)]
         np.testing.assert_array_equal(saved[member][1][2], np.asarray(state.x[member]))
@@ -102,7 +105,9 @@ def test_batch_checkpoint_resumes_to_the_same_result(phantom_batch, tmp_path):
 
 SHARDED = textwrap.dedent("""
     import os
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    # added to the suite's compile flags (tests/conftest.py), which the child inherits
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_force_host_platform_device_count=2")
     import jax, numpy as np
     jax.config.update("jax_enable_x64", True)
     from fmmjax import integrator, scenes
