@@ -7,9 +7,11 @@ the subprocess tests compile many of the same programs, and a module's programs 
 from memory when it ends (below). JAX keys every entry by the program, the compile options and
 the JAX/jaxlib versions, so an entry is only ever reused for the identical program.
 
-Every compiled XLA executable maps memory regions; a suite that compiles hundreds of programs
-reaches the kernel's vm.max_map_count (65530 here) and segfaults. Each test module therefore
-drops the compiled programs it made when it ends (measured: ~2500 maps per 20 s of tests).
+Every compiled XLA executable maps memory regions and holds memory; a suite that compiles
+hundreds of programs reached the kernel's vm.max_map_count (65530 on the first machine) and
+segfaulted. A test module therefore drops the compiled programs of its process when it ends --
+once the process holds a third of the maps it may or more than RSS_LIMIT resident; below that
+the next module reuses them (below).
 """
 import functools
 import gc
@@ -52,11 +54,17 @@ def _clear_fmmjax_caches():
             obj.cache_clear()
 
 
+RSS_LIMIT = 3 * 2**30  # bytes resident per process before its programs are dropped
+
+
 def _memory_maps():
-    """(maps this process holds, the kernel's vm.max_map_count), or None off Linux."""
+    """(maps this process holds, the kernel's vm.max_map_count, resident bytes), or None off
+    Linux."""
     try:
-        with open("/proc/self/maps") as maps, open("/proc/sys/vm/max_map_count") as limit:
-            return sum(1 for _ in maps), int(limit.read())
+        with open("/proc/self/maps") as maps, open("/proc/sys/vm/max_map_count") as limit, \
+                open("/proc/self/statm") as statm:
+            return (sum(1 for _ in maps), int(limit.read()),
+                    int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE"))
     except (OSError, ValueError):
         return None
 
@@ -64,12 +72,16 @@ def _memory_maps():
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Drop the compiled programs when a module ends, once the process holds a third of the
-    maps it may: until then a later module reuses the traced and compiled programs (and the
-    hundreds of small eager-op programs) of earlier ones instead of tracing and compiling them
-    again. Where the count cannot be read, every module drops its programs."""
+    maps it may or more than RSS_LIMIT: until then a later module reuses the traced and
+    compiled programs (and the hundreds of small eager-op programs) of earlier ones instead of
+    tracing and compiling them again. Measured, whole suite on the 2-core EPYC from an empty
+    cache, with the other trims of the twelfth session: 834 -> 697-729 s (1556 -> 1295-1340
+    CPU-s). Without the resident limit a worker grew to 6 GiB and 50k maps; with it each stays
+    near 3.4 GiB (the allocator keeps what a clear frees, so past the limit every module
+    clears, as before). Where the counts cannot be read, every module drops its programs."""
     yield
     maps = _memory_maps()
-    if maps is None or maps[0] > maps[1] // 3:
+    if maps is None or maps[0] > maps[1] // 3 or maps[2] > RSS_LIMIT:
         _clear_fmmjax_caches()
         jax.clear_caches()
         gc.collect()
