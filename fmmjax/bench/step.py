@@ -106,15 +106,21 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
         return integrator.run_chunk(st, m, th, params, jnp.asarray(0.0), jnp.asarray(1e30),
                                     cfg=cfg, steps=steps)
 
-    timed("full leapfrog step, cached neighbour lists", lambda st: chunk(st, 1), state)
-    timed("full leapfrog step, new neighbour search", lambda st: chunk(st, 1),
-          state._replace(neighbours=None))
-    out = timed(f"{CHUNK_STEPS} steps (run_chunk), per step", lambda st: chunk(st, CHUNK_STEPS),
-                state)
-    name, run_s, compile_s = rows[-1]
-    searches = int(np.sum(np.asarray(out[1]["neighbour_searches"])))
-    rows[-1] = (f"{name} ({searches} neighbour searches in {CHUNK_STEPS} steps)",
-                run_s / CHUNK_STEPS, compile_s)
+    def with_searches(out, steps):
+        """Name the last row with the neighbour searches its call of ``steps`` steps ran (a
+        step on kept lists still searches when an h leaves its radius); time per step."""
+        name, run_s, compile_s = rows[-1]
+        searches = int(np.sum(np.asarray(out[1]["neighbour_searches"])))
+        rows[-1] = (f"{name} ({searches} neighbour searches in {steps} "
+                    f"step{'s' if steps > 1 else ''})",
+                    run_s / steps, compile_s)
+
+    with_searches(timed("full leapfrog step, cached neighbour lists", lambda st: chunk(st, 1),
+                        state), 1)
+    with_searches(timed("full leapfrog step, new neighbour search", lambda st: chunk(st, 1),
+                        state._replace(neighbours=None)), 1)
+    with_searches(timed(f"{CHUNK_STEPS} steps (run_chunk), per step",
+                        lambda st: chunk(st, CHUNK_STEPS), state), CHUNK_STEPS)
     return rows
 
 
