@@ -5,11 +5,12 @@ import contextlib
 @contextlib.contextmanager
 def optimised_compiles():
     """Programs compiled inside this block compile at XLA's default LLVM optimisation level
-    instead of the suite's -O0 (tests/conftest.py), through the per-compile overrides that JAX hands to
-    XLA: for run-bound code (long SPH runs) that spends its time running programs, not
+    instead of the suite's -O0 (tests/conftest.py), through the per-compile overrides that JAX
+    hands to XLA: for run-bound code (long SPH runs) that spends its time running programs, not
     compiling them. A program compiled earlier in the same process is reused as it was
     compiled. Results differ between the levels at round-off only. With a JAX that has no such
-    hook the block runs at -O0, only slower. Measured on the 2-core EPYC: at the users."""
+    hook the block runs at -O0, only slower. The measurements are at its users (the
+    ``optimised`` marker in tests/conftest.py, test_integrator's module fixture)."""
     try:
         from jax._src import compiler
         original = compiler.get_compile_options

@@ -57,7 +57,7 @@ def _clear_fmmjax_caches():
 RSS_LIMIT = 3 * 2**30  # bytes resident per process before its programs are dropped
 
 
-def _memory_maps():
+def _maps_and_resident():
     """(maps this process holds, the kernel's vm.max_map_count, resident bytes), or None off
     Linux."""
     try:
@@ -80,17 +80,11 @@ def _release_compiled_programs():
     near 3.4 GiB (the allocator keeps what a clear frees, so past the limit every module
     clears, as before). Where the counts cannot be read, every module drops its programs."""
     yield
-    maps = _memory_maps()
+    maps = _maps_and_resident()
     if maps is None or maps[0] > maps[1] // 3 or maps[2] > RSS_LIMIT:
         _clear_fmmjax_caches()
         jax.clear_caches()
         gc.collect()
-    if os.environ.get("FMMJAX_LOG_MAPS"):
-        with open(os.environ["FMMJAX_LOG_MAPS"], "a") as log:
-            import resource
-            log.write(f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')} {maps} "
-                      f"{_memory_maps()} maxrss_MB "
-                      f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024}\n")
 
 
 @pytest.fixture(autouse=True)

@@ -2,11 +2,12 @@
 
 import numpy as np
 import pytest
-from _compile import optimised_compiles
 
 import fmmjax
 from fmmjax import scenes
 from fmmjax.integrator import DIAGNOSTIC_NAMES
+
+from _compile import optimised_compiles
 
 N_STAR = 400
 T_SHORT = 12.0  # ~0.4 dynamical times of the R = 10, M = 1 star (t_dyn = sqrt(R^3/GM) = 31.6)
