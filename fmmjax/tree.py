@@ -180,7 +180,8 @@ class Tree(NamedTuple):
 
 
 def _split_level(perm, valid, positions, masses, level, layout: TreeLayout):
-    """One level of splits for all 2^level nodes at once, on the flat slot arrays.
+    """One level of splits for all 2^level nodes at once, on the flat slot arrays (the com
+    split's build; the median split builds without sorting each level, :func:`_median_levels`).
 
     ``level`` may be traced: every array has the level-invariant shape (n_pad,) or
     (2^depth,) (node ids beyond 2^level are unused), so one traced body serves every level
@@ -240,6 +241,82 @@ def _split_level(perm, valid, positions, masses, level, layout: TreeLayout):
     new_perm = jnp.zeros_like(perm).at[dest].set(perm[order], unique_indices=True)
     new_valid = jnp.zeros_like(valid).at[dest].set(valid[order], unique_indices=True)
     return new_perm, new_valid, axis, needed
+
+
+def _median_levels(pos_pad, perm, valid, first: int, layout: TreeLayout):
+    """The median splits of levels ``first`` .. D - 1 without a sort per level.
+
+    Each axis k keeps a list of the slots' particles (n_pad,) in which every node's real
+    particles are sorted by (x_k, particle index), its padding after them; three stable sorts
+    set them up (one per axis, or one per axis and node for a seeded start). A level then
+    splits every node along its longest extent (read off the ends of its segments) and sends
+    the first ceil(count / 2) of its particles in that axis's list to the left child: in each
+    list a stable partition by that flag (a cumulative count and one scatter) keeps the
+    children's segments sorted, so no level sorts again. The tree is the one of
+    :func:`_split_level`'s median rule, with ties on the split coordinate broken by particle
+    index. Measured (2-core EPYC, Plummer): the splits of the full-depth tree of N = 2e4 (15
+    levels) 204-221 -> 70-74 ms (the three first sorts 22 ms of it), of the leaf-10 tree of
+    N = 1e4 45 -> 21 ms; the whole build with p = 3 moments 275 -> 122-139 ms and 62 ->
+    28-34 ms. Returns (perm (n_pad,) with each leaf's particles in the order of its parent's
+    split axis, valid (n_pad,), split axes (depth - first, 2^depth))."""
+    n_pad, max_nodes = layout.n_pad, layout.nodes(layout.depth)
+    slot = jnp.arange(n_pad)
+    big = jnp.asarray(jnp.inf, pos_pad.dtype)
+    coords = [pos_pad[:, k] for k in range(3)]
+    first_slots = layout.slots(first)
+    node0 = slot // first_slots
+    lists = []
+    for k in range(3):
+        key = jnp.where(valid, coords[k][perm], big)
+        # per node (contiguous), reals by (x_k, particle index), padding last
+        # (unseeded: perm is the identity, so a stable sort of the key breaks ties by index)
+        order = (jnp.lexsort((perm, key, node0)) if first > 0
+                 else jnp.argsort(key, stable=True))
+        lists.append(perm[order])
+    lists = jnp.stack(lists)                                  # (3, n_pad)
+
+    def level_step(lists, level):
+        slots = jnp.right_shift(n_pad, level)
+        half = slots // 2
+        node = slot // slots
+        real = lists[0] < layout.n  # the same pattern in every list
+        count = jax.ops.segment_sum(real.astype(jnp.int32), node, num_segments=max_nodes,
+                                    indices_are_sorted=True)
+        g = jnp.arange(max_nodes)
+        start = jnp.minimum(g * slots, n_pad - 1)
+        end = jnp.minimum(g * slots + jnp.maximum(count, 1) - 1, n_pad - 1)
+        extent = jnp.stack([coords[k][lists[k][end]] - coords[k][lists[k][start]]
+                            for k in range(3)], axis=1)
+        axis = jnp.argmax(jnp.where((count > 0)[:, None], extent, 0.0), axis=1)
+        n_left = (count + 1) // 2
+        j = slot - node * slots
+        c, nl = count[node], n_left[node]
+        # the particle at rank j of its node along the node's split axis goes left when
+        # j < n_left: one flag per particle, read back in every list
+        ranked = jnp.take_along_axis(lists, axis[node][None, :], axis=0)[0]
+        goes_left = jnp.zeros((n_pad,), bool).at[ranked].set(real & (j < nl),
+                                                                unique_indices=True)
+        new = []
+        for k in range(3):
+            p = lists[k]
+            left = goes_left[p]
+            before = jnp.cumsum(left.astype(jnp.int32)) - left     # exclusive
+            left_before = before - before[node * slots]
+            pad_rank = j - c
+            pos = jnp.where(j < c,
+                            jnp.where(left, left_before, half + j - left_before),
+                            jnp.where(pad_rank < half - nl, nl + pad_rank,
+                                      half + (c - nl) + pad_rank - (half - nl)))
+            new.append(jnp.zeros_like(p).at[node * slots + pos].set(p, unique_indices=True))
+        return jnp.stack(new), axis
+
+    lists, axes = jax.lax.scan(level_step, lists, jnp.arange(first, layout.depth))
+    if first == layout.depth:  # nothing split here: the given order
+        return perm, valid, axes
+    # a leaf's particles in the order of its parent's split axis (as a sort at that level)
+    parent_axis = axes[-1][slot // (2 * layout.leaf_slots)]
+    perm = jnp.take_along_axis(lists, parent_axis[None, :], axis=0)[0]
+    return perm, perm < layout.n, axes
 
 
 def _level_properties(x, m, h, v, level, layout: TreeLayout):
@@ -402,8 +479,12 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
         perm, valid, axis, needed = _split_level(*carry, pos_pad, m_pad, level, layout)
         return (perm, valid), (axis, needed)
 
-    (perm, valid), (axes, needed) = jax.lax.scan(split, (perm, valid),
-                                                 jnp.arange(first, layout.depth))
+    if layout.split == "median":
+        perm, valid, axes = _median_levels(pos_pad, perm, valid, first, layout)
+        needed = None
+    else:
+        (perm, valid), (axes, needed) = jax.lax.scan(split, (perm, valid),
+                                                     jnp.arange(first, layout.depth))
     # the seeded levels' split axes are unknown: -1
     axes = jnp.concatenate([jnp.full((first, layout.nodes(layout.depth)), -1, axes.dtype),
                             axes])

@@ -149,6 +149,35 @@ def test_a_coarse_seed_at_the_same_positions_gives_the_same_tree(n):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_ties_on_the_split_axis_go_by_particle_index_and_seeds_agree():
+    """On a lattice (many equal coordinates) each node's left child holds the first
+    ceil(count / 2) of its particles ordered by (split coordinate, particle index), whatever
+    the levels above did; so a coarse seed at the same positions still gives the same tree."""
+    g = np.arange(7.0)
+    x = np.stack(np.meshgrid(g, g, g * 0.5, indexing="ij"), -1).reshape(-1, 3)  # 343 points
+    x = x[np.random.default_rng(0).permutation(len(x))]
+    m = np.ones(len(x))
+    for leaf_size in (1, 10):
+        lay = tree_layout(len(x), leaf_size)
+        tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=leaf_size)
+        perm, valid = np.asarray(tree.perm), np.asarray(tree.valid)
+        for level in range(lay.depth):
+            s = lay.slots(level)
+            for k in range(lay.nodes(level)):
+                members = perm[k * s:(k + 1) * s][valid[k * s:(k + 1) * s]]
+                axis = int(tree.split_axis[level][k])
+                ranked = members[np.lexsort((members, x[members, axis]))]
+                left = perm[k * s:k * s + s // 2][valid[k * s:k * s + s // 2]]
+                assert sorted(left.tolist()) == sorted(ranked[:(len(members) + 1) // 2].tolist())
+    coarse = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=10)
+    plain = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1, multipole_order=2)
+    seeded = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1, multipole_order=2,
+                        coarse_perm=coarse.perm, coarse_leaf_size=10)
+    for a, b in zip(jax.tree.leaves(plain._replace(split_axis=())),
+                    jax.tree.leaves(seeded._replace(split_axis=()))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_a_stale_seed_gives_a_valid_tree_and_the_same_forces():
     """A coarse order made before the particles moved: every particle in one slot, per-node
     quantities from the current positions, and gravity as accurate (and as conserving) as
