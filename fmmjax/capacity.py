@@ -28,8 +28,9 @@ class Problems(NamedTuple):
     batch). Any flag set means the result is incomplete and must be redone with more room.
 
     gravity_overflow: a gravity interaction list (far, near or candidate pairs) was too short;
-    neighbour_overflow: a table of the SPH neighbour search (leaf pairs, source leaves or
-    trial neighbours per leaf) was too short;
+    neighbour_overflow: a table of the SPH neighbour search (leaf pairs, source leaves,
+    trial neighbours per leaf, or the leaves with more than the first tier of them) was too
+    short;
     h_search: a solved smoothing length was still outside its neighbour-search radius after
     the step's last search;
     neighbour_spill_overflow: the SPH lists' spill tier was too small (more lists longer than

@@ -198,8 +198,8 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
         rho, h = f.rho, f.h
         acc = acc + f.acc
         vsig = f.vsig
-        nb_bad = jnp.any(f.needed[:5] > 1)      # the search's tables
-        spill_bad = jnp.any(f.needed[5:] > 1)   # the lists' spill tier
+        nb_bad = jnp.any(f.needed[:6] > 1)      # the search's tables
+        spill_bad = jnp.any(f.needed[6:] > 1)   # the lists' spill tier
         h_bad = ~f.list_ok
         h_unconverged = ~f.converged
     acc_g = jnp.zeros((n, 3), dtype)

@@ -20,7 +20,9 @@ can be that close. They are turned receiver-major (a table of source leaves per 
 directions of every pair), and each receiver leaf tests its particles against the candidate
 slots of its source leaves, in batches of leaves (``lax.map``) so the candidate blocks never
 exceed a fixed memory. Each particle's hits are compacted into its row of K entries, and the
-hits past K of the few longer lists into spill rows (:class:`NeighbourCapacity`).
+hits past K of the few longer lists into spill rows (:class:`NeighbourCapacity`). The trial
+lists are two-tier too: a leaf is first tested against its first T_1 trial neighbours, and only
+the leaves that have more are searched again with all T (the same lists, bitwise).
 
 Everything is in the tree's slot order (rows and entries are slot indices; padding slots have
 empty rows). Capacities are static (:class:`NeighbourCapacity`); what each list needed is
@@ -56,7 +58,11 @@ class NeighbourCapacity:
     one dense block as wide as the largest list would be mostly padding for every sum.
     ``trial_per_leaf``: trial neighbours per leaf (T); ``leaves_per_leaf``: source leaves per
     receiver leaf (both directions, the leaf itself included); ``walk``: the leaf-pair walk's
-    :class:`~fmmjax.walks.WalkCapacity` (its near list holds the unordered leaf pairs)."""
+    :class:`~fmmjax.walks.WalkCapacity` (its near list holds the unordered leaf pairs).
+    The trial lists are two-tier as well: every leaf tests its particles against its first
+    ``trial_first`` (T_1) trial neighbours, and only the leaves with more (at most
+    ``trial_spill_fraction`` of them: the edge leaves, whose sources' h reach far) are
+    searched again with all T (N = 1e4 star: median 376 trial neighbours, the largest ~1500)."""
 
     per_particle: int = 128
     trial_per_leaf: int = 1920
@@ -64,6 +70,8 @@ class NeighbourCapacity:
     walk: WalkCapacity = WalkCapacity(64, 80, 128)
     spill_per_row: int = 192
     spill_fraction: float = 1.0 / 8.0
+    trial_first: int = 512
+    trial_spill_fraction: float = 1.0 / 8.0
 
     def grown(self, factor: int = 2) -> "NeighbourCapacity":
         """Every capacity multiplied by ``factor`` except the dense block's width K: a list
@@ -75,30 +83,37 @@ class NeighbourCapacity:
         """The search tables (T, C, the leaf-pair walk) multiplied by ``factor`` if ``search``,
         the spill tier (K_x, R) if ``spill``; K never (see :meth:`grown`)."""
         t, c, walk = self.trial_per_leaf, self.leaves_per_leaf, self.walk
-        kx, frac = self.spill_per_row, self.spill_fraction
+        kx, frac, leaf_frac = self.spill_per_row, self.spill_fraction, self.trial_spill_fraction
         if search:
             t, c, walk = t * factor, c * factor, walk.grown(factor)
+            leaf_frac = min(1.0, leaf_frac * factor)
         if spill:
             kx, frac = kx * factor, min(1.0, frac * factor)
-        return NeighbourCapacity(self.per_particle, t, c, walk, kx, frac)
+        return dataclasses.replace(self, trial_per_leaf=t, leaves_per_leaf=c, walk=walk,
+                                   spill_per_row=kx, spill_fraction=frac,
+                                   trial_spill_fraction=leaf_frac)
 
     def grown_to(self, needed, margin: float = 1.25) -> "NeighbourCapacity":
         """The capacities that overflowed grown to ``margin`` times what was requested, from
-        ``needed`` (7,): the walk's (far, near, candidates), source leaves per leaf, trial
-        neighbours per leaf, neighbours per particle (of K + K_x), spill rows. A truncated list
-        hides what the lists after it would need, so a retry may overflow again."""
+        ``needed`` (8,): the walk's (far, near, candidates), source leaves per leaf, trial
+        neighbours per leaf, leaves with more than T_1 of them, neighbours per particle (of
+        K + K_x), spill rows. A truncated list hides what the lists after it would need, so a
+        retry may overflow again."""
         def grow(cap, ratio):
             ratio = float(ratio)
             return cap if ratio <= 1 else max(cap + 1, int(cap * ratio * margin + 1))
+
+        def grow_fraction(fraction, ratio):
+            ratio = float(ratio)
+            return fraction if ratio <= 1 else min(1.0, fraction * ratio * margin)
         total = self.per_particle + self.spill_per_row
-        spill_ratio = float(needed[6])
-        fraction = (self.spill_fraction if spill_ratio <= 1
-                    else min(1.0, self.spill_fraction * spill_ratio * margin))
-        return NeighbourCapacity(self.per_particle,
-                                 grow(self.trial_per_leaf, needed[4]),
-                                 grow(self.leaves_per_leaf, needed[3]),
-                                 self.walk.grown_to(needed[:3], margin),
-                                 grow(total, needed[5]) - self.per_particle, fraction)
+        return dataclasses.replace(
+            self, trial_per_leaf=grow(self.trial_per_leaf, needed[4]),
+            leaves_per_leaf=grow(self.leaves_per_leaf, needed[3]),
+            walk=self.walk.grown_to(needed[:3], margin),
+            trial_spill_fraction=grow_fraction(self.trial_spill_fraction, needed[5]),
+            spill_per_row=grow(total, needed[6]) - self.per_particle,
+            spill_fraction=grow_fraction(self.spill_fraction, needed[7]))
 
     def sizes(self, layout: TreeLayout) -> tuple[int, int, int, int, int]:
         """The list sizes used for a tree of this layout: (K, T, C, R, K_x), each capped by
@@ -112,6 +127,16 @@ class NeighbourCapacity:
                                            // 1024))),
                 max(1, min(self.spill_per_row, layout.n_pad - k)))
 
+    def trial_tiers(self, layout: TreeLayout) -> tuple[int, int]:
+        """(T_1, R_L) for a tree of this layout: the first tier's trial neighbours per leaf
+        (at most T) and the leaves searched again with all T (1 <= R_L <= 2^D). T_1 = T
+        means one tier."""
+        n_leaves = layout.nodes(layout.depth)
+        t = self.sizes(layout)[1]
+        return (min(self.trial_first, t),
+                max(1, min(n_leaves, -(-int(self.trial_spill_fraction * n_leaves * 1024)
+                                       // 1024))))
+
 
 DEFAULT_NEIGHBOUR_CAPACITY = NeighbourCapacity()
 
@@ -123,9 +148,9 @@ class NeighbourList(NamedTuple):
     count point at the row's own slot); valid: (n_pad, K) bool; spill_rows: (R,) int32 the
     slots whose lists are longer than K (unused spill rows: slot 0 with nothing valid);
     spill_index, spill_valid: (R, K_x) their neighbours K+1..K+K_x; count: (n_pad,) int32 real
-    neighbours of each slot (0 for padding); needed: (7,) requested / capacity (walk far,
-    near, candidates; leaves per leaf; trial neighbours per leaf; neighbours per particle of
-    K + K_x; spill rows); overflow: bool."""
+    neighbours of each slot (0 for padding); needed: (8,) requested / capacity (walk far,
+    near, candidates; leaves per leaf; trial neighbours per leaf; leaves with more than T_1
+    trial neighbours; neighbours per particle of K + K_x; spill rows); overflow: bool."""
 
     index: jax.Array
     valid: jax.Array
@@ -193,7 +218,9 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     valid_slots = tree.valid
     com, size, hmax = tree.com[depth], tree.size[depth], tree.hmax[depth]
 
-    def one_leaf(args):
+    t1, r_leaves = capacity.trial_tiers(layout)
+
+    def one_leaf(args, t):
         leaf, sources, n_sources = args
         own = leaf * s + jnp.arange(s)                                   # (S,)
         cand = (sources[:, None] * s + jnp.arange(s)[None, :]).reshape(-1)  # (C S,)
@@ -215,8 +242,24 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
         return index, count, n_trial
 
     leaves = jnp.arange(n_leaves, dtype=jnp.int32)
-    index, count, n_trial = jax.lax.map(one_leaf, (leaves, table, jnp.minimum(leaf_counts, c)),
+    n_sources = jnp.minimum(leaf_counts, c)
+    index, count, n_trial = jax.lax.map(lambda a: one_leaf(a, t1), (leaves, table, n_sources),
                                         batch_size=min(LEAVES_PER_BATCH, n_leaves))
+    long_trials = n_trial > t1
+    n_long = jnp.sum(long_trials)
+    if t1 < t:
+        # the leaves with more than T_1 trial neighbours, searched again with all T (their
+        # first T_1 trials are the same, in the same order: the lists are those of one tier)
+        again = jnp.nonzero(long_trials, size=r_leaves, fill_value=n_leaves)[0].astype(jnp.int32)
+        redo = again < n_leaves
+        safe = jnp.minimum(again, n_leaves - 1)
+        index2, count2, n_trial2 = jax.lax.map(
+            lambda a: one_leaf(a, t), (safe, table[safe], n_sources[safe]),
+            batch_size=min(LEAVES_PER_BATCH, r_leaves))
+        target = jnp.where(redo, again, n_leaves)  # unused rows of the second tier: dropped
+        index = index.at[target].set(index2, mode="drop")
+        count = count.at[target].set(count2, mode="drop")
+        n_trial = n_trial.at[target].set(n_trial2, mode="drop")
     index = index.reshape(n_leaves * s, k + k_spill)
     count = count.reshape(n_leaves * s)
     valid = jnp.arange(k)[None, :] < jnp.minimum(count, k)[:, None]
@@ -226,8 +269,9 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     spill_rows = jnp.nonzero(spilling, size=r_spill, fill_value=0)[0].astype(jnp.int32)
     spill_valid = ((jnp.arange(r_spill) < n_spilling)[:, None]
                    & (k + jnp.arange(k_spill)[None, :] < count[spill_rows][:, None]))
+    long_ratio = n_long / r_leaves if t1 < t else jnp.zeros(())
     needed = jnp.concatenate([walk.needed, jnp.stack([
-        leaf_ratio, jnp.max(n_trial) / t, jnp.max(count) / (k + k_spill),
+        leaf_ratio, jnp.max(n_trial) / t, long_ratio, jnp.max(count) / (k + k_spill),
         n_spilling / r_spill])]).astype(jnp.float32)
     return NeighbourList(index[:, :k].astype(jnp.int32), valid, spill_rows,
                          index[spill_rows, k:].astype(jnp.int32), spill_valid, count, needed,

@@ -450,7 +450,7 @@ def switch_alpha_update(alpha, alpha_loc, c, h, dt):
 
 class TreeDensity(NamedTuple):
     """What :func:`density_on_tree` returns: the :class:`DensityResult` in particle order
-    (rho, h, omega (N,), converged, list_ok, iterations), and the neighbour lists' needed (7,)
+    (rho, h, omega (N,), converged, list_ok, iterations), and the neighbour lists' needed (8,)
     and overflow. Unless converged & list_ok & ~overflow, the result is incomplete and must be
     redone."""
 
@@ -546,7 +546,7 @@ def hydro_accelerations(positions, velocities, masses, rho, h, omega, params: SP
 
 class TreeHydro(NamedTuple):
     """What :func:`hydro_on_tree` returns: accelerations (N, 3), signal speeds (N,), and the
-    neighbour lists' needed (7,) and overflow (if set, the result is incomplete)."""
+    neighbour lists' needed (8,) and overflow (if set, the result is incomplete)."""
 
     acc: jax.Array
     vsig: jax.Array
@@ -588,7 +588,7 @@ def hydro_on_tree(positions, velocities, masses, rho, h, omega, params, *, leaf_
 class SPHForces(NamedTuple):
     """What :func:`sph_forces` returns, in particle order: accelerations (N, 3), signal speeds
     (N,), rho, h, omega (N,); converged (the h iteration met its tolerance), list_ok (every
-    solved h inside its search radius), the neighbour lists' needed (7,) and overflow, the
+    solved h inside its search radius), the neighbour lists' needed (8,) and overflow, the
     number of neighbour searches used (1 unless an h outgrew its radius); du/dt (N,) with an
     energy equation and the switch's alpha_loc (N,) with per-particle alpha (else None)."""
 
@@ -717,9 +717,10 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
     k = min((7 * sizes[0]) // 4, sizes[0] + sizes[4])
 
     def radii_fixable(needed):
-        """An overflow that other radii may cure: everything but the spill rows alone (more
-        long lists than spill rows needs a larger capacity, not another search)."""
-        return jnp.any(needed[:6] > 1)
+        """An overflow that other radii may cure: everything but the spill tiers (more long
+        lists than spill rows, or more leaves with long trial lists than the trial spill
+        holds, needs a larger capacity, not another search)."""
+        return jnp.any(needed[:5] > 1) | (needed[6] > 1)
 
     def search(carry):
         searches, h_search, c, res, needed, _, count = carry
@@ -753,7 +754,7 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
         searches, _, _, res, needed, _, _ = carry
         return (searches < max_searches) & (~res.list_ok | radii_fixable(needed))
 
-    init = (jnp.asarray(0, jnp.int32), h_reach, cache, first, jnp.zeros(7, jnp.float32),
+    init = (jnp.asarray(0, jnp.int32), h_reach, cache, first, jnp.zeros(8, jnp.float32),
             jnp.zeros((), bool), jnp.zeros((n,), jnp.int32))
     searches, _, cache, res, needed, overflow, _ = jax.lax.while_loop(unsettled, search, init)
     perm = cache.perm

@@ -51,7 +51,9 @@ def lists_as_sets(tree, lists, n):
 
 
 @pytest.mark.parametrize("capacity", [NeighbourCapacity(), NeighbourCapacity(
-    per_particle=48, spill_fraction=1.0)], ids=["default", "most-lists-spill"])
+    per_particle=48, spill_fraction=1.0), NeighbourCapacity(trial_first=64,
+                                                           trial_spill_fraction=1.0)],
+    ids=["default", "most-lists-spill", "most-trial-lists-searched-again"])
 def test_lists_are_exactly_the_pairs_within_reach(star, capacity):
     _, x, m, h = star
     hs = 1.2 * np.asarray(h)
@@ -61,6 +63,8 @@ def test_lists_are_exactly_the_pairs_within_reach(star, capacity):
     assert not bool(lists.overflow)
     if capacity.per_particle == 48:  # the spill tier is exercised
         assert np.sum(np.asarray(lists.spill_valid).any(1)) > N // 4
+    if capacity.trial_first == 64:  # most leaves have more trial neighbours than T_1
+        assert float(lists.needed[5]) * 32 > 16  # of the 32 leaves (R_L = all of them)
     got, want = lists_as_sets(tree, lists, N), brute_sets(x, hs)
     assert got == want
     assert all(i in got[j] for i in range(N) for j in got[i])  # symmetric membership
@@ -69,11 +73,25 @@ def test_lists_are_exactly_the_pairs_within_reach(star, capacity):
         np.asarray(tree.perm)[np.asarray(tree.valid)]]])
 
 
+def test_two_tier_trial_lists_are_the_one_tier_lists_bitwise(star):
+    """Leaves with more than T_1 trial neighbours are searched again with all T: the lists
+    (order included) are those of one tier (T_1 = T)."""
+    _, x, m, h = star
+    hs = 1.2 * h
+    one = neighbour_lists(x, m, hs, leaf_size=LEAF, capacity=NeighbourCapacity())[1]
+    two = neighbour_lists(x, m, hs, leaf_size=LEAF,
+                          capacity=NeighbourCapacity(trial_first=192, trial_spill_fraction=1.0))[1]
+    assert not bool(two.overflow) and 0 < float(two.needed[5]) < 1  # some leaves redone
+    for a, b in zip(one[:6], two[:6]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_short_lists_overflow_and_say_what_they_needed(star):
     _, x, m, h = star
     capacity = NeighbourCapacity(per_particle=16, trial_per_leaf=40, leaves_per_leaf=4,
                                  walk=WalkCapacity(64, 2, 128), spill_per_row=8,
-                                 spill_fraction=1 / 64)
+                                 spill_fraction=1 / 64, trial_first=20,
+                                 trial_spill_fraction=1 / 32)
     _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
     needed = np.asarray(lists.needed)
     # the walk's near list (first in the chain) is too short; a truncated list hides what
@@ -87,8 +105,9 @@ def test_short_lists_overflow_and_say_what_they_needed(star):
         _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
         seen |= set(np.flatnonzero(np.asarray(lists.needed) > 1))
     assert not bool(lists.overflow)
-    # source leaves, trial lists, particle lists and spill rows each overflowed
-    assert {3, 4, 5, 6} <= seen
+    # source leaves, trial lists, leaves searched again, particle lists and spill rows
+    # each overflowed
+    assert {3, 4, 5, 6, 7} <= seen
 
 
 def test_cached_lists_give_the_fresh_result_and_search_only_when_needed(star):
