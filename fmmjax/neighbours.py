@@ -37,6 +37,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .solver import any_in_batch
 from .tree import Tree, TreeLayout, build_tree, to_slots, tree_layout
 from .walks import R_KERN, WalkCapacity, mutual_walk
 
@@ -71,7 +72,7 @@ class NeighbourCapacity:
     spill_per_row: int = 192
     spill_fraction: float = 1.0 / 8.0
     trial_first: int = 512
-    trial_spill_fraction: float = 1.0 / 8.0
+    trial_spill_fraction: float = 0.5
 
     def grown(self, factor: int = 2) -> "NeighbourCapacity":
         """Every capacity multiplied by ``factor`` except the dense block's width K: a list
@@ -250,12 +251,33 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     if t1 < t:
         # the leaves with more than T_1 trial neighbours, searched again with all T (their
         # first T_1 trials are the same, in the same order: the lists are those of one tier)
-        again = jnp.nonzero(long_trials, size=r_leaves, fill_value=n_leaves)[0].astype(jnp.int32)
+        # in batches that are skipped past the last such leaf, so that a roomy R_L costs
+        # nothing until it is used
+        batch = min(LEAVES_PER_BATCH, r_leaves)
+        n_batches = -(-r_leaves // batch)
+        again = jnp.nonzero(long_trials, size=n_batches * batch,
+                            fill_value=n_leaves)[0].astype(jnp.int32)
         redo = again < n_leaves
         safe = jnp.minimum(again, n_leaves - 1)
-        index2, count2, n_trial2 = jax.lax.map(
-            lambda a: one_leaf(a, t), (safe, table[safe], n_sources[safe]),
-            batch_size=min(LEAVES_PER_BATCH, r_leaves))
+        over = r_leaves <= jnp.arange(n_batches * batch)  # past R_L: reported, not used
+        redo = redo & ~over
+
+        def redo_batch(_, xs):
+            leaf, sources, n_src, live = xs
+
+            def run(_):
+                return jax.vmap(lambda *a: one_leaf(a, t))(leaf, sources, n_src)
+
+            def skip(_):
+                return (jnp.zeros((batch, s, k + k_spill), index.dtype),
+                        jnp.zeros((batch, s), count.dtype), jnp.zeros((batch,), n_trial.dtype))
+            return None, jax.lax.cond(any_in_batch(live), run, skip, None)
+
+        shaped = [a.reshape((n_batches, batch) + a.shape[1:])
+                  for a in (safe, table[safe], n_sources[safe], redo)]
+        _, (index2, count2, n_trial2) = jax.lax.scan(redo_batch, None, shaped)
+        index2, count2, n_trial2 = (a.reshape((n_batches * batch,) + a.shape[2:])
+                                    for a in (index2, count2, n_trial2))
         target = jnp.where(redo, again, n_leaves)  # unused rows of the second tier: dropped
         index = index.at[target].set(index2, mode="drop")
         count = count.at[target].set(count2, mode="drop")
