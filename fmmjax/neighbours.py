@@ -63,7 +63,8 @@ class NeighbourCapacity:
     The trial lists are two-tier as well: every leaf tests its particles against its first
     ``trial_first`` (T_1) trial neighbours, and only the leaves with more (at most
     ``trial_spill_fraction`` of them: the edge leaves, whose sources' h reach far) are
-    searched again with all T (N = 1e4 star: median 376 trial neighbours, the largest ~1500)."""
+    searched again with all T (the N = 1e4 star after 96 steps: 208 of 1024 leaves above 512
+    trial neighbours, the largest 2557)."""
 
     per_particle: int = 128
     trial_per_leaf: int = 1920
