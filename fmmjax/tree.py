@@ -266,14 +266,14 @@ def _median_levels(pos_pad, perm, valid, first: int, layout: TreeLayout):
     first_slots = layout.slots(first)
     node0 = slot // first_slots
     lists = []
-    for k in range(3):
+    for k in range(3 if first < layout.depth else 0):  # nothing to split: no sorts
         key = jnp.where(valid, coords[k][perm], big)
         # per node (contiguous), reals by (x_k, particle index), padding last
         # (unseeded: perm is the identity, so a stable sort of the key breaks ties by index)
         order = (jnp.lexsort((perm, key, node0)) if first > 0
                  else jnp.argsort(key, stable=True))
         lists.append(perm[order])
-    lists = jnp.stack(lists)                                  # (3, n_pad)
+    lists = jnp.stack(lists or [perm] * 3)                    # (3, n_pad)
 
     def level_step(lists, level):
         slots = jnp.right_shift(n_pad, level)
