@@ -179,6 +179,18 @@ class Tree(NamedTuple):
     needed: jax.Array | float = 0.0
 
 
+def _child_position(j, count, n_left, half, left, left_before):
+    """Where the entry at position j of its node (real particles first, then padding) goes
+    among the node's slots: a real particle sent ``left`` to rank ``left_before`` (the left
+    ones before it) of the left child's slots, any other real one to the right child after
+    the right ones before it; the first half - n_left padding slots fill the left child's
+    padding, the rest stay where they are (the right child's padding)."""
+    pad_rank = j - count
+    return jnp.where(j < count,
+                     jnp.where(left, left_before, half + j - left_before),
+                     jnp.where(pad_rank < half - n_left, n_left + pad_rank, j))
+
+
 def _split_level(perm, valid, positions, masses, level, layout: TreeLayout):
     """One level of splits for all 2^level nodes at once, on the flat slot arrays (the com
     split's build; the median split builds without sorting each level, :func:`_median_levels`).
@@ -232,11 +244,8 @@ def _split_level(perm, valid, positions, masses, level, layout: TreeLayout):
     # then its padding; right child likewise
     j = slot - node * slots
     c, n_left = count[node], n_left[node]
-    pad_rank = j - c
-    pos = jnp.where(j < c,
-                    jnp.where(j < n_left, j, half + j - n_left),
-                    jnp.where(pad_rank < half - n_left, n_left + pad_rank,
-                              half + (c - n_left) + pad_rank - (half - n_left)))
+    # sorted: the first n_left real particles go left
+    pos = _child_position(j, c, n_left, half, j < n_left, jnp.minimum(j, n_left))
     dest = node * slots + pos
     new_perm = jnp.zeros_like(perm).at[dest].set(perm[order], unique_indices=True)
     new_valid = jnp.zeros_like(valid).at[dest].set(valid[order], unique_indices=True)
@@ -265,15 +274,17 @@ def _median_levels(pos_pad, perm, valid, first: int, layout: TreeLayout):
     coords = [pos_pad[:, k] for k in range(3)]
     first_slots = layout.slots(first)
     node0 = slot // first_slots
+    if first == layout.depth:  # nothing split here: the given order
+        return perm, valid, jnp.zeros((0, max_nodes), int)
     lists = []
-    for k in range(3 if first < layout.depth else 0):  # nothing to split: no sorts
+    for k in range(3):
         key = jnp.where(valid, coords[k][perm], big)
         # per node (contiguous), reals by (x_k, particle index), padding last
         # (unseeded: perm is the identity, so a stable sort of the key breaks ties by index)
         order = (jnp.lexsort((perm, key, node0)) if first > 0
                  else jnp.argsort(key, stable=True))
         lists.append(perm[order])
-    lists = jnp.stack(lists or [perm] * 3)                    # (3, n_pad)
+    lists = jnp.stack(lists)                                  # (3, n_pad)
 
     def level_step(lists, level):
         slots = jnp.right_shift(n_pad, level)
@@ -301,18 +312,11 @@ def _median_levels(pos_pad, perm, valid, first: int, layout: TreeLayout):
             p = lists[k]
             left = goes_left[p]
             before = jnp.cumsum(left.astype(jnp.int32)) - left     # exclusive
-            left_before = before - before[node * slots]
-            pad_rank = j - c
-            pos = jnp.where(j < c,
-                            jnp.where(left, left_before, half + j - left_before),
-                            jnp.where(pad_rank < half - nl, nl + pad_rank,
-                                      half + (c - nl) + pad_rank - (half - nl)))
+            pos = _child_position(j, c, nl, half, left, before - before[node * slots])
             new.append(jnp.zeros_like(p).at[node * slots + pos].set(p, unique_indices=True))
         return jnp.stack(new), axis
 
     lists, axes = jax.lax.scan(level_step, lists, jnp.arange(first, layout.depth))
-    if first == layout.depth:  # nothing split here: the given order
-        return perm, valid, axes
     # a leaf's particles in the order of its parent's split axis (as a sort at that level)
     parent_axis = axes[-1][slot // (2 * layout.leaf_slots)]
     perm = jnp.take_along_axis(lists, parent_axis[None, :], axis=0)[0]
@@ -475,14 +479,14 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
 
     # every level with one traced body (level-invariant shapes): compile time does not grow
     # with the depth (the unrolled levels took 3.3 s of compile at N = 2000, 8 levels)
-    def split(carry, level):
-        perm, valid, axis, needed = _split_level(*carry, pos_pad, m_pad, level, layout)
-        return (perm, valid), (axis, needed)
-
     if layout.split == "median":
         perm, valid, axes = _median_levels(pos_pad, perm, valid, first, layout)
         needed = None
     else:
+        def split(carry, level):
+            perm, valid, axis, needed = _split_level(*carry, pos_pad, m_pad, level, layout)
+            return (perm, valid), (axis, needed)
+
         (perm, valid), (axes, needed) = jax.lax.scan(split, (perm, valid),
                                                      jnp.arange(first, layout.depth))
     # the seeded levels' split axes are unknown: -1
