@@ -258,31 +258,22 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
         n_batches = -(-r_leaves // batch)
         again = jnp.nonzero(long_trials, size=n_batches * batch,
                             fill_value=n_leaves)[0].astype(jnp.int32)
-        redo = again < n_leaves
         safe = jnp.minimum(again, n_leaves - 1)
-        over = r_leaves <= jnp.arange(n_batches * batch)  # past R_L: reported, not used
-        redo = redo & ~over
+        # the rows they replace; unused entries, and long leaves past R_L (reported through
+        # needed, never used), are dropped
+        target = jnp.where(jnp.arange(n_batches * batch) < r_leaves, again, n_leaves)
 
-        def redo_batch(_, xs):
-            leaf, sources, n_src, live = xs
+        def redo_batch(rows, xs):
+            leaf, sources, n_src, target = xs
 
-            def run(_):
-                return jax.vmap(lambda *a: one_leaf(a, t))(leaf, sources, n_src)
-
-            def skip(_):
-                return (jnp.zeros((batch, s, k + k_spill), index.dtype),
-                        jnp.zeros((batch, s), count.dtype), jnp.zeros((batch,), n_trial.dtype))
-            return None, jax.lax.cond(any_in_batch(live), run, skip, None)
+            def run(rows):
+                redone = jax.vmap(lambda *a: one_leaf(a, t))(leaf, sources, n_src)
+                return tuple(r.at[target].set(x, mode="drop") for r, x in zip(rows, redone))
+            return jax.lax.cond(any_in_batch(target < n_leaves), run, lambda r: r, rows), None
 
         shaped = [a.reshape((n_batches, batch) + a.shape[1:])
-                  for a in (safe, table[safe], n_sources[safe], redo)]
-        _, (index2, count2, n_trial2) = jax.lax.scan(redo_batch, None, shaped)
-        index2, count2, n_trial2 = (a.reshape((n_batches * batch,) + a.shape[2:])
-                                    for a in (index2, count2, n_trial2))
-        target = jnp.where(redo, again, n_leaves)  # unused rows of the second tier: dropped
-        index = index.at[target].set(index2, mode="drop")
-        count = count.at[target].set(count2, mode="drop")
-        n_trial = n_trial.at[target].set(n_trial2, mode="drop")
+                  for a in (safe, table[safe], n_sources[safe], target)]
+        (index, count, n_trial), _ = jax.lax.scan(redo_batch, (index, count, n_trial), shaped)
     index = index.reshape(n_leaves * s, k + k_spill)
     count = count.reshape(n_leaves * s)
     valid = jnp.arange(k)[None, :] < jnp.minimum(count, k)[:, None]
