@@ -131,6 +131,36 @@ class NeighbourDistances(NamedTuple):
     spill_m: jax.Array
 
 
+ROWS_PER_CHUNK = 1024  # target rows of one pass over the lists: (rows, K) temporaries in cache
+
+
+def _row_chunk(n_rows: int) -> int:
+    """Rows per chunk of a pass over (n_rows, K) lists: n_rows halved while above
+    ROWS_PER_CHUNK and even (slot counts are leaves x leaf size with a power-of-two leaf
+    count, so this divides them); n_rows itself when it cannot be halved."""
+    b = n_rows
+    while b > ROWS_PER_CHUNK and b % 2 == 0:
+        b //= 2
+    return b
+
+
+def _over_row_chunks(block, *per_row):
+    """``block(rows, *per_row)`` over the rows of the lists in chunks of :func:`_row_chunk`
+    rows (a ``lax.map``): per_row arrays (n, K) (indices, flags, cached distances), rows the
+    chunk's row numbers (B,); the outputs, each (B, ...) per chunk, concatenated to (n, ...).
+    The same arithmetic per entry as one pass over all rows; at N = 1e4 (K = 128) a pass's
+    (n, K) temporaries are 10 MB each, past the caches, where a chunk's are 1 MB
+    (ARCHITECTURE.md, "SPH passes in row chunks")."""
+    n = per_row[0].shape[0]
+    b = _row_chunk(n)
+    if b == n:
+        return block(jnp.arange(n), *per_row)
+    rows = jnp.arange(n).reshape(n // b, b)
+    out = jax.lax.map(lambda a: block(*a),
+                      (rows,) + tuple(a.reshape(n // b, b, *a.shape[1:]) for a in per_row))
+    return jax.tree.map(lambda o: o.reshape(n, *o.shape[2:]), out)
+
+
 def _row_sums(h, r, m_neighbours):
     """Per row: sum_j m_j w(q) and sum_j m_j (3 w + q w') with q = r / h (row's h)."""
     q = r / h[:, None]
@@ -142,7 +172,8 @@ def _density_sums(h, dist: NeighbourDistances, m_self):
     """Per slot: rho(h) = sum_j m_j W(r_ij, h_i) (self term m_i W(0, h_i) included) and its
     h-derivative sum_j m_j dW/dh with dW/dh = -(3 w + q w') / (pi h^4), from the cached
     neighbour distances and masses (both tiers; the spill rows' sums added to their slots)."""
-    w_sum, dw_sum = _row_sums(h, dist.r, dist.m)
+    w_sum, dw_sum = _over_row_chunks(lambda rows, r, mm: _row_sums(h[rows], r, mm), dist.r,
+                                     dist.m)
     w_spill, dw_spill = _row_sums(h[dist.spill_rows], dist.spill_r, dist.spill_m)
     w_sum = w_sum.at[dist.spill_rows].add(w_spill)
     dw_sum = dw_sum.at[dist.spill_rows].add(dw_spill)
@@ -154,13 +185,13 @@ def _density_sums(h, dist: NeighbourDistances, m_self):
 def neighbour_distances(x, m, lists: NeighbourList) -> NeighbourDistances:
     """The distances to each listed neighbour and its mass, 0 for unused entries, for both
     tiers of the lists: computed once per neighbour list, reused by every Newton iteration."""
-    def block(xi, idx, ok):
-        d = xi[:, None, :] - x[idx]
+    def block(rows, idx, ok):
+        d = x[rows][:, None, :] - x[idx]
         r = jnp.sqrt(jnp.sum(d * d, axis=-1))
         return jnp.where(ok, r, 0.0), jnp.where(ok, m[idx], 0.0)
 
-    r, mm = block(x, lists.index, lists.valid)
-    r_spill, m_spill = block(x[lists.spill_rows], lists.spill_index, lists.spill_valid)
+    r, mm = _over_row_chunks(block, lists.index, lists.valid)
+    r_spill, m_spill = block(lists.spill_rows, lists.spill_index, lists.spill_valid)
     return NeighbourDistances(r, mm, lists.spill_rows, r_spill, m_spill)
 
 
@@ -313,7 +344,7 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
         """(acc (B, 3), vsig (B,), dudt (B,) or None) of the rows ``rows`` (B,) from their
         entries (B, W)."""
         def mine(f):
-            return f[:, None] if rows is None else f[rows][:, None]
+            return f[rows][:, None]
         dxs = [mine(x[:, k]) - x[idx, k] for k in range(3)]
         r = jnp.sqrt(dxs[0] ** 2 + dxs[1] ** 2 + dxs[2] ** 2)
         live = ok & (r > 0)
@@ -357,7 +388,7 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
                                     * kern, 0.0), axis=1)
         return acc, vsig, heat + conduct
 
-    acc, vsig, dudt = block(None, lists.index, lists.valid)
+    acc, vsig, dudt = _over_row_chunks(block, lists.index, lists.valid)
     acc_spill, vsig_spill, dudt_spill = block(lists.spill_rows, lists.spill_index,
                                               lists.spill_valid)
     acc = acc.at[lists.spill_rows].add(acc_spill)
@@ -381,7 +412,7 @@ def velocity_gradients(x, v, a, m, slot_valid, rho, h, lists: NeighbourList):
 
     def block(rows, idx, ok):
         def mine(f):
-            return f[:, None] if rows is None else f[rows][:, None]
+            return f[rows][:, None]
         dxs = jnp.stack([x[idx, k] - mine(x[:, k]) for k in range(3)], -1)  # x_j - x_i
         r = jnp.sqrt(jnp.sum(dxs * dxs, axis=-1))
         live = ok & (r > 0)
@@ -395,7 +426,7 @@ def velocity_gradients(x, v, a, m, slot_valid, rho, h, lists: NeighbourList):
         return (jnp.einsum("bwc,bwe->bce", dv, gx), jnp.einsum("bwc,bwe->bce", da, gx),
                 jnp.einsum("bwc,bwe->bce", dxs, gx))
 
-    d_v, d_a, r_mat = block(None, lists.index, lists.valid)
+    d_v, d_a, r_mat = _over_row_chunks(block, lists.index, lists.valid)
     sv, sa, sr = block(lists.spill_rows, lists.spill_index, lists.spill_valid)
     d_v = d_v.at[lists.spill_rows].add(sv)
     d_a = d_a.at[lists.spill_rows].add(sa)
