@@ -195,6 +195,32 @@ def test_growth_exponents_of_known_power_laws():
     assert np.isnan(g0["P"]) and g0["P_T"] == 0.0
 
 
+def test_drift_series_thins_in_log_time_and_keeps_the_values():
+    """drift_series: at most ``points`` rows, t increasing and spaced evenly in log t, the
+    last row always, each row's d, |P| and energy error those of its diagnostics row."""
+    t = np.concatenate([[0.0], np.cumsum(np.full(5000, 0.5))])
+    d = 1e-6 * t**2
+    com = np.stack([d, np.zeros_like(t), np.zeros_like(t)], axis=1)
+    p = np.stack([np.zeros_like(t), 3e-7 * t, np.zeros_like(t)], axis=1)
+    e0 = -2.0
+    run = dict(t=t, com=com, momentum=p, e_kin=np.zeros_like(t), e_therm=np.zeros_like(t),
+               e_pot=e0 * (1 + 1e-6 * t), n=1000, walk="phantom", kernel="stepwise",
+               theta=0.5, seed=3)
+    rows = drift.drift_series(run, points=50)
+    assert 30 < len(rows) <= 50 and set(rows[0]) == set(drift.SERIES_COLUMNS)
+    ts = np.array([r["t"] for r in rows])
+    assert ts[0] == 0.5 and ts[-1] == t[-1] and np.all(np.diff(ts) > 0)
+    # log-spaced: the late rows are far apart, the early ones dense (every row at first)
+    assert ts[1] - ts[0] == 0.5 and ts[-1] - ts[-2] > 100
+    i = np.searchsorted(t, ts)
+    np.testing.assert_array_equal([r["d"] for r in rows], d[i])
+    np.testing.assert_allclose([r["P"] for r in rows], 3e-7 * t[i], rtol=1e-12)
+    np.testing.assert_allclose([r["dE"] for r in rows], 1e-6 * t[i], rtol=1e-9)
+    assert rows[0]["walk"] == "phantom" and rows[0]["n"] == 1000 and rows[0]["seed"] == 3
+    with pytest.raises(ValueError, match="points"):
+        drift.drift_series(run, points=1)
+
+
 def test_drift_group_runs_saves_and_reloads(tmp_path, phantom_batch):
     """run_group: phantom theta 0.5 drifts, theta 0 (direct sum) stays at round-off; the saved
     group is reloaded, not rerun."""

@@ -53,8 +53,9 @@ from ..validation import check_options, check_step_factors, check_t_end, check_t
 __all__ = ["RunGroup", "run_group", "load", "load_runs", "read_group", "group_runs",
            "group_dataset", "write_group", "stale_reason", "versions", "StaleRunFile",
            "RunFileError", "RunFileWarning", "UNITS", "FILE_FORMAT", "displacement",
-           "net_force", "run_summary", "growth_exponents", "list_census", "fit_power_law",
-           "random_walk_prediction", "synthetic_kicks", "SCENES"]
+           "net_force", "run_summary", "growth_exponents", "drift_series", "SERIES_COLUMNS",
+           "list_census", "fit_power_law", "random_walk_prediction", "synthetic_kicks",
+           "SCENES"]
 
 SCENES = {"neutron_star": scene_lib.neutron_star, "white_dwarf": scene_lib.white_dwarf,
           "rotating_star": scene_lib.rotating_star}
@@ -700,6 +701,38 @@ def growth_exponents(run: dict, late_fraction: float = 0.1) -> dict:
                   else (float("nan"), float("nan")))
         out.update({name: a, f"{name}_err": err, f"{name}_T": float(y[-1])})
     return out
+
+
+SERIES_COLUMNS = ("n", "walk", "kernel", "theta", "seed", "t", "d", "P", "dE")
+
+
+def drift_series(run: dict, points: int = 200) -> list[dict]:
+    """A run's growth curves thinned to at most ``points`` rows, for plots of long runs
+    without their files: the rows of the diagnostics nearest to ``points`` times spaced
+    evenly in log t over (0, T] (the last row always; repeats dropped), each a dict of
+    :data:`SERIES_COLUMNS` -- N, walk, kernel, theta, seed, t (u_time), the displacement d (km),
+    |P| (M_sun km / u_time) and |E - E(0)| / |E(0)|, as in :func:`growth_exponents`. Written by
+    ``python -m fmmjax drift`` as ``series.csv`` beside ``runs.csv``."""
+    if points < 2:
+        raise ValueError(f"points must be >= 2, got {points}")
+    t = np.asarray(run["t"], float)
+    e = (np.asarray(run["e_kin"]) + np.asarray(run["e_therm"]) + np.asarray(run["e_pot"])
+         + np.asarray(run.get("e_self", 0.0)))
+    d = displacement(run)
+    momentum = np.linalg.norm(np.asarray(run["momentum"]), axis=1)
+    de = np.abs(e - e[0]) / max(abs(float(e[0])), 1e-300)
+    if len(t) < 2 or t[-1] <= 0:
+        rows = np.arange(len(t))
+    else:
+        positive = np.flatnonzero(t > 0)
+        targets = np.geomspace(t[positive[0]], t[-1], points)
+        rows = np.unique(np.concatenate([
+            positive[np.clip(np.searchsorted(t[positive], targets), 0, len(positive) - 1)],
+            [len(t) - 1]]))
+    head = dict(n=int(run["n"]), walk=run["walk"], kernel=run["kernel"],
+                theta=float(run["theta"]), seed=int(run["seed"]))
+    return [dict(head, t=float(t[i]), d=float(d[i]), P=float(momentum[i]), dE=float(de[i]))
+            for i in rows]
 
 
 def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):

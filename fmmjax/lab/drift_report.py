@@ -19,8 +19,9 @@ group (fmmjax.lab.drift.group_dataset; read them back with fmmjax.drift.load), r
 ``<tag>.partial-<key>.npz`` if interrupted; a group whose file exists is loaded, not rerun,
 if it was written with the same configuration, fmmjax version and float type (otherwise the
 command stops, or with ``--on-mismatch recompute`` reruns it). ``runs.csv`` (one row per
-run), ``report.md`` and ``drift.png`` gather every group file in the folder, from this call
-and earlier ones.
+run), ``series.csv`` (each run's d, |P| and energy error at <= 200 times spaced in log t:
+``fmmjax.lab.drift.drift_series``), ``report.md`` and ``drift.png`` gather every group file
+in the folder, from this call and earlier ones.
 """
 from __future__ import annotations
 
@@ -37,9 +38,9 @@ from ..integrator import C_COUR, C_FORCE, ENERGY_EQUATIONS, VISCOSITIES
 from ..scenes import LATTICES, U_TIME_S
 from ..tree import SPLITS
 from .drift import (ON_MISMATCH, SCENES, RunFileError, RunGroup, StaleRunFile, displacement,
-                    fit_power_law, group_runs, growth_exponents, list_census, load, net_force,
-                    random_walk_prediction, read_group, run_group, run_summary, stale_reason,
-                    synthetic_kicks)
+                    drift_series, fit_power_law, group_runs, growth_exponents, list_census,
+                    load, net_force, random_walk_prediction, read_group, run_group,
+                    run_summary, stale_reason, synthetic_kicks)
 from .tables import markdown_table
 
 PAPER_T = 4.0e4  # the paper's run length in u_time (section 6)
@@ -697,6 +698,8 @@ def main(argv=None) -> int:
     rows = [run_summary(r) for ds in datasets for r in group_runs(ds)]
     if rows:
         _write_csv(out / "runs.csv", rows)
+        _write_csv(out / "series.csv", [row for ds in datasets for r in group_runs(ds)
+                                        for row in drift_series(r)])
     wall = time.perf_counter() - t0
     text = (f"{report}\n\nfloat64, JAX {jax.__version__} on {jax.devices()[0].platform}; "
             f"wall time of this command {wall:.0f} s (runs loaded from {out} count 0).\n")
