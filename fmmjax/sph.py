@@ -122,13 +122,15 @@ def entropy_energy(rho, params: SPHParams):
 class NeighbourDistances(NamedTuple):
     """The distances to each listed neighbour and its mass, 0 for unused entries, in the two
     tiers of a :class:`~fmmjax.neighbours.NeighbourList`: r, m (n_pad, K) and, for the spill
-    rows spill_rows (R,), spill_r, spill_m (R, K_x)."""
+    rows spill_rows (R,), spill_r, spill_m (R, K_x); spill_live (R,): the spill rows in use
+    (the used rows come first, :func:`~fmmjax.neighbours.neighbour_lists`)."""
 
     r: jax.Array
     m: jax.Array
     spill_rows: jax.Array
     spill_r: jax.Array
     spill_m: jax.Array
+    spill_live: jax.Array
 
 
 ROWS_PER_CHUNK = 1024  # target rows of one pass over the lists: (rows, K) temporaries in cache
@@ -161,6 +163,43 @@ def _over_row_chunks(block, *per_row):
     return jax.tree.map(lambda o: o.reshape(n, *o.shape[2:]), out)
 
 
+SPILL_BATCH = 64  # spill rows per batch of a pass over the spill tier
+
+
+def _over_spill_rows(block, rows, live, *per_row):
+    """``block(rows_b, *per_row_b)`` over the spill rows ``rows`` (R,) in batches of
+    SPILL_BATCH rows (a ``lax.scan``), per_row arrays (R, K_x); a batch with no ``live`` row
+    (R,) bool -- the unused rows after the used ones -- is skipped (``lax.cond`` on the
+    batch-wide predicate of :func:`fmmjax.solver.any_in_batch`) and gives zeros, which is what
+    its masked entries give. The spill tier is sized for a start's transient (R = n_pad / 8
+    rows of K_x = 192); a settled star fills a few of its rows (measured at N = 1e4: 0.15% of
+    its entries), so a pass over all of it cost about as much as the dense tier's density
+    sums. Outputs (R, ...)."""
+    from .solver import any_in_batch
+
+    r = rows.shape[0]
+    b = min(SPILL_BATCH, r)
+    n_batches = -(-r // b)
+    pad = n_batches * b - r
+
+    def batched(a):
+        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])
+        return a.reshape((n_batches, b) + a.shape[1:])
+
+    rows_b, live_b = batched(rows), batched(live)
+    per_row_b = tuple(batched(a) for a in per_row)
+    shapes = jax.eval_shape(block, rows_b[0], *(a[0] for a in per_row_b))
+
+    def one(carry, xs):
+        rows_i, live_i, *rest = xs
+        out = jax.lax.cond(any_in_batch(live_i), lambda: block(rows_i, *rest),
+                           lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
+        return carry, out
+
+    _, out = jax.lax.scan(one, None, (rows_b, live_b) + per_row_b)
+    return jax.tree.map(lambda o: o.reshape((n_batches * b,) + o.shape[2:])[:r], out)
+
+
 def _row_sums(h, r, m_neighbours):
     """Per row: sum_j m_j w(q) and sum_j m_j (3 w + q w') with q = r / h (row's h)."""
     q = r / h[:, None]
@@ -174,7 +213,9 @@ def _density_sums(h, dist: NeighbourDistances, m_self):
     neighbour distances and masses (both tiers; the spill rows' sums added to their slots)."""
     w_sum, dw_sum = _over_row_chunks(lambda rows, r, mm: _row_sums(h[rows], r, mm), dist.r,
                                      dist.m)
-    w_spill, dw_spill = _row_sums(h[dist.spill_rows], dist.spill_r, dist.spill_m)
+    w_spill, dw_spill = _over_spill_rows(lambda rows, r, mm: _row_sums(h[rows], r, mm),
+                                         dist.spill_rows, dist.spill_live, dist.spill_r,
+                                         dist.spill_m)
     w_sum = w_sum.at[dist.spill_rows].add(w_spill)
     dw_sum = dw_sum.at[dist.spill_rows].add(dw_spill)
     rho = (m_self + w_sum) / (jnp.pi * h**3)
@@ -191,8 +232,11 @@ def neighbour_distances(x, m, lists: NeighbourList) -> NeighbourDistances:
         return jnp.where(ok, r, 0.0), jnp.where(ok, m[idx], 0.0)
 
     r, mm = _over_row_chunks(block, lists.index, lists.valid)
-    r_spill, m_spill = block(lists.spill_rows, lists.spill_index, lists.spill_valid)
-    return NeighbourDistances(r, mm, lists.spill_rows, r_spill, m_spill)
+    live = jnp.any(lists.spill_valid, axis=1)
+    r_spill, m_spill = _over_spill_rows(block, lists.spill_rows, live, lists.spill_index,
+                                        lists.spill_valid)
+    return NeighbourDistances(r, mm, lists.spill_rows, r_spill, m_spill,
+                              jnp.any(lists.spill_valid, axis=1))
 
 
 class DensityResult(NamedTuple):
@@ -225,8 +269,10 @@ def softening_zeta(x, m, slot_valid, rho, h, lists: NeighbourList):
         dphidh = -(spline_potential_kernel(q) + q * spline_force_kernel(q)) / hh[:, None] ** 2
         return jnp.sum(jnp.where(mm > 0, mm * dphidh, 0.0), axis=1)
 
-    total = rows(h, dist.r, dist.m)
-    total = total.at[dist.spill_rows].add(rows(h[dist.spill_rows], dist.spill_r, dist.spill_m))
+    total = _over_row_chunks(lambda rr, r, mm: rows(h[rr], r, mm), dist.r, dist.m)
+    spill = _over_spill_rows(lambda rr, r, mm: rows(h[rr], r, mm), dist.spill_rows,
+                             dist.spill_live, dist.spill_r, dist.spill_m)
+    total = total.at[dist.spill_rows].add(spill)
     self_term = -spline_potential_kernel(jnp.zeros((), x.dtype)) / h**2  # phi~(0) = -7/5
     zeta = -h / (3.0 * rho) * (total + jnp.where(slot_valid, m, 0.0) * self_term)
     return jnp.where(slot_valid, zeta, 0.0)
@@ -389,8 +435,9 @@ def hydro_list_accelerations(x, v, m, slot_valid, rho, h, omega, lists: Neighbou
         return acc, vsig, heat + conduct
 
     acc, vsig, dudt = _over_row_chunks(block, lists.index, lists.valid)
-    acc_spill, vsig_spill, dudt_spill = block(lists.spill_rows, lists.spill_index,
-                                              lists.spill_valid)
+    acc_spill, vsig_spill, dudt_spill = _over_spill_rows(
+        block, lists.spill_rows, jnp.any(lists.spill_valid, axis=1), lists.spill_index,
+        lists.spill_valid)
     acc = acc.at[lists.spill_rows].add(acc_spill)
     vsig = jnp.maximum(vsig.at[lists.spill_rows].max(vsig_spill), c_all)
     if dudt is not None:
@@ -427,7 +474,8 @@ def velocity_gradients(x, v, a, m, slot_valid, rho, h, lists: NeighbourList):
                 jnp.einsum("bwc,bwe->bce", dxs, gx))
 
     d_v, d_a, r_mat = _over_row_chunks(block, lists.index, lists.valid)
-    sv, sa, sr = block(lists.spill_rows, lists.spill_index, lists.spill_valid)
+    sv, sa, sr = _over_spill_rows(block, lists.spill_rows, jnp.any(lists.spill_valid, axis=1),
+                                  lists.spill_index, lists.spill_valid)
     d_v = d_v.at[lists.spill_rows].add(sv)
     d_a = d_a.at[lists.spill_rows].add(sa)
     r_mat = r_mat.at[lists.spill_rows].add(sr)
