@@ -175,19 +175,10 @@ def _over_spill_rows(block, rows, live, *per_row):
     rows of K_x = 192); a settled star fills a few of its rows (measured at N = 1e4: 0.15% of
     its entries), so a pass over all of it cost about as much as the dense tier's density
     sums. Outputs (R, ...)."""
-    from .solver import any_in_batch
+    from .solver import _chunked, any_in_batch
 
     r = rows.shape[0]
-    b = min(SPILL_BATCH, r)
-    n_batches = -(-r // b)
-    pad = n_batches * b - r
-
-    def batched(a):
-        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])
-        return a.reshape((n_batches, b) + a.shape[1:])
-
-    rows_b, live_b = batched(rows), batched(live)
-    per_row_b = tuple(batched(a) for a in per_row)
+    rows_b, live_b, *per_row_b = _chunked((rows, live) + per_row, SPILL_BATCH)
     shapes = jax.eval_shape(block, rows_b[0], *(a[0] for a in per_row_b))
 
     def one(carry, xs):
@@ -196,8 +187,8 @@ def _over_spill_rows(block, rows, live, *per_row):
                            lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
         return carry, out
 
-    _, out = jax.lax.scan(one, None, (rows_b, live_b) + per_row_b)
-    return jax.tree.map(lambda o: o.reshape((n_batches * b,) + o.shape[2:])[:r], out)
+    _, out = jax.lax.scan(one, None, (rows_b, live_b, *per_row_b))
+    return jax.tree.map(lambda o: o.reshape((-1,) + o.shape[2:])[:r], out)
 
 
 def _row_sums(h, r, m_neighbours):
@@ -235,8 +226,7 @@ def neighbour_distances(x, m, lists: NeighbourList) -> NeighbourDistances:
     live = jnp.any(lists.spill_valid, axis=1)
     r_spill, m_spill = _over_spill_rows(block, lists.spill_rows, live, lists.spill_index,
                                         lists.spill_valid)
-    return NeighbourDistances(r, mm, lists.spill_rows, r_spill, m_spill,
-                              jnp.any(lists.spill_valid, axis=1))
+    return NeighbourDistances(r, mm, lists.spill_rows, r_spill, m_spill, live)
 
 
 class DensityResult(NamedTuple):

@@ -678,6 +678,18 @@ def run_summary(run: dict) -> dict:
     return row
 
 
+def _growth_series(run: dict):
+    """(t, dict of d, P, dE per row): the displacement |X_com(t) - X_com(0)| (km), |P(t)|
+    (M_sun km / u_time) and |E(t) - E(0)| / |E(0)| with E = e_kin + e_therm + e_pot + e_self
+    (0 in files without it), what :func:`growth_exponents` fits and :func:`drift_series`
+    thins."""
+    t = np.asarray(run["t"], float)
+    e = (np.asarray(run["e_kin"]) + np.asarray(run["e_therm"]) + np.asarray(run["e_pot"])
+         + np.asarray(run.get("e_self", 0.0)))
+    return t, dict(d=displacement(run), P=np.linalg.norm(np.asarray(run["momentum"]), axis=1),
+                   dE=np.abs(e - e[0]) / max(abs(float(e[0])), 1e-300))
+
+
 def growth_exponents(run: dict, late_fraction: float = 0.1) -> dict:
     """How the drift grows over a run's late window t >= late_fraction T (T the last t): the
     power-law exponent a (y ~ t^a, least squares in log-log, :func:`fit_power_law`, with its
@@ -687,11 +699,7 @@ def growth_exponents(run: dict, late_fraction: float = 0.1) -> dict:
     of the window are > 0), and the values at T: d_T, P_T, dE_T. A ballistic drift has a = 1
     for d, a random walk of independent kicks 3/2 (eq. 37) and 1/2 for P (eq. 38); round-off
     is a random walk of its own."""
-    t = np.asarray(run["t"], float)
-    e = (np.asarray(run["e_kin"]) + np.asarray(run["e_therm"]) + np.asarray(run["e_pot"])
-         + np.asarray(run.get("e_self", 0.0)))
-    series = dict(d=displacement(run), P=np.linalg.norm(np.asarray(run["momentum"]), axis=1),
-                  dE=np.abs(e - e[0]) / max(abs(float(e[0])), 1e-300))
+    t, series = _growth_series(run)
     t_from = late_fraction * float(t[-1])
     window = t >= t_from
     out = dict(t_from=t_from)
@@ -715,12 +723,7 @@ def drift_series(run: dict, points: int = 200) -> list[dict]:
     ``python -m fmmjax drift`` as ``series.csv`` beside ``runs.csv``."""
     if points < 2:
         raise ValueError(f"points must be >= 2, got {points}")
-    t = np.asarray(run["t"], float)
-    e = (np.asarray(run["e_kin"]) + np.asarray(run["e_therm"]) + np.asarray(run["e_pot"])
-         + np.asarray(run.get("e_self", 0.0)))
-    d = displacement(run)
-    momentum = np.linalg.norm(np.asarray(run["momentum"]), axis=1)
-    de = np.abs(e - e[0]) / max(abs(float(e[0])), 1e-300)
+    t, series = _growth_series(run)
     if len(t) < 2 or t[-1] <= 0:
         rows = np.arange(len(t))
     else:
@@ -731,7 +734,7 @@ def drift_series(run: dict, points: int = 200) -> list[dict]:
             [len(t) - 1]]))
     head = dict(n=int(run["n"]), walk=run["walk"], kernel=run["kernel"],
                 theta=float(run["theta"]), seed=int(run["seed"]))
-    return [dict(head, t=float(t[i]), d=float(d[i]), P=float(momentum[i]), dE=float(de[i]))
+    return [dict(head, t=float(t[i]), **{k: float(y[i]) for k, y in series.items()})
             for i in rows]
 
 

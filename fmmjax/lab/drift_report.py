@@ -695,11 +695,10 @@ def main(argv=None) -> int:
         return 2
     datasets = load(out)  # every group file in the folder, this call's and earlier ones
     report += folder_report(datasets, out)
-    rows = [run_summary(r) for ds in datasets for r in group_runs(ds)]
-    if rows:
-        _write_csv(out / "runs.csv", rows)
-        _write_csv(out / "series.csv", [row for ds in datasets for r in group_runs(ds)
-                                        for row in drift_series(r)])
+    runs = [r for ds in datasets for r in group_runs(ds)]
+    if runs:
+        _write_csv(out / "runs.csv", [run_summary(r) for r in runs])
+        _write_csv(out / "series.csv", [row for r in runs for row in drift_series(r)])
     wall = time.perf_counter() - t0
     text = (f"{report}\n\nfloat64, JAX {jax.__version__} on {jax.devices()[0].platform}; "
             f"wall time of this command {wall:.0f} s (runs loaded from {out} count 0).\n")
