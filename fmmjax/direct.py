@@ -37,9 +37,15 @@ def pair_interaction(dx, h_i=None, h_j=None):
 
 
 def pair_interaction_r2(r2, h_i=None, h_j=None):
-    """:func:`pair_interaction` from the squared separations r2 (...)."""
+    """:func:`pair_interaction` from the squared separations r2 (...).
+
+    1/r is sqrt(r^2) / r^2 (within an ulp of the correctly rounded value): XLA's CPU float64
+    ``rsqrt`` costs 4.6 ns per element against 1.5 ns for a square root and a division, and
+    the near field's tiles run 25% faster (ARCHITECTURE.md). Written so that XLA's simplifier
+    cannot fold the products of 1/r into pow(r^2, -1.5) (12 ns per element)."""
     nonzero = r2 > 0
-    inv_r = jnp.where(nonzero, jax.lax.rsqrt(jnp.where(nonzero, r2, 1.0)), 0.0)
+    r2_safe = jnp.where(nonzero, r2, 1.0)  # no inf * 0 in the gradient at r = 0
+    inv_r = jnp.where(nonzero, jnp.sqrt(r2_safe) / r2_safe, 0.0)
     if h_i is None:
         return inv_r * inv_r * inv_r, -inv_r
     r_true = r2 * inv_r

@@ -291,10 +291,12 @@ def _near_field_nodes(x, m, h, near, near_valid, start, count, block: int, chunk
         ta = jnp.einsum("pij,pjc->pic", g, rhs_b)
         pa = jnp.einsum("pij,pj->pi", phi, wb)
         acc_a = ta[:, :, :3] - ya * ta[:, :, 3:]
-        # receivers b: sum_i G_ij [m_i y_i, m_i] and sum_i phi_ij m_i
+        # receivers b: sum_i G_ij [m_i y_i, m_i] and sum_i phi_ij m_i, unrolled over the
+        # block's rows i: XLA's CPU dot contracting G's middle axis costs 3-5x the a side's
+        # (1.1 against 0.2 us per (10 x 40) tile, measured)
         rhs_a = jnp.concatenate([wa[:, :, None] * ya, wa[:, :, None]], axis=2)
-        tb = jnp.einsum("pij,pic->pjc", g, rhs_a)
-        pb = jnp.einsum("pij,pi->pj", phi, wa)
+        tb = sum(g[:, i, :, None] * rhs_a[:, i, None, :] for i in range(block))
+        pb = sum(phi[:, i, :] * wa[:, i, None] for i in range(block))
         acc_b = tb[:, :, :3] - yb * tb[:, :, 3:]
         rows_a = jnp.where(ok_a[:, :, None], jnp.concatenate([acc_a, pa[:, :, None]], 2), 0.0)
         rows_b = jnp.where(ok_b[:, :, None], jnp.concatenate([acc_b, pb[:, :, None]], 2), 0.0)
@@ -535,14 +537,14 @@ def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
         # particles (the median tree's 2- and 4-leaf nodes): a 4-leaf-wide tile for a 2-leaf
         # node is half padding
         # (measured, N = 1e4 star: 69% of the wide pairs; 14.6M -> 9.5M slot pairs). The
-        # pairs are partitioned by width (stably) so that each scan skips the other's chunks.
+        # pairs are packed by width into two lists (in list order, by a running count: an
+        # argsort of the list took 16-50 ms of the N = 1e4 near field) so that each scan skips
+        # the chunks past its last pair.
         wide, wide_valid = lists.near_wide, lists.near_wide_valid
         narrow = slots.count[wide[:, 1]] <= (WIDE_LEAVES // 2) * block
-        key = jnp.where(wide_valid, jnp.where(narrow, 0, 1), 2)
-        order = jnp.argsort(key, stable=True)
-        wide, key = wide[order], key[order]
-        for width, k in ((WIDE_LEAVES // 2, 0), (WIDE_LEAVES, 1)):
-            out = _near_field_nodes(*args[:3], wide, key == k, slots.start, slots.count,
+        for width, keep in ((WIDE_LEAVES // 2, narrow), (WIDE_LEAVES, ~narrow)):
+            packed, packed_valid, _ = compact(wide, wide_valid & keep, wide.shape[0])
+            out = _near_field_nodes(*args[:3], packed, packed_valid, slots.start, slots.count,
                                     block, max(1, near_chunk(block) // width),
                                     block_b=width * block, out=out)
         return out[:, :3], out[:, 3]
