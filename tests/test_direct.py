@@ -96,3 +96,21 @@ def test_gravity_gradient_in_masses_only():
     g2 = jax.grad(lambda mm: 0.5 * jnp.sum(mm * gravity(pos, mm, h, theta=0.0,
                                                          walk="mutual")[1]))(m)
     np.testing.assert_allclose(g2, g, rtol=1e-12)
+
+
+def test_pair_kernel_to_ulps_and_finite_gradient_at_contact():
+    """1/r is formed as sqrt(r^2) / r^2 (XLA's float64 rsqrt is 3x slower): within 2 ulp of
+    numpy's 1/r, and a masked r = 0 pair leaves the gradient finite (sqrt'(0) = inf must not
+    reach it)."""
+    from fmmjax.direct import pair_interaction_r2
+
+    r2 = jnp.asarray(np.concatenate([[0.0], RNG.uniform(1e-6, 1e6, 999)]))
+    g, phi = jax.jit(pair_interaction_r2)(r2)
+    r = np.sqrt(np.asarray(r2[1:]))
+    np.testing.assert_allclose(phi[1:], -1 / r, rtol=4.5e-16, atol=0)
+    np.testing.assert_allclose(g[1:], 1 / r**3, rtol=9e-16, atol=0)
+    assert g[0] == 0 and phi[0] == 0
+    w = jnp.where(r2 > 0, 1.0, 0.0)
+    for h in (None, jnp.full(r2.shape, 0.3)):
+        grad = jax.grad(lambda x: jnp.sum(w * sum(pair_interaction_r2(x, h, h))))(r2)
+        assert bool(jnp.all(jnp.isfinite(grad)))
