@@ -118,6 +118,13 @@ def test_gravity_rows_per_leaf_size():
         ("stepwise", None), ("stepwise", 16), ("symmetric", None), ("symmetric", 16)]
     assert sum(r["walk"] == "phantom" for r in rows) == 1
     assert sum(r["method"] == "pytreegrav" for r in rows) == 1
+    both = gravity._rows_for(["pytreegrav"], [0.5], [0.4, 0.5], [5], [], 128, 2, 1, have,
+                             tree_kernels=("monopole", "quadrupole"))
+    assert [(r["kernel"], r["theta"], r["family"]) for r in both] == [
+        ("monopole", 0.4, "pytreegrav"), ("monopole", 0.5, "pytreegrav"),
+        ("quadrupole", 0.4, "pytreegrav quadrupole"), ("quadrupole", 0.5, "pytreegrav quadrupole")]
+    assert len({gravity._row_tag("plummer", 100, r) for r in both}) == 4
+    assert all(r["family"] in gravity.FAMILY_STYLE for r in both)
     tags = [gravity._row_tag("plummer", 100, r) for r in mutual]
     assert len(set(tags)) == 4 and tags[1].endswith("_L16")
     row = dict(mutual[3], n=100, dist="plummer", status="ok", med_err=1e-4, p99_err=2e-4,

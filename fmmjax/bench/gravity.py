@@ -11,8 +11,9 @@ N particles with G = 1 (Phi_i = -sum_(j != i) m_j / r_ij, a_i = -grad_i Phi_i), 
 * ``fmmjax.gravity(walk="phantom", kernel="stepwise")`` at theta in {0.3, 0.5, 0.7};
 * ``fmmjax.gravity(walk="mutual")`` at theta in {0.3, 0.5, 0.7} with the stepwise kernel and the
   symmetric kernel of total order p = 2..6;
-* pytreegrav's ``Field`` (Barnes-Hut octree, monopole, accelerations and potentials in one walk,
-  zero softening, ``parallel=True``) at theta in {0.3, 0.5, 0.7, 1.0};
+* pytreegrav's ``Field`` (Barnes-Hut octree, monopole and quadrupole, ``--tree-kernels``,
+  accelerations and potentials in one walk, zero softening, ``parallel=True``) at theta in
+  {0.3, 0.5, 0.7, 1.0};
 * jaxFMM's flexible-tree FMM (``jaxfmm.flex.setup`` + ``jaxfmm.flex.compile_evaluator``) on
   rungs (p, theta) of the ladder that ``jaxfmm.plan`` descends. jaxFMM solves the Laplace problem
   u_i = sum_j q_j / (4 pi r_ij), E = -grad u; with q = m, Phi = -4 pi u and a = -4 pi E.
@@ -157,15 +158,15 @@ def _run_pytreegrav(spec, pos, m):
 
     def call():
         field = pytreegrav.Field(pos, m, softening=soft, G=1.0, theta=spec["theta"],
-                                 quadrupole=False, parallel=True)
+                                 quadrupole=spec["kernel"] == "quadrupole", parallel=True)
         out = field.evaluate(potential=True, accel=True)
         return out["accel"], out["potential"]
 
     t = timing.time_call(call, compile="first", repeats=spec["repeats"], block=timing.no_wait)
     acc, phi = (np.asarray(a, np.float64) for a in t.output)
     return dict(acc=acc, phi=phi, base_MiB=base, device="cpu (numba)",
-                note=f"pytreegrav {metadata.version('pytreegrav')}, Field.evaluate, monopole, "
-                     "group_size 8, fastmath", **_timing_fields(t))
+                note=f"pytreegrav {metadata.version('pytreegrav')}, Field.evaluate, "
+                     f"{spec['kernel']}, group_size 8, fastmath", **_timing_fields(t))
 
 
 def _run_jaxfmm(spec, pos, m):
@@ -300,9 +301,10 @@ def _run_row(spec, out_dir, tag, timeout):
 # --- the benchmark --------------------------------------------------------------------------
 
 def _rows_for(groups, thetas, tree_thetas, orders, rungs, n_max, repeats, direct_repeats,
-              have, leaf_sizes=(None,)):
+              have, leaf_sizes=(None,), tree_kernels=("monopole",)):
     """The row specs of one (N, distribution), without the scene paths; the mutual rows once
-    per leaf size in ``leaf_sizes`` (None: fmmjax.gravity's default)."""
+    per leaf size in ``leaf_sizes`` (None: fmmjax.gravity's default), the pytreegrav rows
+    once per kernel in ``tree_kernels`` (monopole, quadrupole)."""
     rows = []
     if "direct" in groups:
         rows.append(dict(method="direct", family="direct", label="fmmjax.direct_gravity",
@@ -322,13 +324,14 @@ def _rows_for(groups, thetas, tree_thetas, orders, rungs, n_max, repeats, direct
         if name not in groups:
             continue
         if name == "pytreegrav":
-            params = [(None, th) for th in tag_thetas]
-            walk, kernel = "Barnes-Hut octree", "monopole"
+            params = [(None, th, k) for k in tree_kernels for th in tag_thetas]
+            walk = "Barnes-Hut octree"
         else:
-            params = list(rungs)
-            walk, kernel = "flex FMM (plan ladder)", "spherical"
-        for order, th in params:
-            row = dict(method=name, family=name, label=name, walk=walk, kernel=kernel,
+            params = [(p, th, "spherical") for p, th in rungs]
+            walk = "flex FMM (plan ladder)"
+        for order, th, kernel in params:
+            family = name if kernel in ("monopole", "spherical") else f"{name} {kernel}"
+            row = dict(method=name, family=family, label=name, walk=walk, kernel=kernel,
                        order=order, theta=th, repeats=repeats, **extra)
             if not have[name]:
                 row["skip"] = f"{name} not installed (pip install {name})"
@@ -400,6 +403,7 @@ def _table(rows, n, dist, header):
 
 FAMILY_STYLE = {"fmmjax mutual symmetric": ("C0", "o"), "fmmjax mutual stepwise": ("C1", "s"),
                 "fmmjax phantom stepwise": ("C3", "D"), "pytreegrav": ("C2", "^"),
+                "pytreegrav quadrupole": ("C5", "<"),
                 "jaxfmm": ("C4", "v")}
 
 
@@ -450,7 +454,8 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
                       out_dir="bench_out/gravity", thetas=FMMJAX_THETAS, tree_thetas=TREE_THETAS,
                       orders=SYMMETRIC_ORDERS, jaxfmm_rungs=JAXFMM_RUNGS,
                       jaxfmm_nmax=JAXFMM_N_MAX, methods=METHOD_GROUPS, seed=0,
-                      direct_repeats=None, timeout=7200.0, leaf_sizes=(None,)) -> str:
+                      direct_repeats=None, timeout=7200.0, leaf_sizes=(None,),
+                      tree_kernels=("monopole", "quadrupole")) -> str:
     """Run every row of the benchmark (each in its own process) and return the markdown tables;
     also writes gravity.csv, gravity.md and gravity.png into ``out_dir``."""
     os.makedirs(out_dir, exist_ok=True)
@@ -469,7 +474,7 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
                 with np.load(exact) as ex:
                     cached = str(ex["pos_sha1"]) == sha
             rows = _rows_for(methods, thetas, tree_thetas, orders, jaxfmm_rungs, jaxfmm_nmax,
-                             repeats, direct_repeats, have, leaf_sizes)
+                             repeats, direct_repeats, have, leaf_sizes, tree_kernels)
             if not cached and "direct" not in methods:  # the reference, untimed
                 rows.insert(0, dict(method="direct", family="direct",
                                     label="fmmjax.direct_gravity", walk="direct",
@@ -559,6 +564,11 @@ def main(argv=None) -> int:
                         help="opening angles of the fmmjax rows")
     parser.add_argument("--tree-thetas", type=float, nargs="+", default=list(TREE_THETAS),
                         help="opening angles of the pytreegrav rows")
+    parser.add_argument("--tree-kernels", nargs="+", choices=["monopole", "quadrupole"],
+                        default=["monopole", "quadrupole"],
+                        help="pytreegrav's expansions, one row each per opening angle "
+                             "(default: both; its quadrupole is its fastest setting at "
+                             "p99 <= 1e-3 on Plummer N = 1e5)")
     parser.add_argument("--orders", type=int, nargs="+", default=list(SYMMETRIC_ORDERS),
                         help="orders of the symmetric-kernel rows")
     parser.add_argument("--jaxfmm-nmax", type=int, default=JAXFMM_N_MAX,
@@ -590,7 +600,8 @@ def main(argv=None) -> int:
                             jaxfmm_rungs=rungs, jaxfmm_nmax=args.jaxfmm_nmax,
                             methods=args.methods, seed=args.seed,
                             direct_repeats=args.direct_repeats, timeout=args.timeout,
-                            leaf_sizes=tuple(args.leaf_sizes or (None,))))
+                            leaf_sizes=tuple(args.leaf_sizes or (None,)),
+                            tree_kernels=tuple(args.tree_kernels)))
     return 0
 
 
