@@ -10,7 +10,7 @@
   worst-case            the worst asymmetric pair of section 4 by gradient ascent (a table)
   angular               torque residual and angular momentum of the walks, star at rest and rotating
   bench NAME            a benchmark table; NAME in gravity, stages, momentum, step, batch,
-                        derivatives
+                        derivatives, interleaved
 """
 from __future__ import annotations
 
@@ -22,7 +22,8 @@ COMMANDS = {"drift": "fmmjax.lab.drift_report", "pairs": "fmmjax.lab.pair_report
             "sedov": "fmmjax.lab.sedov", "factors": "fmmjax.lab.factors",
             "worst-case": "fmmjax.lab.worst_case", "angular": "fmmjax.lab.angular"}
 BENCHMARKS = {name: f"fmmjax.bench.{name}"
-              for name in ("gravity", "stages", "momentum", "step", "batch", "derivatives")}
+              for name in ("gravity", "stages", "momentum", "step", "batch", "derivatives",
+                           "interleaved")}
 
 
 def _usage(stream) -> int:

@@ -174,3 +174,33 @@ def test_momentum_table_reports_the_torque_leak():
             assert r["torque"] > 1e-9
         if r["walk"] == "mutual":
             assert r["momentum"] < 1e-15
+
+
+def test_interleaved_settings_round_robin_and_bad_specs_refused(tmp_path, capsys):
+    """bench interleaved: every setting once per round (after its warm-ups), its errors
+    against the exact sum; malformed settings answer with a usage error before any work; the
+    exact sum is cached in bench gravity's file and recomputed for other positions."""
+    from fmmjax.bench import interleaved
+
+    calls, order = {}, []
+    exact = np.array([[1.0, 0, 0], [0, 2.0, 0], [0, 0, -1.0]])
+    m = np.ones(3)
+    for name, scale in (("a", 1.0), ("b", 1.001)):
+        calls[name] = lambda name=name, scale=scale: (order.append(name), exact * scale)[1]
+    rows = interleaved.interleaved_table(calls, exact, m, rounds=3, warmups=2)
+    assert order == ["a", "a", "b", "b"] + ["a", "b"] * 3
+    assert [len(r["times"]) for r in rows] == [3, 3]
+    assert rows[0]["p99_err"] == 0 and abs(rows[1]["p99_err"] - 1e-3) < 1e-12
+    assert rows[0]["min_s"] <= rows[0]["run_s"]
+    for bad in (["--mutual", "16,5"], ["--mutual", "x,5,0.5"], ["--pytreegrav", "octupole,0.5"],
+                ["--mutual", "--pytreegrav"]):
+        with pytest.raises(SystemExit) as exit_:
+            interleaved.main(bad + ["--out", str(tmp_path)])
+        assert exit_.value.code == 2
+    assert list(tmp_path.iterdir()) == []
+    pos = np.random.default_rng(0).normal(size=(40, 3))
+    acc = interleaved.exact_reference(pos, np.ones(40), str(tmp_path), "cube", 0)
+    again = interleaved.exact_reference(pos, np.ones(40), str(tmp_path), "cube", 0)
+    other = interleaved.exact_reference(pos[::-1].copy(), np.ones(40), str(tmp_path), "cube", 0)
+    np.testing.assert_array_equal(acc, again)
+    np.testing.assert_allclose(other, acc[::-1], rtol=1e-12, atol=1e-14)

@@ -302,7 +302,8 @@ def test_power_laws_across_n_recover_the_exponents():
 
 @pytest.mark.parametrize("name, option", [("step", "--repeats"), ("gravity", "--dists"),
                                           ("stages", "--dist"), ("momentum", "--theta"),
-                                          ("batch", "--chunk"), ("derivatives", "--max-order")])
+                                          ("batch", "--chunk"), ("derivatives", "--max-order"),
+                                          ("interleaved", "--pytreegrav")])
 def test_bench_help_shows_the_benchmarks_own_options(name, option, capsys):
     with pytest.raises(SystemExit) as exit_:
         cli.main(["bench", name, "--help"])
