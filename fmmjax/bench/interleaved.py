@@ -100,7 +100,8 @@ def settings(mutual_specs, pytreegrav_specs, pos, m) -> dict:
         def call(kernel=kernel, theta=theta):
             field = pytreegrav.Field(pos, m, softening=np.zeros_like(m), G=1.0, theta=theta,
                                      quadrupole=kernel == "quadrupole", parallel=True)
-            return np.asarray(field.evaluate(potential=False, accel=True)["accel"])
+            # potentials too, as fmmjax.gravity always returns them (and as bench gravity)
+            return np.asarray(field.evaluate(potential=True, accel=True)["accel"])
         calls[f"pytreegrav {kernel}, theta {theta}"] = call
     return calls
 
