@@ -204,3 +204,13 @@ def test_interleaved_settings_round_robin_and_bad_specs_refused(tmp_path, capsys
     other = interleaved.exact_reference(pos[::-1].copy(), np.ones(40), str(tmp_path), "cube", 0)
     np.testing.assert_array_equal(acc, again)
     np.testing.assert_allclose(other, acc[::-1], rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("bad", [["--search-factor", "0.9"], ["--search-factor", "nan"],
+                                 ["--list-width", "0"]])
+def test_bench_step_refuses_a_bad_skin_before_any_work(bad):
+    from fmmjax.bench import step
+
+    with pytest.raises(SystemExit) as exit_:
+        step.main(["--n", "100"] + bad)
+    assert exit_.value.code == 2

@@ -19,6 +19,7 @@ steps are those of a settled state, most of them on kept lists). ``--energy`` an
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import resource
 
 import numpy as np
@@ -40,10 +41,13 @@ def _sized(run, cfg):
 
 
 def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repeats=3,
-               settle=0, energy="barotropic", viscosity="constant"):
+               settle=0, energy="barotropic", viscosity="constant", search_factor=None,
+               list_width=None):
     """Rows (stage, run s, compile s) of one SPH step of the neutron star of ``n`` particles,
     the lists sized first as :func:`fmmjax.simulate` would; with ``settle`` > 0 of the state
-    after that many steps (in chunks of CHUNK_STEPS)."""
+    after that many steps (in chunks of CHUNK_STEPS). ``search_factor`` (the lists' skin,
+    ``RunConfig.search_factor``) and ``list_width`` (the dense per-particle list width K,
+    ``NeighbourCapacity.per_particle``): None keeps the run's defaults."""
     import jax
     import jax.numpy as jnp
 
@@ -54,6 +58,11 @@ def step_table(n, *, walk="mutual", kernel="symmetric", order=3, theta=0.5, repe
     star = scenes.neutron_star(n)
     cfg = integrator.RunConfig(walk=walk, kernel=get_kernel(kernel, order), energy=energy,
                                viscosity=viscosity)
+    if search_factor is not None:
+        cfg = dataclasses.replace(cfg, search_factor=search_factor)
+    if list_width is not None:
+        cfg = dataclasses.replace(cfg, neighbour_capacity=dataclasses.replace(
+            cfg.neighbour_capacity, per_particle=list_width))
     x = jnp.asarray(star.positions)
     v = jnp.asarray(star.velocities)
     m = jnp.asarray(star.masses)
@@ -147,21 +156,34 @@ def main(argv=None):
                    help="equation of state / energy equation (default: barotropic)")
     p.add_argument("--viscosity", choices=["constant", "switch"], default="constant",
                    help="constant alpha or PHANTOM's switch (default: constant)")
+    p.add_argument("--search-factor", type=float, default=None,
+                   help="the SPH lists' search radius / h, their Verlet skin (default: the "
+                        "run's, 1.15)")
+    p.add_argument("--list-width", type=int, default=None,
+                   help="dense per-particle neighbour list width K (default: the run's, 128; "
+                        "a wider skin needs it wider, about as the cube of the factor)")
     a = p.parse_args(argv)  # first: --help and bad options answer before any work
     if a.settle < 0:
         p.error("--settle must be >= 0")
+    if a.search_factor is not None and not 1.0 < a.search_factor <= 3.0:
+        p.error("--search-factor must be in (1, 3]")
+    if a.list_width is not None and a.list_width < 1:
+        p.error("--list-width must be >= 1")
     import jax
 
     jax.config.update("jax_enable_x64", True)
     for n in a.n:
         rows = step_table(n, walk=a.walk, kernel=a.kernel, order=a.order, repeats=a.repeats,
-                          settle=a.settle, energy=a.energy, viscosity=a.viscosity)
+                          settle=a.settle, energy=a.energy, viscosity=a.viscosity,
+                          search_factor=a.search_factor, list_width=a.list_width)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         what = f", {a.walk} walk, {a.kernel} kernel"
         if a.settle:
             what += f", after {-(-a.settle // CHUNK_STEPS) * CHUNK_STEPS} steps"
         if (a.energy, a.viscosity) != ("barotropic", "constant"):
             what += f", {a.energy}, viscosity {a.viscosity}"
+        if a.search_factor is not None or a.list_width is not None:
+            what += f", search factor {a.search_factor or 'default'}, K {a.list_width or 'default'}"
         print_stage_table(f"neutron star N = {n}{what}; peak RSS so far {rss:.0f} MiB", rows)
     return 0
 
