@@ -150,17 +150,25 @@ def _run_fmmjax(spec, pos, m):
                 device_peak_MiB=_device_peak_mib(jax), note="", **_timing_fields(t))
 
 
-def _run_pytreegrav(spec, pos, m):
+def pytreegrav_field(pos, m, theta, kernel="monopole"):
+    """pytreegrav's accelerations (N, 3) and potentials (N,) in one ``Field`` walk: Barnes-Hut
+    octree, ``kernel`` monopole or quadrupole, zero softening, ``parallel=True``, G = 1 (the
+    potentials too, as ``fmmjax.gravity`` always returns them)."""
     import pytreegrav
 
+    field = pytreegrav.Field(pos, m, softening=np.zeros_like(m), G=1.0, theta=theta,
+                             quadrupole=kernel == "quadrupole", parallel=True)
+    out = field.evaluate(potential=True, accel=True)
+    return out["accel"], out["potential"]
+
+
+def _run_pytreegrav(spec, pos, m):
+    import pytreegrav  # noqa: F401  (not installed: this row reports it)
+
     base = _rss_mib()
-    soft = np.zeros_like(m)
 
     def call():
-        field = pytreegrav.Field(pos, m, softening=soft, G=1.0, theta=spec["theta"],
-                                 quadrupole=spec["kernel"] == "quadrupole", parallel=True)
-        out = field.evaluate(potential=True, accel=True)
-        return out["accel"], out["potential"]
+        return pytreegrav_field(pos, m, spec["theta"], spec["kernel"])
 
     t = timing.time_call(call, compile="first", repeats=spec["repeats"], block=timing.no_wait)
     acc, phi = (np.asarray(a, np.float64) for a in t.output)
@@ -450,6 +458,19 @@ def _sha1(*arrays):
     return h.hexdigest()
 
 
+def exact_cache(out_dir: str, dist: str, pos, m, seed: int) -> tuple:
+    """(path, sha1, cached) of the exact sum of this sample in ``out_dir``:
+    ``exact_<dist>_N<n>_seed<s>.npz``, keyed by the SHA-1 of the positions and masses; cached
+    is True when that file exists and was made from these very arrays."""
+    path = os.path.join(out_dir, f"exact_{dist}_N{len(m)}_seed{seed}.npz")
+    sha = _sha1(pos, m)
+    cached = False
+    if os.path.exists(path):
+        with np.load(path) as ex:
+            cached = str(ex["pos_sha1"]) == sha
+    return path, sha, cached
+
+
 def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeats=5,
                       out_dir="bench_out/gravity", thetas=FMMJAX_THETAS, tree_thetas=TREE_THETAS,
                       orders=SYMMETRIC_ORDERS, jaxfmm_rungs=JAXFMM_RUNGS,
@@ -467,12 +488,7 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
             pos, m = sample(dist, n, seed)
             scene = os.path.join(out_dir, f"scene_{dist}_N{n}_seed{seed}.npz")
             np.savez(scene, pos=pos, m=m)
-            exact = os.path.join(out_dir, f"exact_{dist}_N{n}_seed{seed}.npz")
-            sha = _sha1(pos, m)
-            cached = False
-            if os.path.exists(exact):
-                with np.load(exact) as ex:
-                    cached = str(ex["pos_sha1"]) == sha
+            exact, sha, cached = exact_cache(out_dir, dist, pos, m, seed)
             rows = _rows_for(methods, thetas, tree_thetas, orders, jaxfmm_rungs, jaxfmm_nmax,
                              repeats, direct_repeats, have, leaf_sizes, tree_kernels)
             if not cached and "direct" not in methods:  # the reference, untimed

@@ -66,14 +66,12 @@ def exact_reference(pos, m, out_dir: str, dist: str, seed: int):
     import jax.numpy as jnp
 
     from ..direct import direct_gravity
-    from .gravity import _sha1
+    from .gravity import exact_cache
 
-    path = os.path.join(out_dir, f"exact_{dist}_N{len(m)}_seed{seed}.npz")
-    sha = _sha1(pos, m)
-    if os.path.exists(path):
+    path, sha, cached = exact_cache(out_dir, dist, pos, m, seed)
+    if cached:
         with np.load(path) as ex:
-            if str(ex["pos_sha1"]) == sha:
-                return np.asarray(ex["acc"])
+            return np.asarray(ex["acc"])
     acc, phi = direct_gravity(jnp.asarray(pos), jnp.asarray(m))
     acc, phi = np.asarray(acc), np.asarray(phi)
     os.makedirs(out_dir, exist_ok=True)
@@ -83,25 +81,22 @@ def exact_reference(pos, m, out_dir: str, dist: str, seed: int):
 
 def settings(mutual_specs, pytreegrav_specs, pos, m) -> dict:
     """name -> callable returning accelerations (N, 3) as numpy, one per setting."""
-    import jax
-
     import fmmjax
+
+    from .gravity import pytreegrav_field
 
     calls = {}
     for leaf, order, theta in mutual_specs:
         def call(leaf=leaf, order=order, theta=theta):
             acc, _ = fmmjax.gravity(pos, m, theta=theta, walk="mutual", kernel="symmetric",
                                     order=order, leaf_size=leaf)
-            return np.asarray(jax.block_until_ready(acc))
+            return np.asarray(acc)  # waits for the result
         calls[f"fmmjax mutual, leaf {leaf}, p {order}, theta {theta}"] = call
+    if pytreegrav_specs:
+        import pytreegrav  # noqa: F401  (not installed: the error before any timing)
     for kernel, theta in pytreegrav_specs:
-        import pytreegrav
-
         def call(kernel=kernel, theta=theta):
-            field = pytreegrav.Field(pos, m, softening=np.zeros_like(m), G=1.0, theta=theta,
-                                     quadrupole=kernel == "quadrupole", parallel=True)
-            # potentials too, as fmmjax.gravity always returns them (and as bench gravity)
-            return np.asarray(field.evaluate(potential=True, accel=True)["accel"])
+            return np.asarray(pytreegrav_field(pos, m, theta, kernel)[0])
         calls[f"pytreegrav {kernel}, theta {theta}"] = call
     return calls
 
