@@ -59,7 +59,7 @@ __all__ = ["RunConfig", "State", "Derivs", "DIAGNOSTIC_NAMES", "derivatives", "i
            "unstarted_state", "batched_unstarted_state", "relax", "run_chunk", "run_config",
            "learned_config", "simulate", "simulate_batch", "batch_mesh", "batched_programs",
            "stack_scenes", "initial_energies", "LEARNED_RUN_CONFIGS", "BATCHED_PROGRAMS",
-           "ENERGY_EQUATIONS", "VISCOSITIES"]
+           "ENERGY_EQUATIONS", "VISCOSITIES", "step_factors"]
 
 DIAGNOSTIC_NAMES = ("t", "dt", "com", "com_velocity", "momentum", "angular_momentum",
                     "net_force", "net_force_gravity", "e_kin", "e_therm", "e_pot", "e_self",
@@ -85,8 +85,6 @@ class RunConfig:
     neighbour_capacity: NeighbourCapacity = DEFAULT_NEIGHBOUR_CAPACITY
     search_factor: float = 1.15  # SPH search radii / h: 0.15 is the neighbour lists' skin
     max_searches: int = 6        # neighbour searches allowed in one evaluation
-    c_cour: float = C_COUR
-    c_force: float = C_FORCE
     energy: str = "barotropic"   # or "adiabatic": PHANTOM's energy equation (ideal gas)
     viscosity: str = "constant"  # or "switch": PHANTOM's Cullen & Dehnen alpha per particle
     softening_grad_h: bool = False  # gravity's grad-h term of adaptive softening (PHANTOM's)
@@ -228,11 +226,21 @@ def derivatives(x, v, m, h, theta, params: sph.SPHParams, cfg: RunConfig,
                   neighbours if cfg.hydro else None, searches, dudt, alpha_loc)
 
 
-def _next_dt(d: Derivs, cfg: RunConfig):
+def step_factors(c_cour: float = C_COUR, c_force: float = C_FORCE, dtype=jnp.float64):
+    """The step factors as the traced (2,) array that :func:`run_chunk` and
+    :func:`initial_state` take: (c_cour of the Courant condition (39), c_force of the force
+    criterion). Traced, so a scan over them runs one compiled program."""
+    return jnp.asarray([c_cour, c_force], dtype)
+
+
+def _next_dt(d: Derivs, cfg: RunConfig, factors):
+    """The next global step: min(c_force min sqrt(h / |a|), c_cour min h / v_sig) (the
+    Courant term (39) with hydro only); ``factors`` = :func:`step_factors`."""
+    c_cour, c_force = factors[0], factors[1]
     amag = jnp.linalg.norm(d.acc, axis=1)
-    dt_force = cfg.c_force * jnp.min(jnp.sqrt(d.h / jnp.maximum(amag, 1e-300)))
+    dt_force = c_force * jnp.min(jnp.sqrt(d.h / jnp.maximum(amag, 1e-300)))
     if cfg.hydro:
-        return jnp.minimum(cfg.c_cour * jnp.min(d.h / d.vsig), dt_force)
+        return jnp.minimum(c_cour * jnp.min(d.h / d.vsig), dt_force)
     return dt_force
 
 
@@ -285,12 +293,14 @@ def _thermo_start(n: int, dtype, cfg: RunConfig, u, alpha_min=0.0):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def initial_state(x, v, m, h, theta, params, cfg: RunConfig, u=None):
+def initial_state(x, v, m, h, theta, params, cfg: RunConfig, u=None, factors=None):
     """Forces at t = 0 and the first step: (State, diagnostics of t = 0, Problems). ``u``
-    (N,): the internal energies of an adiabatic run."""
+    (N,): the internal energies of an adiabatic run; ``factors``: :func:`step_factors`
+    (default PHANTOM's C_COUR, C_FORCE)."""
+    factors = step_factors(dtype=x.dtype) if factors is None else factors
     u, _, alpha, _ = _thermo_start(x.shape[0], x.dtype, cfg, u, params.alpha_min)
     d = derivatives(x, v, m, h, theta, params, cfg, u=u, alpha=alpha)
-    dt = _next_dt(d, cfg)
+    dt = _next_dt(d, cfg, factors)
     t0 = jnp.zeros((), x.dtype)
     if alpha is not None:
         alpha = jnp.maximum(alpha, d.alpha_loc)
@@ -317,8 +327,8 @@ def unstarted_state(x, v, h, cfg: RunConfig, u=None, alpha_min=0.0) -> State:
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "steps"))
-def run_chunk(state: State, m, theta, params, damping, t_end, start=False, *, cfg: RunConfig,
-              steps: int):
+def run_chunk(state: State, m, theta, params, damping, t_end, start=False, factors=None, *,
+              cfg: RunConfig, steps: int):
     """``steps`` leapfrog steps in one ``lax.scan`` (a step past t_end has dt = 0, changes
     nothing and, outside ``vmap``, computes nothing: a ``lax.cond``). With ``start`` (traced)
     the first step is the start of the run instead: from :func:`unstarted_state`, the forces,
@@ -330,7 +340,10 @@ def run_chunk(state: State, m, theta, params, damping, t_end, start=False, *, cf
     switch's alpha is stepped before the evaluation from the last evaluation's alpha_loc
     (:func:`fmmjax.sph.switch_alpha_update`; at the start alpha = max(alpha, alpha_loc) after
     it, as PHANTOM's initial.F90), and alpha_loc uses the previous step's accelerations.
-    Returns (final State, per-step diagnostics (steps, ...), Problems of any active step)."""
+    ``factors`` (traced): the step factors (c_cour, c_force), :func:`step_factors` (default
+    PHANTOM's). Returns (final State, per-step diagnostics (steps, ...), Problems of any active
+    step)."""
+    factors = step_factors(dtype=state.t.dtype) if factors is None else factors
 
     def step(carry, i):
         st, bad = carry
@@ -355,7 +368,7 @@ def run_chunk(state: State, m, theta, params, damping, t_end, start=False, *, cf
             u_new = None if st.u is None else u_half + 0.5 * dt * d.dudt
             if alpha is not None:
                 alpha = jnp.where(starting, jnp.maximum(alpha, d.alpha_loc), alpha)
-            new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg), d.neighbours,
+            new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg, factors), d.neighbours,
                         u_new, d.dudt, alpha, d.alpha_loc)
             diag = _diagnostics(new.t, jnp.where(starting, new.dt, dt), new.x, new.v, m, d,
                                 params, cfg.hydro, u_new, cfg.gravity)
@@ -452,12 +465,13 @@ def learned_config(cfg: RunConfig, n: int) -> RunConfig:
 
 def run_config(*, hydro: bool, gravity: bool, walk: str = "mutual", kernel: str = "symmetric",
                order: int = 3, leaf_size: int = 10, mac: str = "source",
-               c_cour: float = C_COUR, c_force: float = C_FORCE, energy: str = "barotropic",
-               viscosity: str = "constant", softening_grad_h: bool = False,
+               energy: str = "barotropic", viscosity: str = "constant",
+               softening_grad_h: bool = False,
                split: str = "median", n: int | None = None, angular: bool = False
                ) -> RunConfig:
     """The starting :class:`RunConfig` of a run (default capacities for the walk; for
-    ``split="com"`` the com tree's default depth for ``n`` particles)."""
+    ``split="com"`` the com tree's default depth for ``n`` particles). The step factors are
+    not part of it: they are traced (:func:`step_factors`)."""
     depth = None
     if split == "com":
         if n is None:
@@ -465,7 +479,7 @@ def run_config(*, hydro: bool, gravity: bool, walk: str = "mutual", kernel: str 
         depth = gravity_layout(n, "phantom", leaf_size, "com").depth
     return RunConfig(hydro=hydro, gravity=gravity, walk=walk, kernel=get_kernel(kernel, order),
                      leaf_size=leaf_size, mac=mac, gravity_capacity=DEFAULT_CAPACITY[walk],
-                     c_cour=float(c_cour), c_force=float(c_force), energy=energy,
+                     energy=energy,
                      viscosity=viscosity, softening_grad_h=bool(softening_grad_h),
                      split=split, tree_depth=depth, angular=bool(angular))
 
@@ -768,8 +782,8 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
                     split=split, angular=angular), energy, viscosity)
     save_times, writers = _save_plan(save_times, dumps, t_end, [scene], "simulate")
     start_cfg = run_config(hydro=scene.hydro, gravity=scene.gravity, walk=walk, kernel=kernel,
-                           order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
-                           c_force=c_force, energy=energy, viscosity=viscosity,
+                           order=order, leaf_size=leaf_size, mac=mac,
+                           energy=energy, viscosity=viscosity,
                            softening_grad_h=softening_grad_h, split=split, n=scene.n,
                            angular=angular)
     u0 = initial_energies(scene, dtype) if energy == "adiabatic" else None
@@ -777,6 +791,7 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
     params = jax.tree.map(lambda p: jnp.asarray(p, dtype), scene.params)
     theta = jnp.asarray(theta, dtype)
     damping = jnp.asarray(scene.damping, dtype)
+    factors = step_factors(c_cour, c_force, dtype)
     x0 = jnp.asarray(scene.positions, dtype)
     v0 = jnp.asarray(scene.velocities, dtype)
     h0 = jnp.asarray(scene.h, dtype)
@@ -785,11 +800,11 @@ def simulate(scene: Scene, t_end: float, *, walk: str = "mutual", kernel: str = 
         lambda c: unstarted_state(x0, v0, h0, c, u0, params.alpha_min),
         lambda c, st, t_stop, start: run_chunk(st, m, theta, params, damping,
                                                jnp.asarray(t_stop, dtype), jnp.asarray(start),
-                                               cfg=c, steps=steps_per_chunk),
+                                               factors, cfg=c, steps=steps_per_chunk),
         batched=False, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
         on_problem=on_problem, save_times=save_times, writers=writers,
         identity=run_identity("simulate", start_cfg, theta,
-                              (x0, v0, m, h0, params, damping, u0), save_times))
+                              (x0, v0, m, h0, params, damping, u0, factors), save_times))
     return state, diags[0]
 
 
@@ -830,8 +845,9 @@ BATCHED_PROGRAMS = CapacityCache("vmapped chunk programs per (RunConfig, steps, 
 
 
 def batched_programs(cfg: RunConfig, steps: int, mesh=None):
-    """The jitted chunk program ``chunk(state, m, theta, params, damping, t_end, start)``:
-    :func:`run_chunk` vmapped over a leading batch axis of every argument but t_end and start
+    """The jitted chunk program ``chunk(state, m, theta, params, damping, t_end, start,
+    factors)``: :func:`run_chunk` vmapped over a leading batch axis of every argument but
+    t_end, start and the step factors (one pair for the batch)
     (the first chunk starts from :func:`batched_unstarted_state`); with a mesh, each device runs
     the vmapped program on its slice (``jax.shard_map``): the members never communicate, so the
     split changes nothing but where they run. Built once per (cfg, steps, mesh) and kept in
@@ -846,20 +862,21 @@ def batched_programs(cfg: RunConfig, steps: int, mesh=None):
 
 def _build_batched_programs(cfg: RunConfig, steps: int, mesh):
 
-    def chunk(state, m, theta, params, damping, t_end, start):
+    def chunk(state, m, theta, params, damping, t_end, start, factors):
         member = functools.partial(run_chunk, cfg=cfg, steps=steps)
         if state.x.shape[0] == 1:  # one member (per device): the single run's program
             first = lambda tree: jax.tree.map(lambda a: a[0], tree)  # noqa: E731
-            out = member(*first((state, m, theta, params, damping)), t_end, start)
+            out = member(*first((state, m, theta, params, damping)), t_end, start, factors)
             return jax.tree.map(lambda a: a[None], out)
         # the axis name makes the gravity scans skip empty chunks for the whole batch
         # (solver.any_in_batch): with per-member predicates every chunk was computed
-        return jax.vmap(member, in_axes=(0, 0, 0, 0, 0, None, None), axis_name=BATCH_AXIS)(
-            state, m, theta, params, damping, t_end, start)
+        return jax.vmap(member, in_axes=(0, 0, 0, 0, 0, None, None, None),
+                        axis_name=BATCH_AXIS)(state, m, theta, params, damping, t_end, start,
+                                              factors)
 
     if mesh is not None and mesh.size > 1:
         spec, whole = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
-        chunk = jax.shard_map(chunk, mesh=mesh, in_specs=(spec,) * 5 + (whole, whole),
+        chunk = jax.shard_map(chunk, mesh=mesh, in_specs=(spec,) * 5 + (whole,) * 3,
                               out_specs=spec, check_vma=False)
     return jax.jit(chunk)
 
@@ -921,14 +938,15 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
     u0 = (jnp.stack([initial_energies(s, dtype) for s in members]) if energy == "adiabatic"
           else None)
     theta_arr = jnp.asarray(thetas, dtype)
+    factors = step_factors(c_cour, c_force, dtype)
     sharded = mesh is not None and mesh.size > 1
     if sharded:
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
         x0, v0, m, h0, params, damping, theta_arr, u0 = jax.device_put(
             (x0, v0, m, h0, params, damping, theta_arr, u0), sharding)
     start_cfg = run_config(hydro=first.hydro, gravity=first.gravity, walk=walk, kernel=kernel,
-                           order=order, leaf_size=leaf_size, mac=mac, c_cour=c_cour,
-                           c_force=c_force, energy=energy, viscosity=viscosity,
+                           order=order, leaf_size=leaf_size, mac=mac,
+                           energy=energy, viscosity=viscosity,
                            softening_grad_h=softening_grad_h, split=split, n=first.n,
                            angular=angular)
 
@@ -945,12 +963,13 @@ def simulate_batch(scenes, t_end: float, *, theta=0.5, walk: str = "mutual",
         "simulate_batch", f"batch of {b} x {first.name}", first.n, b, start_cfg, t_end,
         start_state,
         lambda c, st, t_stop, start: batched_programs(c, steps_per_chunk, mesh)(
-            st, m, theta_arr, params, damping, jnp.asarray(t_stop, dtype), jnp.asarray(start)),
+            st, m, theta_arr, params, damping, jnp.asarray(t_stop, dtype), jnp.asarray(start),
+            factors),
         batched=True, checkpoint=checkpoint, progress=progress, max_chunks=max_chunks,
         on_problem=on_problem, check_state=check_state, save_times=save_times, writers=writers,
         identity=run_identity("simulate_batch", start_cfg, thetas[:b],
                               (x0[:b], v0[:b], m[:b], h0[:b], params, damping[:b],
-                               None if u0 is None else u0[:b]), save_times))
+                               None if u0 is None else u0[:b], factors), save_times))
     state = jax.tree.map(lambda a: a[:b], state)
     return state, diags
 

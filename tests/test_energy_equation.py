@@ -262,10 +262,12 @@ def test_softening_grad_h_makes_the_star_conserve_energy_at_second_order():
     an adiabatic star (theta = 0: no tree error) falls ~3x for half the step (measured N = 300:
     -7.1e-4 -> -2.5e-4), where without it the error stays at +0.8% for any step (+0.79%,
     +0.84%). The runs take every choice of fmmjax.PHANTOM but theta (PHANTOM's walk on its com
-    tree at theta = 0 is the direct sum), so the preset's test below reuses the first program."""
+    tree at theta = 0 is the direct sum), so the preset's test below reuses their program; the
+    step factors are traced, so the two runs are one compiled program."""
     from fmmjax import integrator, scenes
     star = scenes.neutron_star(300)
     errors = []
+    programs = integrator.run_chunk._cache_size()
     for c in (0.3, 0.15):
         _, d = integrator.simulate(star, 20.0, **{**fmmjax.PHANTOM, "theta": 0.0, "c_cour": c,
                                                   "c_force": c * 0.25 / 0.3},
@@ -275,6 +277,7 @@ def test_softening_grad_h_makes_the_star_conserve_energy_at_second_order():
         assert np.max(np.linalg.norm(d["momentum"], axis=1)) < 1e-15
     assert errors[0] < 3e-3
     assert errors[1] < 0.5 * errors[0]
+    assert integrator.run_chunk._cache_size() == programs + 1
 
 
 @pytest.mark.slow

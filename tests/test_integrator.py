@@ -277,7 +277,8 @@ def test_a_chunk_that_breaks_or_stalls_raises(monkeypatch, failure):
 
     star = scenes.neutron_star(50)
 
-    def fake_chunk(state, m, theta, params, damping, t_end, start=False, *, cfg, steps):
+    def fake_chunk(state, m, theta, params, damping, t_end, start=False, factors=None, *, cfg,
+                   steps):
         # the first chunk starts the run and advances; the next one fails
         state = state._replace(dt=jnp.ones(()))
         if bool(start):

@@ -78,9 +78,11 @@ def test_new_theta_values_do_not_recompile(phantom_batch):
     state, _ = integrator.simulate_batch(stars, 2.0, theta=[0.45, 0.35], walk="phantom",
                                          kernel="stepwise", steps_per_chunk=STEPS,
                                          progress=False, save_times=[1.0],
-                                         dumps=[writer(0), writer(1)])
+                                         dumps=[writer(0), writer(1)], c_cour=0.2,
+                                         c_force=0.2)
     assert len(integrator.BATCHED_PROGRAMS) == before
-    # not compiled again: theta, t_end and the save times (the chunk's stop time) are traced
+    # not compiled again: theta, t_end, the save times (the chunk's stop time) and the step
+    # factors are traced
     assert [program._cache_size() for program in _batch_programs()] == sizes
     for member in range(2):
         assert [(i, t) for i, t, _ in saved[member]] == [(0, 1.0), (1, 2.0)]

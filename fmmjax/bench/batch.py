@@ -52,10 +52,12 @@ def _chunk_timing(scenes, walk, kernel, theta, steps, repeats):
     damping = jnp.zeros((b,))
     t_end = jnp.asarray(1e9)
     start = jnp.asarray(False)
+    factors = integrator.step_factors()
     state, _, _ = chunk(integrator.batched_unstarted_state(x, v, h, cfg), m, th, params,
-                        damping, t_end, jnp.asarray(True))
+                        damping, t_end, jnp.asarray(True), factors)
     jax.clear_caches()  # a true compile, not a hit of the program simulate_batch just ran
-    t = time_call(chunk, state, m, th, params, damping, t_end, start, repeats=repeats)
+    t = time_call(chunk, state, m, th, params, damping, t_end, start, factors,
+                  repeats=repeats)
     return t.compile_s, t.run_s / steps
 
 

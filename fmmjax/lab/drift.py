@@ -583,8 +583,9 @@ def run_group(group: RunGroup, out_dir, *, steps_per_chunk: int = 64, progress: 
                               **options)
     wall = time.perf_counter() - t0
     scene = scenes[0]
+    config_options = {k: v for k, v in options.items() if k not in ("c_cour", "c_force")}
     final = learned_config(run_config(hydro=scene.hydro, gravity=scene.gravity, n=scene.n,
-                                      **options), scene.n)
+                                      **config_options), scene.n)
     ds = group_dataset(group, diags, scenes, wall, dtype=dtype, steps_per_chunk=steps_per_chunk,
                        devices=1 if mesh is None else mesh.size, final_config=final,
                        redos=redos)
