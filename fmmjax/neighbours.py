@@ -20,9 +20,10 @@ can be that close. They are turned receiver-major (a table of source leaves per 
 directions of every pair), and each receiver leaf tests its particles against the candidate
 slots of its source leaves, in batches of leaves (``lax.map``) so the candidate blocks never
 exceed a fixed memory. Each particle's hits are compacted into its row of K entries, and the
-hits past K of the few longer lists into spill rows (:class:`NeighbourCapacity`). The trial
-lists are two-tier too: a leaf is first tested against its first T_1 trial neighbours, and only
-the leaves that have more are searched again with all T (the same lists, bitwise).
+hits past K of the few longer lists into spill rows (:class:`NeighbourCapacity`). The search
+is two-tier too: every leaf is first searched with its first C_1 source leaves, its first T_1
+trial neighbours and K neighbours per particle, and only the leaves that have more of any (the
+edge leaves) are searched again with all C, T and K + K_x (the same lists, bitwise).
 
 Everything is in the tree's slot order (rows and entries are slot indices; padding slots have
 empty rows). Capacities are static (:class:`NeighbourCapacity`); what each list needed is
@@ -45,6 +46,7 @@ __all__ = ["NeighbourCapacity", "NeighbourList", "neighbour_lists", "lists_on_tr
            "DEFAULT_NEIGHBOUR_CAPACITY", "LEAVES_PER_BATCH"]
 
 LEAVES_PER_BATCH = 256  # receiver leaves tested at once (bounds the candidate blocks' memory)
+REDO_BATCH = 32  # leaves searched again at once (a batch computes all its leaves, used or not)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,11 +62,15 @@ class NeighbourCapacity:
     ``trial_per_leaf``: trial neighbours per leaf (T); ``leaves_per_leaf``: source leaves per
     receiver leaf (both directions, the leaf itself included); ``walk``: the leaf-pair walk's
     :class:`~fmmjax.walks.WalkCapacity` (its near list holds the unordered leaf pairs).
-    The trial lists are two-tier as well: every leaf tests its particles against its first
-    ``trial_first`` (T_1) trial neighbours, and only the leaves with more (at most
-    ``trial_spill_fraction`` of them: the edge leaves, whose sources' h reach far) are
-    searched again with all T (the N = 1e4 star after 96 steps: 208 of 1024 leaves above 512
-    trial neighbours, the largest 2557)."""
+    The search is two-tier as well: every leaf is searched with its first ``sources_first``
+    (C_1) source leaves and ``trial_first`` (T_1) trial neighbours, keeping K neighbours per
+    particle, and only the leaves with more of any (at most ``trial_spill_fraction`` of them:
+    the edge leaves, whose sources' h reach far) are searched again with all C, the first
+    ``trial_second`` (T_2) trial neighbours and K + K_x, and the few with more than T_2 (at
+    most ``trial_third_fraction`` of the leaves) a third time with all T: a leaf's cost grows
+    with the trial list it is searched with (the N = 1e4 star after 96 steps: median 110 source
+    leaves per leaf, the largest 362; median 399 trial neighbours, 208 of 1024 leaves above
+    512, 17 above 1024, the largest 2559)."""
 
     per_particle: int = 128
     trial_per_leaf: int = 1920
@@ -74,6 +80,9 @@ class NeighbourCapacity:
     spill_fraction: float = 1.0 / 8.0
     trial_first: int = 512
     trial_spill_fraction: float = 0.5
+    sources_first: int = 160
+    trial_second: int = 1024
+    trial_third_fraction: float = 1.0 / 16.0
 
     def grown(self, factor: int = 2) -> "NeighbourCapacity":
         """Every capacity multiplied by ``factor`` except the dense block's width K: a list
@@ -86,20 +95,23 @@ class NeighbourCapacity:
         the spill tier (K_x, R) if ``spill``; K never (see :meth:`grown`)."""
         t, c, walk = self.trial_per_leaf, self.leaves_per_leaf, self.walk
         kx, frac, leaf_frac = self.spill_per_row, self.spill_fraction, self.trial_spill_fraction
+        third_frac = self.trial_third_fraction
         if search:
             t, c, walk = t * factor, c * factor, walk.grown(factor)
             leaf_frac = min(1.0, leaf_frac * factor)
+            third_frac = min(1.0, third_frac * factor)
         if spill:
             kx, frac = kx * factor, min(1.0, frac * factor)
         return dataclasses.replace(self, trial_per_leaf=t, leaves_per_leaf=c, walk=walk,
                                    spill_per_row=kx, spill_fraction=frac,
-                                   trial_spill_fraction=leaf_frac)
+                                   trial_spill_fraction=leaf_frac,
+                                   trial_third_fraction=third_frac)
 
     def grown_to(self, needed, margin: float = 1.25) -> "NeighbourCapacity":
         """The capacities that overflowed grown to ``margin`` times what was requested, from
         ``needed`` (8,): the walk's (far, near, candidates), source leaves per leaf, trial
-        neighbours per leaf, leaves with more than T_1 of them, neighbours per particle (of
-        K + K_x), spill rows. A truncated list hides what the lists after it would need, so a
+        neighbours per leaf, leaves searched again (more than C_1 sources, T_1 trials or K
+        neighbours of a particle), neighbours per particle (of K + K_x), spill rows. A truncated list hides what the lists after it would need, so a
         retry may overflow again."""
         def grow(cap, ratio):
             ratio = float(ratio)
@@ -114,6 +126,7 @@ class NeighbourCapacity:
             leaves_per_leaf=grow(self.leaves_per_leaf, needed[3]),
             walk=self.walk.grown_to(needed[:3], margin),
             trial_spill_fraction=grow_fraction(self.trial_spill_fraction, needed[5]),
+            trial_third_fraction=grow_fraction(self.trial_third_fraction, needed[5]),
             spill_per_row=grow(total, needed[6]) - self.per_particle,
             spill_fraction=grow_fraction(self.spill_fraction, needed[7]))
 
@@ -131,13 +144,31 @@ class NeighbourCapacity:
 
     def trial_tiers(self, layout: TreeLayout) -> tuple[int, int]:
         """(T_1, R_L) for a tree of this layout: the first tier's trial neighbours per leaf
-        (at most T) and the leaves searched again with all T (1 <= R_L <= 2^D). T_1 = T
-        means one tier."""
+        (at most T) and the leaves searched again with all C, T and K + K_x
+        (1 <= R_L <= 2^D)."""
         n_leaves = layout.nodes(layout.depth)
         t = self.sizes(layout)[1]
         return (min(self.trial_first, t),
                 max(1, min(n_leaves, -(-int(self.trial_spill_fraction * n_leaves * 1024)
                                        // 1024))))
+
+    def redo_tiers(self, layout: TreeLayout) -> tuple[tuple[int, int], ...]:
+        """The tiers that search leaves again, (T_i, R_i) each for a tree of this layout:
+        (T_2, R_L), then (T, R_3) when T_2 < T; R_3 = ceil(trial_third_fraction 2^D)."""
+        n_leaves = layout.nodes(layout.depth)
+        t = self.sizes(layout)[1]
+        _, r_leaves = self.trial_tiers(layout)
+        t2 = min(self.trial_second, t)
+        tiers = [(t2, r_leaves)]
+        if t2 < t:
+            tiers.append((t, max(1, min(n_leaves, -(-int(self.trial_third_fraction * n_leaves
+                                                          * 1024) // 1024)))))
+        return tuple(tiers)
+
+    def first_sources(self, layout: TreeLayout) -> int:
+        """C_1 for a tree of this layout: the first tier's source leaves per leaf (at most
+        C)."""
+        return min(self.sources_first, self.sizes(layout)[2])
 
 
 DEFAULT_NEIGHBOUR_CAPACITY = NeighbourCapacity()
@@ -151,8 +182,9 @@ class NeighbourList(NamedTuple):
     slots whose lists are longer than K (unused spill rows: slot 0 with nothing valid);
     spill_index, spill_valid: (R, K_x) their neighbours K+1..K+K_x; count: (n_pad,) int32 real
     neighbours of each slot (0 for padding); needed: (8,) requested / capacity (walk far,
-    near, candidates; leaves per leaf; trial neighbours per leaf; leaves with more than T_1
-    trial neighbours; neighbours per particle of K + K_x; spill rows); overflow: bool."""
+    near, candidates; leaves per leaf; trial neighbours per leaf; leaves searched again (more
+    than C_1 sources, T_1 trials or K neighbours of a particle); neighbours per particle of
+    K + K_x; spill rows); overflow: bool."""
 
     index: jax.Array
     valid: jax.Array
@@ -221,12 +253,17 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     com, size, hmax = tree.com[depth], tree.size[depth], tree.hmax[depth]
 
     t1, r_leaves = capacity.trial_tiers(layout)
+    c1 = capacity.first_sources(layout)
 
-    def one_leaf(args, t):
+    def one_leaf(args, c_used, t, k_out):
+        """The lists of one leaf's particles from its first ``c_used`` source leaves and
+        ``t`` trial neighbours, ``k_out`` per particle: (S, k_out) entries, (S,) counts (all
+        hits among those trials), the trial count (among those sources)."""
         leaf, sources, n_sources = args
+        sources = sources[:c_used]
         own = leaf * s + jnp.arange(s)                                   # (S,)
-        cand = (sources[:, None] * s + jnp.arange(s)[None, :]).reshape(-1)  # (C S,)
-        cand_ok = jnp.repeat(jnp.arange(c) < n_sources, s) & valid_slots[cand]
+        cand = (sources[:, None] * s + jnp.arange(s)[None, :]).reshape(-1)  # (c_used S,)
+        cand_ok = jnp.repeat(jnp.arange(c_used) < n_sources, s) & valid_slots[cand]
         # trial neighbours of the leaf
         d = x_slots[cand] - com[leaf]
         reach_leaf = size[leaf] + r_kern * jnp.maximum(hmax[leaf], hs_slots[cand])
@@ -240,40 +277,53 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
         reach = r_kern * jnp.maximum(hs_slots[own][:, None], hs_slots[trial][None, :])
         hit = (trial_ok[None, :] & valid_slots[own][:, None] & (r2 < reach * reach)
                & (trial[None, :] != own[:, None]))
-        index, count = _first_hits(hit, trial[None, :], k + k_spill, own[:, None])
+        index, count = _first_hits(hit, trial[None, :], k_out, own[:, None])
         return index, count, n_trial
 
     leaves = jnp.arange(n_leaves, dtype=jnp.int32)
     n_sources = jnp.minimum(leaf_counts, c)
-    index, count, n_trial = jax.lax.map(lambda a: one_leaf(a, t1), (leaves, table, n_sources),
+    # first tier: C_1 sources, T_1 trials
+    index, count, n_trial = jax.lax.map(lambda a: one_leaf(a, c1, t1, k + k_spill),
+                                        (leaves, table, n_sources),
                                         batch_size=min(LEAVES_PER_BATCH, n_leaves))
-    long_trials = n_trial > t1
-    n_long = jnp.sum(long_trials)
-    if t1 < t:
-        # the leaves with more than T_1 trial neighbours, searched again with all T (their
-        # first T_1 trials are the same, in the same order: the lists are those of one tier)
-        # in batches that are skipped past the last such leaf, so that a roomy R_L costs
-        # nothing until it is used
-        batch = min(LEAVES_PER_BATCH, r_leaves)
-        n_batches = -(-r_leaves // batch)
-        again = jnp.nonzero(long_trials, size=n_batches * batch,
+    def redo(rows, flagged, t_tier, r_tier):
+        """The ``flagged`` leaves (n_leaves,) searched again with all C, ``t_tier`` trials and
+        K + K_x, at most ``r_tier`` of them, their rows replaced (their first trials and hits
+        are the same, in the same order: the lists are those of one tier), in batches of
+        REDO_BATCH leaves that are skipped past the last flagged one, so that a roomy R costs
+        nothing until it is used; flagged leaves past R (reported through needed, never used)
+        are dropped."""
+        batch = min(REDO_BATCH, r_tier)
+        n_batches = -(-r_tier // batch)
+        again = jnp.nonzero(flagged, size=n_batches * batch,
                             fill_value=n_leaves)[0].astype(jnp.int32)
         safe = jnp.minimum(again, n_leaves - 1)
-        # the rows they replace; unused entries, and long leaves past R_L (reported through
-        # needed, never used), are dropped
-        target = jnp.where(jnp.arange(n_batches * batch) < r_leaves, again, n_leaves)
+        target = jnp.where(jnp.arange(n_batches * batch) < r_tier, again, n_leaves)
 
         def redo_batch(rows, xs):
             leaf, sources, n_src, target = xs
 
             def run(rows):
-                redone = jax.vmap(lambda *a: one_leaf(a, t))(leaf, sources, n_src)
+                redone = jax.vmap(lambda *a: one_leaf(a, c, t_tier, k + k_spill))(
+                    leaf, sources, n_src)
                 return tuple(r.at[target].set(x, mode="drop") for r, x in zip(rows, redone))
             return jax.lax.cond(any_in_batch(target < n_leaves), run, lambda r: r, rows), None
 
         shaped = [a.reshape((n_batches, batch) + a.shape[1:])
                   for a in (safe, table[safe], n_sources[safe], target)]
-        (index, count, n_trial), _ = jax.lax.scan(redo_batch, (index, count, n_trial), shaped)
+        return jax.lax.scan(redo_batch, rows, shaped)[0]
+
+    # the leaves with more than C_1 source leaves or T_1 trial neighbours, searched again with
+    # all C and T_2 trials; those with more than T_2 trials (the count is complete once all C
+    # are searched) a third time with all T
+    flagged = (n_sources > c1) | (n_trial > t1)
+    long_ratio = jnp.zeros(())
+    rows = (index, count, n_trial)
+    for t_tier, r_tier in capacity.redo_tiers(layout):
+        rows = redo(rows, flagged, t_tier, r_tier)
+        long_ratio = jnp.maximum(long_ratio, jnp.sum(flagged) / r_tier)
+        flagged = rows[2] > t_tier
+    index, count, n_trial = rows
     index = index.reshape(n_leaves * s, k + k_spill)
     count = count.reshape(n_leaves * s)
     valid = jnp.arange(k)[None, :] < jnp.minimum(count, k)[:, None]
@@ -283,7 +333,6 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     spill_rows = jnp.nonzero(spilling, size=r_spill, fill_value=0)[0].astype(jnp.int32)
     spill_valid = ((jnp.arange(r_spill) < n_spilling)[:, None]
                    & (k + jnp.arange(k_spill)[None, :] < count[spill_rows][:, None]))
-    long_ratio = n_long / r_leaves if t1 < t else jnp.zeros(())
     needed = jnp.concatenate([walk.needed, jnp.stack([
         leaf_ratio, jnp.max(n_trial) / t, long_ratio, jnp.max(count) / (k + k_spill),
         n_spilling / r_spill])]).astype(jnp.float32)

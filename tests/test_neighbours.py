@@ -73,16 +73,23 @@ def test_lists_are_exactly_the_pairs_within_reach(star, capacity):
         np.asarray(tree.perm)[np.asarray(tree.valid)]]])
 
 
-def test_two_tier_trial_lists_are_the_one_tier_lists_bitwise(star):
-    """Leaves with more than T_1 trial neighbours are searched again with all T: the lists
-    (order included) are those of one tier (T_1 = T)."""
+@pytest.mark.parametrize("tiers", [dict(trial_first=192, trial_spill_fraction=1.0),
+                                   dict(sources_first=12, trial_first=64, trial_second=200,
+                                        trial_spill_fraction=1.0, trial_third_fraction=1.0)],
+                         ids=["two", "three"])
+def test_tiered_searches_are_the_one_tier_lists_bitwise(star, tiers):
+    """Leaves with more than C_1 source leaves or T_1 trial neighbours are searched again with
+    all C and T_2 trials, those with more than T_2 a third time with all T: the lists (order
+    included) are those of one tier (the default capacity at N = 250: C_1 = C, T_1 = T)."""
     _, x, m, h = star
     hs = 1.2 * h
     one = neighbour_lists(x, m, hs, leaf_size=LEAF, capacity=NeighbourCapacity())[1]
-    two = neighbour_lists(x, m, hs, leaf_size=LEAF,
-                          capacity=NeighbourCapacity(trial_first=192, trial_spill_fraction=1.0))[1]
-    assert not bool(two.overflow) and 0 < float(two.needed[5]) < 1  # some leaves redone
-    for a, b in zip(one[:6], two[:6]):
+    capacity = NeighbourCapacity(**tiers)
+    tiered = neighbour_lists(x, m, hs, leaf_size=LEAF, capacity=capacity)[1]
+    assert not bool(tiered.overflow) and 0 < float(tiered.needed[5]) <= 1  # leaves redone
+    if "trial_second" in tiers:  # some leaves have more than T_2 trials: the third tier ran
+        assert float(tiered.needed[4]) * 256 > tiers["trial_second"]
+    for a, b in zip(one[:6], tiered[:6]):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
