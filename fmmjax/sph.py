@@ -46,7 +46,7 @@ from .validation import check_density_inputs, check_hydro_inputs, check_options
 __all__ = ["H_FACT", "SPHParams", "DensityResult", "TreeDensity", "TreeHydro", "SPHForces",
            "kernel_w", "kernel_dw", "neighbour_distances", "solve_density",
            "hydro_list_accelerations", "density_on_tree", "hydro_on_tree", "sph_forces",
-           "sph_forces_cached", "NeighbourCache", "empty_neighbour_cache",
+           "sph_forces_cached", "NeighbourCache", "empty_neighbour_cache", "partner_displacements",
            "density", "hydro_accelerations", "sound_speed", "pressure",
            "adiabatic_pressure", "adiabatic_sound_speed", "pressure_and_sound_speed",
            "entropy_energy", "HydroRates",
@@ -707,9 +707,14 @@ class NeighbourCache(NamedTuple):
 
     Reuse is exact: a pair missing from the lists was at r_ref >= 2 max(hs_i, hs_j); with
     displacements d_k = |x_k - x_ref,k| since then, r >= r_ref - d_i - d_j, so the lists still
-    hold every pair with r < 2 max(h_i, h_j) while 2 h_i + d_i + d_max <= 2 hs_i for every i,
-    i.e. h_i <= hs_i - (d_i + d_max) / 2 (take i the particle of the larger h). The h solve on
-    cached lists uses those reduced radii; an h beyond them triggers a new search."""
+    hold every pair with r < 2 max(h_i, h_j) while, for the particle i of the pair with the
+    larger h, 2 h_i + d_i + d_j <= 2 hs_i. It is enough that every i has
+    h_i <= hs_i - (d_i + D_i) / 2 with D_i = max {d_j : h_j <= h_i}, the largest displacement
+    among the particles of h at most its own (:func:`partner_displacements`; the fast particles
+    of a star are its outer ones, of large h, so D_i of an inner particle leaves them out). The
+    h solve on cached lists uses those radii with D from the h it starts from, and the solved h
+    are checked against the radii with D from themselves; an h beyond either triggers a new
+    search."""
 
     perm: jax.Array
     slot_valid: jax.Array
@@ -725,6 +730,17 @@ class NeighbourCache(NamedTuple):
         """The cached lists as a :class:`~fmmjax.neighbours.NeighbourList`."""
         return NeighbourList(self.index, self.valid, self.spill_rows, self.spill_index,
                              self.spill_valid, None, needed, overflow)
+
+
+def partner_displacements(h, d):
+    """D_i = max {d_j : h_j <= h_i} (N,) for smoothing lengths h (N,) and displacements d
+    (N,): the largest displacement among the particles whose h is at most h_i (ties
+    included), the partner bound of the reuse rule of :class:`NeighbourCache`. One sort."""
+    order = jnp.argsort(h)
+    h_sorted = h[order]
+    running = jax.lax.cummax(d[order])
+    last = jnp.searchsorted(h_sorted, h, side="right") - 1  # the last j with h_j <= h_i
+    return running[last]
 
 
 def empty_neighbour_cache(n: int, leaf_size: int, capacity: NeighbourCapacity,
@@ -766,7 +782,9 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
     n = positions.shape[0]
     h_fact = params.h_fact
     d = jnp.sqrt(jnp.sum((positions - cache.x_ref) ** 2, axis=1))
-    h_reach = cache.h_search - 0.5 * (d + jnp.max(d))
+    # the radii within which the cached lists are exact (NeighbourCache), D from the h the
+    # solve starts from; the solved h are checked against D from themselves below
+    h_reach = cache.h_search - 0.5 * (d + partner_displacements(h_guess, d))
 
     def solve(c: NeighbourCache, h_start, h_search):
         lists = c.lists()  # the solve reads only the lists
@@ -775,6 +793,9 @@ def sph_forces_cached(positions, velocities, masses, h_guess, params: SPHParams,
                              permute_to_slots(h_search, c.perm, 1.0), lists, h_fact=h_fact)
 
     first = solve(cache, h_guess, h_reach)
+    h_first = permute_from_slots(first.h, cache.perm, n)
+    exact = jnp.all(h_first <= cache.h_search - 0.5 * (d + partner_displacements(h_first, d)))
+    first = first._replace(list_ok=first.list_ok & exact)
 
     empty = jnp.all(cache.h_search == 0)  # no lists yet: the solve above had no neighbours
     sizes = capacity.sizes(tree_layout(n, leaf_size))

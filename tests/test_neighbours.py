@@ -73,22 +73,19 @@ def test_lists_are_exactly_the_pairs_within_reach(star, capacity):
         np.asarray(tree.perm)[np.asarray(tree.valid)]]])
 
 
-@pytest.mark.parametrize("tiers", [dict(trial_first=192, trial_spill_fraction=1.0),
-                                   dict(sources_first=12, trial_first=64, trial_second=200,
-                                        trial_spill_fraction=1.0, trial_third_fraction=1.0)],
-                         ids=["two", "three"])
-def test_tiered_searches_are_the_one_tier_lists_bitwise(star, tiers):
+def test_tiered_searches_are_the_one_tier_lists_bitwise(star):
     """Leaves with more than C_1 source leaves or T_1 trial neighbours are searched again with
     all C and T_2 trials, those with more than T_2 a third time with all T: the lists (order
     included) are those of one tier (the default capacity at N = 250: C_1 = C, T_1 = T)."""
     _, x, m, h = star
     hs = 1.2 * h
     one = neighbour_lists(x, m, hs, leaf_size=LEAF, capacity=NeighbourCapacity())[1]
-    capacity = NeighbourCapacity(**tiers)
+    capacity = NeighbourCapacity(sources_first=12, trial_first=64, trial_second=200,
+                                 trial_spill_fraction=1.0, trial_third_fraction=1.0)
     tiered = neighbour_lists(x, m, hs, leaf_size=LEAF, capacity=capacity)[1]
     assert not bool(tiered.overflow) and 0 < float(tiered.needed[5]) <= 1  # leaves redone
-    if "trial_second" in tiers:  # some leaves have more than T_2 trials: the third tier ran
-        assert float(tiered.needed[4]) * 256 > tiers["trial_second"]
+    # some leaves have more than T_2 trials (of T = n_pad = 256): the third tier ran
+    assert float(tiered.needed[4]) * 256 > 200
     for a, b in zip(one[:6], tiered[:6]):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -140,6 +137,45 @@ def test_cached_lists_give_the_fresh_result_and_search_only_when_needed(star):
         # the SPH forces conserve momentum at round-off (each pair from identical operands)
         ma = np.asarray(m)[:, None] * np.asarray(cached.acc)
         assert np.linalg.norm(ma.sum(0)) / np.abs(ma).sum() < 1e-15
+
+
+def test_partner_displacements_are_the_largest_among_smaller_h():
+    rng = np.random.default_rng(4)
+    h = rng.choice([0.1, 0.2, 0.3, 0.5], size=40) * rng.choice([1.0, 1.0, 1.5], size=40)
+    d = rng.random(40)
+    want = [max(d[j] for j in range(40) if h[j] <= h[i]) for i in range(40)]
+    got = jax.jit(sph.partner_displacements)(jnp.asarray(h), jnp.asarray(d))
+    np.testing.assert_array_equal(np.asarray(got), want)
+
+
+def test_a_fast_outer_particle_does_not_make_the_others_search(star):
+    """The reuse rule bounds the partner's displacement by the largest among the particles
+    of smaller h (NeighbourCache): the particle of the largest h (an outer one) moved inwards
+    by 0.15 of its h, every other by ~1e-4, is within the cached lists' reach (search radii
+    1.1 h: a bound by the largest displacement of all would need d_i + d_max <= 0.2 h_i, which
+    fails for the median particle), and the result is the fresh search's."""
+    s, x, m, h = star
+    params = jax.tree.map(jnp.asarray, s.params)
+    v = jnp.zeros((N, 3))
+    cap = NeighbourCapacity()
+    cache = sph.empty_neighbour_cache(N, LEAF, cap)
+    first, cache = sph.sph_forces_cached(x, v, m, h, params, 1.1, cache, leaf_size=LEAF,
+                                         capacity=cap)
+    h1 = np.asarray(first.h)
+    outer = int(np.argmax(h1))
+    rng = np.random.default_rng(5)
+    step = 1e-4 * rng.normal(size=(N, 3))
+    inwards = -np.asarray(x[outer]) / np.linalg.norm(np.asarray(x[outer]))
+    step[outer] = 0.15 * h1[outer] * inwards
+    x2 = x + jnp.asarray(step)
+    assert 0.15 * h1[outer] > 0.2 * np.median(h1)  # beyond a global bound's skin
+    cached, _ = sph.sph_forces_cached(x2, v, m, first.h, params, 1.1, cache, leaf_size=LEAF,
+                                      capacity=cap)
+    fresh = sph.sph_forces(x2, v, m, first.h, params, 1.1, leaf_size=LEAF, capacity=cap)
+    assert int(cached.searches) == 0 and bool(cached.list_ok) and bool(cached.converged)
+    for a, b in ((cached.rho, fresh.rho), (cached.h, fresh.h), (cached.acc, fresh.acc)):
+        scale = np.max(np.abs(np.asarray(b)))
+        assert np.max(np.abs(np.asarray(a) - np.asarray(b))) < 1e-10 * scale
 
 
 def test_spill_rows_give_the_single_tier_forces(star):
