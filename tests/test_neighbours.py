@@ -24,6 +24,13 @@ def star():
     return s, x, m, h
 
 
+def jitted_lists(x, m, hs, capacity):
+    """neighbour_lists under jit (one compiled program, and the same one for equal capacities:
+    called eagerly, every op of the search is dispatched alone)."""
+    return jax.jit(lambda x, m, hs: neighbour_lists(x, m, hs, leaf_size=LEAF,
+                                                    capacity=capacity))(x, m, hs)
+
+
 def brute_sets(x, hs):
     x = np.asarray(x)
     r = np.linalg.norm(x[:, None] - x[None], axis=-1)
@@ -57,9 +64,7 @@ def lists_as_sets(tree, lists, n):
 def test_lists_are_exactly_the_pairs_within_reach(star, capacity):
     _, x, m, h = star
     hs = 1.2 * np.asarray(h)
-    tree, lists = jax.jit(lambda x, m, hs: neighbour_lists(x, m, hs, leaf_size=LEAF,
-                                                           capacity=capacity))(
-        x, m, jnp.asarray(hs))
+    tree, lists = jitted_lists(x, m, jnp.asarray(hs), capacity)
     assert not bool(lists.overflow)
     if capacity.per_particle == 48:  # the spill tier is exercised
         assert np.sum(np.asarray(lists.spill_valid).any(1)) > N // 4
@@ -79,10 +84,10 @@ def test_tiered_searches_are_the_one_tier_lists_bitwise(star):
     included) are those of one tier (the default capacity at N = 250: C_1 = C, T_1 = T)."""
     _, x, m, h = star
     hs = 1.2 * h
-    one = neighbour_lists(x, m, hs, leaf_size=LEAF, capacity=NeighbourCapacity())[1]
+    one = jitted_lists(x, m, hs, NeighbourCapacity())[1]
     capacity = NeighbourCapacity(sources_first=12, trial_first=64, trial_second=200,
                                  trial_spill_fraction=1.0, trial_third_fraction=1.0)
-    tiered = neighbour_lists(x, m, hs, leaf_size=LEAF, capacity=capacity)[1]
+    tiered = jitted_lists(x, m, hs, capacity)[1]
     assert not bool(tiered.overflow) and 0 < float(tiered.needed[5]) <= 1  # leaves redone
     # some leaves have more than T_2 trials (of T = n_pad = 256): the third tier ran
     assert float(tiered.needed[4]) * 256 > 200
@@ -96,7 +101,7 @@ def test_short_lists_overflow_and_say_what_they_needed(star):
                                  walk=WalkCapacity(64, 2, 128), spill_per_row=8,
                                  spill_fraction=1 / 64, trial_first=20,
                                  trial_spill_fraction=1 / 32)
-    _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
+    _, lists = jitted_lists(x, m, 1.2 * h, capacity)
     needed = np.asarray(lists.needed)
     # the walk's near list (first in the chain) is too short; a truncated list hides what
     # the lists after it need, so the rest show up as the capacities grow
@@ -106,7 +111,7 @@ def test_short_lists_overflow_and_say_what_they_needed(star):
         if not bool(lists.overflow):  # what the next one needs, so it may take a few)
             break
         capacity = capacity.grown_to(np.asarray(lists.needed))
-        _, lists = neighbour_lists(x, m, 1.2 * h, leaf_size=LEAF, capacity=capacity)
+        _, lists = jitted_lists(x, m, 1.2 * h, capacity)
         seen |= set(np.flatnonzero(np.asarray(lists.needed) > 1))
     assert not bool(lists.overflow)
     # source leaves, trial lists, leaves searched again, particle lists and spill rows
