@@ -316,10 +316,11 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     # the leaves with more than C_1 source leaves or T_1 trial neighbours, searched again with
     # all C and T_2 trials; those with more than T_2 trials (the count is complete once all C
     # are searched) a third time with all T
+    # (none when the first tier reads every source and trial: small N, one tier, no program)
     flagged = (n_sources > c1) | (n_trial > t1)
     long_ratio = jnp.zeros(())
     rows = (index, count, n_trial)
-    for t_tier, r_tier in capacity.redo_tiers(layout):
+    for t_tier, r_tier in (capacity.redo_tiers(layout) if c1 < c or t1 < t else ()):
         rows = redo(rows, flagged, t_tier, r_tier)
         long_ratio = jnp.maximum(long_ratio, jnp.sum(flagged) / r_tier)
         flagged = rows[2] > t_tier
