@@ -21,9 +21,9 @@ directions of every pair), and each receiver leaf tests its particles against th
 slots of its source leaves, in batches of leaves (``lax.map``) so the candidate blocks never
 exceed a fixed memory. Each particle's hits are compacted into its row of K entries, and the
 hits past K of the few longer lists into spill rows (:class:`NeighbourCapacity`). The search
-is two-tier too: every leaf is first searched with its first C_1 source leaves, its first T_1
-trial neighbours and K neighbours per particle, and only the leaves that have more of any (the
-edge leaves) are searched again with all C, T and K + K_x (the same lists, bitwise).
+is tiered too: every leaf is first searched with its first C_1 source leaves and its first T_1
+trial neighbours, the leaves that have more of either (the edge leaves) again with all C and
+T_2 trials, and the few with more than T_2 a third time with all T (the same lists, bitwise).
 
 Everything is in the tree's slot order (rows and entries are slot indices; padding slots have
 empty rows). Capacities are static (:class:`NeighbourCapacity`); what each list needed is
@@ -62,11 +62,11 @@ class NeighbourCapacity:
     ``trial_per_leaf``: trial neighbours per leaf (T); ``leaves_per_leaf``: source leaves per
     receiver leaf (both directions, the leaf itself included); ``walk``: the leaf-pair walk's
     :class:`~fmmjax.walks.WalkCapacity` (its near list holds the unordered leaf pairs).
-    The search is two-tier as well: every leaf is searched with its first ``sources_first``
-    (C_1) source leaves and ``trial_first`` (T_1) trial neighbours, keeping K neighbours per
-    particle, and only the leaves with more of any (at most ``trial_spill_fraction`` of them:
-    the edge leaves, whose sources' h reach far) are searched again with all C, the first
-    ``trial_second`` (T_2) trial neighbours and K + K_x, and the few with more than T_2 (at
+    The search is tiered as well: every leaf is searched with its first ``sources_first``
+    (C_1) source leaves and ``trial_first`` (T_1) trial neighbours, and only the leaves with
+    more of either (at most ``trial_spill_fraction`` of them: the edge leaves, whose sources'
+    h reach far) are searched again with all C and the first ``trial_second`` (T_2) trial
+    neighbours, and the few with more than T_2 (at
     most ``trial_third_fraction`` of the leaves) a third time with all T: a leaf's cost grows
     with the trial list it is searched with (the N = 1e4 star after 96 steps: median 110 source
     leaves per leaf, the largest 362; median 399 trial neighbours, 208 of 1024 leaves above
@@ -110,8 +110,9 @@ class NeighbourCapacity:
     def grown_to(self, needed, margin: float = 1.25) -> "NeighbourCapacity":
         """The capacities that overflowed grown to ``margin`` times what was requested, from
         ``needed`` (8,): the walk's (far, near, candidates), source leaves per leaf, trial
-        neighbours per leaf, leaves searched again (more than C_1 sources, T_1 trials or K
-        neighbours of a particle), neighbours per particle (of K + K_x), spill rows. A truncated list hides what the lists after it would need, so a
+        neighbours per leaf, leaves searched again (more than C_1 sources or T_1 trials, of
+        R_L; more than T_2 trials, of R_3: the larger ratio), neighbours per particle (of
+        K + K_x), spill rows. A truncated list hides what the lists after it would need, so a
         retry may overflow again."""
         def grow(cap, ratio):
             ratio = float(ratio)
@@ -144,7 +145,7 @@ class NeighbourCapacity:
 
     def trial_tiers(self, layout: TreeLayout) -> tuple[int, int]:
         """(T_1, R_L) for a tree of this layout: the first tier's trial neighbours per leaf
-        (at most T) and the leaves searched again with all C, T and K + K_x
+        (at most T) and the leaves searched again with all C and T_2 trials
         (1 <= R_L <= 2^D)."""
         n_leaves = layout.nodes(layout.depth)
         t = self.sizes(layout)[1]
@@ -183,8 +184,8 @@ class NeighbourList(NamedTuple):
     spill_index, spill_valid: (R, K_x) their neighbours K+1..K+K_x; count: (n_pad,) int32 real
     neighbours of each slot (0 for padding); needed: (8,) requested / capacity (walk far,
     near, candidates; leaves per leaf; trial neighbours per leaf; leaves searched again (more
-    than C_1 sources, T_1 trials or K neighbours of a particle); neighbours per particle of
-    K + K_x; spill rows); overflow: bool."""
+    than C_1 sources or T_1 trials of R_L, more than T_2 trials of R_3: the larger);
+    neighbours per particle of K + K_x; spill rows); overflow: bool."""
 
     index: jax.Array
     valid: jax.Array
@@ -287,8 +288,8 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
                                         (leaves, table, n_sources),
                                         batch_size=min(LEAVES_PER_BATCH, n_leaves))
     def redo(rows, flagged, t_tier, r_tier):
-        """The ``flagged`` leaves (n_leaves,) searched again with all C, ``t_tier`` trials and
-        K + K_x, at most ``r_tier`` of them, their rows replaced (their first trials and hits
+        """The ``flagged`` leaves (n_leaves,) searched again with all C and ``t_tier`` trials,
+        at most ``r_tier`` of them, their rows replaced (their first trials and hits
         are the same, in the same order: the lists are those of one tier), in batches of
         REDO_BATCH leaves that are skipped past the last flagged one, so that a roomy R costs
         nothing until it is used; flagged leaves past R (reported through needed, never used)
