@@ -49,6 +49,12 @@ LEAVES_PER_BATCH = 256  # receiver leaves tested at once (bounds the candidate b
 REDO_BATCH = 32  # leaves searched again at once (a batch computes all its leaves, used or not)
 
 
+def _rows_for(fraction: float, total: int) -> int:
+    """ceil(fraction x total) rows, at least 1 and at most ``total`` (the fraction rounded up
+    at 1/1024, so a fraction grown by float factors gives a stable count)."""
+    return max(1, min(total, -(-int(fraction * total * 1024) // 1024)))
+
+
 @dataclasses.dataclass(frozen=True)
 class NeighbourCapacity:
     """Static capacities of a neighbour search.
@@ -139,8 +145,7 @@ class NeighbourCapacity:
         n_leaves = layout.nodes(layout.depth)
         k = min(self.per_particle, layout.n_pad)
         return (k, min(self.trial_per_leaf, layout.n_pad), min(self.leaves_per_leaf, n_leaves),
-                max(1, min(layout.n_pad, -(-int(self.spill_fraction * layout.n_pad * 1024)
-                                           // 1024))),
+                _rows_for(self.spill_fraction, layout.n_pad),
                 max(1, min(self.spill_per_row, layout.n_pad - k)))
 
     def trial_tiers(self, layout: TreeLayout) -> tuple[int, int]:
@@ -149,21 +154,22 @@ class NeighbourCapacity:
         (1 <= R_L <= 2^D)."""
         n_leaves = layout.nodes(layout.depth)
         t = self.sizes(layout)[1]
-        return (min(self.trial_first, t),
-                max(1, min(n_leaves, -(-int(self.trial_spill_fraction * n_leaves * 1024)
-                                       // 1024))))
+        return min(self.trial_first, t), _rows_for(self.trial_spill_fraction, n_leaves)
 
     def redo_tiers(self, layout: TreeLayout) -> tuple[tuple[int, int], ...]:
         """The tiers that search leaves again, (T_i, R_i) each for a tree of this layout:
-        (T_2, R_L), then (T, R_3) when T_2 < T; R_3 = ceil(trial_third_fraction 2^D)."""
+        (T_2, R_L), then (T, R_3) when T_2 < T; R_3 = ceil(trial_third_fraction 2^D). None
+        when the first tier reads every source leaf and trial (C_1 = C, T_1 = T: small N, one
+        tier, no program for the others)."""
         n_leaves = layout.nodes(layout.depth)
-        t = self.sizes(layout)[1]
-        _, r_leaves = self.trial_tiers(layout)
+        _, t, c, _, _ = self.sizes(layout)
+        t1, r_leaves = self.trial_tiers(layout)
+        if self.first_sources(layout) == c and t1 == t:
+            return ()
         t2 = min(self.trial_second, t)
         tiers = [(t2, r_leaves)]
         if t2 < t:
-            tiers.append((t, max(1, min(n_leaves, -(-int(self.trial_third_fraction * n_leaves
-                                                          * 1024) // 1024)))))
+            tiers.append((t, _rows_for(self.trial_third_fraction, n_leaves)))
         return tuple(tiers)
 
     def first_sources(self, layout: TreeLayout) -> int:
@@ -253,13 +259,13 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     valid_slots = tree.valid
     com, size, hmax = tree.com[depth], tree.size[depth], tree.hmax[depth]
 
-    t1, r_leaves = capacity.trial_tiers(layout)
+    t1, _ = capacity.trial_tiers(layout)
     c1 = capacity.first_sources(layout)
 
-    def one_leaf(args, c_used, t, k_out):
+    def one_leaf(args, c_used, t):
         """The lists of one leaf's particles from its first ``c_used`` source leaves and
-        ``t`` trial neighbours, ``k_out`` per particle: (S, k_out) entries, (S,) counts (all
-        hits among those trials), the trial count (among those sources)."""
+        ``t`` trial neighbours: (S, K + K_x) entries, (S,) counts (all hits among those
+        trials), the trial count (among those sources)."""
         leaf, sources, n_sources = args
         sources = sources[:c_used]
         own = leaf * s + jnp.arange(s)                                   # (S,)
@@ -278,15 +284,16 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
         reach = r_kern * jnp.maximum(hs_slots[own][:, None], hs_slots[trial][None, :])
         hit = (trial_ok[None, :] & valid_slots[own][:, None] & (r2 < reach * reach)
                & (trial[None, :] != own[:, None]))
-        index, count = _first_hits(hit, trial[None, :], k_out, own[:, None])
+        index, count = _first_hits(hit, trial[None, :], k + k_spill, own[:, None])
         return index, count, n_trial
 
     leaves = jnp.arange(n_leaves, dtype=jnp.int32)
     n_sources = jnp.minimum(leaf_counts, c)
     # first tier: C_1 sources, T_1 trials
-    index, count, n_trial = jax.lax.map(lambda a: one_leaf(a, c1, t1, k + k_spill),
+    index, count, n_trial = jax.lax.map(lambda a: one_leaf(a, c1, t1),
                                         (leaves, table, n_sources),
                                         batch_size=min(LEAVES_PER_BATCH, n_leaves))
+
     def redo(rows, flagged, t_tier, r_tier):
         """The ``flagged`` leaves (n_leaves,) searched again with all C and ``t_tier`` trials,
         at most ``r_tier`` of them, their rows replaced (their first trials and hits
@@ -305,8 +312,7 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
             leaf, sources, n_src, target = xs
 
             def run(rows):
-                redone = jax.vmap(lambda *a: one_leaf(a, c, t_tier, k + k_spill))(
-                    leaf, sources, n_src)
+                redone = jax.vmap(lambda *a: one_leaf(a, c, t_tier))(leaf, sources, n_src)
                 return tuple(r.at[target].set(x, mode="drop") for r, x in zip(rows, redone))
             return jax.lax.cond(any_in_batch(target < n_leaves), run, lambda r: r, rows), None
 
@@ -317,11 +323,11 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
     # the leaves with more than C_1 source leaves or T_1 trial neighbours, searched again with
     # all C and T_2 trials; those with more than T_2 trials (the count is complete once all C
     # are searched) a third time with all T
-    # (none when the first tier reads every source and trial: small N, one tier, no program)
+    # (none when the first tier reads every source and trial: NeighbourCapacity.redo_tiers)
     flagged = (n_sources > c1) | (n_trial > t1)
     long_ratio = jnp.zeros(())
     rows = (index, count, n_trial)
-    for t_tier, r_tier in (capacity.redo_tiers(layout) if c1 < c or t1 < t else ()):
+    for t_tier, r_tier in capacity.redo_tiers(layout):
         rows = redo(rows, flagged, t_tier, r_tier)
         long_ratio = jnp.maximum(long_ratio, jnp.sum(flagged) / r_tier)
         flagged = rows[2] > t_tier
