@@ -19,8 +19,9 @@ particles only (tested against brute force for N = 1, 2, 3, primes and N < leaf 
 
 Per node and level: particle count, mass, centre of mass, size s (largest distance of a particle
 from the centre of mass; PHANTOM's ``size`` without its epsilon), h_max, and optionally the
-multipole moments about the centre of mass (direct P2M at every level in one scan). The tree is a
-pytree of arrays; it can be built under ``vmap`` for a batch of particle sets of equal N.
+multipole moments about the centre of mass (P2M at the deepest moment level, exact M2M above,
+in one scan). The tree is a pytree of arrays; it can be built under ``vmap`` for a batch of
+particle sets of equal N.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .expansion import m2m
 from .green import monomials
 from .multiindex import num_components
 
@@ -191,83 +193,35 @@ def _child_position(j, count, n_left, half, left, left_before):
                      jnp.where(pad_rank < half - n_left, n_left + pad_rank, j))
 
 
-def _split_level(perm, valid, positions, masses, level, layout: TreeLayout):
-    """One level of splits for all 2^level nodes at once, on the flat slot arrays (the com
-    split's build; the median split builds without sorting each level, :func:`_median_levels`).
-
-    ``level`` may be traced: every array has the level-invariant shape (n_pad,) or
-    (2^depth,) (node ids beyond 2^level are unused), so one traced body serves every level
-    of a ``lax.scan``. Each node (a contiguous run of n_pad >> level slots) is split along its
-    longest extent: its real particles sorted by that coordinate (stable), the first n_left to
-    the left child, and its padding slots shared so that each child keeps half the slots.
-    Median split: n_left = ceil(count / 2). Com split (``layout.split == "com"``): a node of
-    more than ``minpart`` particles sends those with x <= its centre of mass to the left
-    (PHANTOM's ``sort_particles_in_cell``), a node of at most ``minpart`` is split at the
-    median when the tree goes on to single particles (leaf size 1) and else kept whole in
-    its left child. A child with more particles than its slots cannot be placed: that node is
-    split at the median instead and counted in ``needed``.
-    Returns (perm, valid, split axis per node (2^depth,), needed: the largest child count /
-    child slots of this level (> 1: the layout is too shallow))."""
-    n_pad, max_nodes = layout.n_pad, layout.nodes(layout.depth)
-    slots = jnp.right_shift(n_pad, level)          # slots per node at this level
-    slot = jnp.arange(n_pad)
-    node = slot // slots                           # sorted: nodes are contiguous
-    x = positions[perm]
-    big = jnp.asarray(jnp.inf, x.dtype)
-    kw = dict(segment_ids=node, num_segments=max_nodes, indices_are_sorted=True)
-    lo = jax.ops.segment_min(jnp.where(valid[:, None], x, big), **kw)
-    hi = jax.ops.segment_max(jnp.where(valid[:, None], x, -big), **kw)
-    count = jax.ops.segment_sum(valid.astype(jnp.int32), **kw)
-    axis = jnp.argmax(jnp.where((count > 0)[:, None], hi - lo, 0.0), axis=1)
-    coord = jnp.take_along_axis(x, axis[node][:, None], axis=1)[:, 0]
-    key = jnp.where(valid, coord, big)
-    order = jnp.lexsort((key, node))  # per node: real particles first, by coordinate (stable)
-    half = slots // 2
-    median = (count + 1) // 2
-    needed = jnp.zeros((), x.dtype)
-    if layout.split == "com":
-        mw = jnp.where(valid, masses[perm], 0.0)
-        mass = jax.ops.segment_sum(mw, **kw)
-        mean = jax.ops.segment_sum(jnp.where(valid, coord, 0.0), **kw) / jnp.maximum(count, 1)
-        pivot = jnp.where(mass > 0, jax.ops.segment_sum(mw * coord, **kw)
-                          / jnp.where(mass > 0, mass, 1.0), mean)
-        below = jax.ops.segment_sum((valid & (coord <= pivot[node])).astype(jnp.int32), **kw)
-        kept = median if layout.leaf_size == 1 else count
-        n_left = jnp.where(count > layout.minpart, below, kept)
-        larger_child = jnp.maximum(n_left, count - n_left)
-        needed = (jnp.max(larger_child).astype(x.dtype)
-                  / jnp.maximum(half, 1).astype(x.dtype))
-        n_left = jnp.where(larger_child > half, median, n_left)
-    else:
-        n_left = median
-    # destination of the j-th slot of a node after the sort: left child = its real particles,
-    # then its padding; right child likewise
-    j = slot - node * slots
-    c, n_left = count[node], n_left[node]
-    # sorted: the first n_left real particles go left
-    pos = _child_position(j, c, n_left, half, j < n_left, jnp.minimum(j, n_left))
-    dest = node * slots + pos
-    new_perm = jnp.zeros_like(perm).at[dest].set(perm[order], unique_indices=True)
-    new_valid = jnp.zeros_like(valid).at[dest].set(valid[order], unique_indices=True)
-    return new_perm, new_valid, axis, needed
-
-
-def _median_levels(pos_pad, perm, valid, first: int, layout: TreeLayout):
-    """The median splits of levels ``first`` .. D - 1 without a sort per level.
+def _presorted_levels(pos_pad, m_pad, perm, valid, first: int, layout: TreeLayout):
+    """The splits of levels ``first`` .. D - 1 without a sort per level, median or PHANTOM's
+    centre-of-mass rule (``layout.split``).
 
     Each axis k keeps a list of the slots' particles (n_pad,) in which every node's real
     particles are sorted by (x_k, particle index), its padding after them; three stable sorts
     set them up (one per axis, or one per axis and node for a seeded start). A level then
     splits every node along its longest extent (read off the ends of its segments) and sends
-    the first ceil(count / 2) of its particles in that axis's list to the left child: in each
-    list a stable partition by that flag (a cumulative count and one scatter) keeps the
-    children's segments sorted, so no level sorts again. The tree is the one of
-    :func:`_split_level`'s median rule, with ties on the split coordinate broken by particle
-    index. Measured (2-core EPYC, Plummer): the splits of the full-depth tree of N = 2e4 (15
-    levels) 204-221 -> 70-74 ms (the three first sorts 22 ms of it), of the leaf-10 tree of
-    N = 1e4 45 -> 21 ms; the whole build with p = 3 moments 275 -> 122-139 ms and 62 ->
-    28-34 ms. Returns (perm (n_pad,) with each leaf's particles in the order of its parent's
-    split axis, valid (n_pad,), split axes (depth - first, 2^depth))."""
+    the first n_left of its particles in that axis's list to the left child: in each list a
+    stable partition by that flag (a cumulative count and one scatter) keeps the children's
+    segments sorted, so no level sorts again. Every array has a level-invariant shape, so one
+    traced body serves every level of a ``lax.scan``.
+
+    Median split: n_left = ceil(count / 2), ties on the split coordinate broken by particle
+    index. Com split (PHANTOM's ``sort_particles_in_cell``): a node of more than ``minpart``
+    particles sends those with x <= its centre of mass along the axis to the left (a prefix
+    of the sorted list); a node of at most ``minpart`` is split at the median when the tree
+    goes on to single particles (leaf size 1) and else kept whole in its left child. A child
+    with more particles than its slots cannot be placed: that node is split at the median
+    instead and counted in ``needed`` (the largest child count / child slots; > 1: the
+    layout is too shallow).
+
+    Measured (2-core EPYC): median splits of the full-depth tree of Plummer N = 2e4 (15
+    levels) 204-221 -> 70-74 ms against a lexsort per level (the three first sorts 22 ms of
+    it), of the leaf-10 tree of N = 1e4 45 -> 21 ms; the com tree of the settled N = 1e4
+    neutron star (seventeenth session, bitwise the same permutation) 74-86 -> 38-46 ms with
+    p = 3 moments at leaf size 10, 170 -> 87 ms at full depth. Returns (perm (n_pad,) with
+    each leaf's particles in the order of its parent's split axis, valid (n_pad,), split axes
+    (depth - first, 2^depth), needed (scalar; 0 for the median split))."""
     n_pad, max_nodes = layout.n_pad, layout.nodes(layout.depth)
     slot = jnp.arange(n_pad)
     big = jnp.asarray(jnp.inf, pos_pad.dtype)
@@ -275,7 +229,7 @@ def _median_levels(pos_pad, perm, valid, first: int, layout: TreeLayout):
     first_slots = layout.slots(first)
     node0 = slot // first_slots
     if first == layout.depth:  # nothing split here: the given order
-        return perm, valid, jnp.zeros((0, max_nodes), int)
+        return perm, valid, jnp.zeros((0, max_nodes), int), jnp.zeros((), pos_pad.dtype)
     lists = []
     for k in range(3):
         key = jnp.where(valid, coords[k][perm], big)
@@ -299,12 +253,32 @@ def _median_levels(pos_pad, perm, valid, first: int, layout: TreeLayout):
         extent = jnp.stack([coords[k][lists[k][end]] - coords[k][lists[k][start]]
                             for k in range(3)], axis=1)
         axis = jnp.argmax(jnp.where((count > 0)[:, None], extent, 0.0), axis=1)
-        n_left = (count + 1) // 2
-        j = slot - node * slots
-        c, nl = count[node], n_left[node]
+        median = (count + 1) // 2
         # the particle at rank j of its node along the node's split axis goes left when
         # j < n_left: one flag per particle, read back in every list
         ranked = jnp.take_along_axis(lists, axis[node][None, :], axis=0)[0]
+        needed = jnp.zeros((), pos_pad.dtype)
+        if layout.split == "com":  # the sorted prefix x <= the centre of mass goes left
+            coord = pos_pad[ranked, axis[node]]
+            kw = dict(segment_ids=node, num_segments=max_nodes, indices_are_sorted=True)
+            mw = jnp.where(real, m_pad[ranked], 0.0)
+            mass = jax.ops.segment_sum(mw, **kw)
+            mean = (jax.ops.segment_sum(jnp.where(real, coord, 0.0), **kw)
+                    / jnp.maximum(count, 1))
+            pivot = jnp.where(mass > 0, jax.ops.segment_sum(mw * coord, **kw)
+                              / jnp.where(mass > 0, mass, 1.0), mean)
+            below = jax.ops.segment_sum((real & (coord <= pivot[node])).astype(jnp.int32),
+                                        **kw)
+            kept = median if layout.leaf_size == 1 else count
+            n_left = jnp.where(count > layout.minpart, below, kept)
+            larger_child = jnp.maximum(n_left, count - n_left)
+            needed = (jnp.max(larger_child).astype(pos_pad.dtype)
+                      / jnp.maximum(half, 1).astype(pos_pad.dtype))
+            n_left = jnp.where(larger_child > half, median, n_left)
+        else:
+            n_left = median
+        j = slot - node * slots
+        c, nl = count[node], n_left[node]
         goes_left = jnp.zeros((n_pad,), bool).at[ranked].set(real & (j < nl),
                                                                 unique_indices=True)
         new = []
@@ -314,39 +288,60 @@ def _median_levels(pos_pad, perm, valid, first: int, layout: TreeLayout):
             before = jnp.cumsum(left.astype(jnp.int32)) - left     # exclusive
             pos = _child_position(j, c, nl, half, left, before - before[node * slots])
             new.append(jnp.zeros_like(p).at[node * slots + pos].set(p, unique_indices=True))
-        return jnp.stack(new), axis
+        return jnp.stack(new), (axis, needed)
 
-    lists, axes = jax.lax.scan(level_step, lists, jnp.arange(first, layout.depth))
+    lists, (axes, needed) = jax.lax.scan(level_step, lists, jnp.arange(first, layout.depth))
     # a leaf's particles in the order of its parent's split axis (as a sort at that level)
     parent_axis = axes[-1][slot // (2 * layout.leaf_slots)]
     perm = jnp.take_along_axis(lists, parent_axis[None, :], axis=0)[0]
-    return perm, perm < layout.n, axes
+    return perm, perm < layout.n, axes, jnp.max(needed, initial=0.0)
 
 
-def _level_properties(x, m, h, v, level, layout: TreeLayout):
-    """count, mass, centre of mass, h_max of the nodes of ``level`` (traced), from the slot
-    arrays (n_pad, ...), each padded to 2^depth nodes (those past 2^level unused)."""
-    max_nodes = layout.nodes(layout.depth)
-    node = jnp.arange(layout.n_pad) // jnp.right_shift(layout.n_pad, level)
-    kw = dict(segment_ids=node, num_segments=max_nodes, indices_are_sorted=True)
-    count = jax.ops.segment_sum(v.astype(jnp.int32), **kw)
+def _by_level(values, layout: TreeLayout) -> tuple:
+    """A level-major array of all nodes (n_nodes, ...) as the tuple of its levels 0..D."""
+    return tuple(values[(1 << lv) - 1:(2 << lv) - 1] for lv in range(layout.depth + 1))
+
+
+def _node_properties(x, m, h, v, layout: TreeLayout):
+    """count, mass, centre of mass, h_max of all nodes, level-major ((n_nodes,) and
+    (n_nodes, 3): node k of level l at 2^l - 1 + k), from the slot arrays (n_pad, ...): sums
+    over each leaf's contiguous slots, then pairs of children added (h_max: their larger) up
+    the levels in one ``lax.scan`` whose carry keeps the shape of the leaf level (the upper
+    half zero), so compile time does not grow with the depth. The centre of mass is
+    sum m x / sum m, or the mean position of a massless node's particles (0 for an empty
+    node). Measured (2-core EPYC, Plummer N = 1e5, full depth 17): 0.11 -> 0.02 s against a
+    segment sum over all slots per level (the same sums in another order: equal to
+    round-off)."""
+    depth, leaves = layout.depth, layout.nodes(layout.depth)
     mw = jnp.where(v, m, 0.0)
-    mass = jax.ops.segment_sum(mw, **kw)
-    safe_mass = jnp.where(mass > 0, mass, 1.0)
-    mean = (jax.ops.segment_sum(jnp.where(v[:, None], x, 0.0), **kw)
-            / jnp.maximum(count, 1)[:, None])
-    com = jnp.where((mass > 0)[:, None], jax.ops.segment_sum(mw[:, None] * x, **kw)
-                    / safe_mass[:, None], mean)
-    hmax = jax.ops.segment_max(jnp.where(v, h, 0.0), **kw)
+    per_leaf = lambda a, reduce=jnp.sum: reduce(a.reshape((leaves, -1) + a.shape[1:]), axis=1)
+    bottom = (per_leaf(jnp.concatenate([mw[:, None], mw[:, None] * x,
+                                        jnp.where(v[:, None], x, 0.0)], axis=1)),
+              per_leaf(v.astype(jnp.int32)), per_leaf(jnp.where(v, h, 0.0), jnp.max))
+    levels = []
+    if depth > 0:
+        half = leaves // 2
+
+        def one_level(carry, _):
+            sums, count, hmax = (a.reshape((half, 2) + a.shape[1:]) for a in carry)
+            parent = (sums.sum(axis=1), count.sum(axis=1), hmax.max(axis=1))
+            return tuple(jnp.concatenate([a, jnp.zeros_like(a)]) for a in parent), parent
+
+        _, up = jax.lax.scan(one_level, bottom, None, length=depth)  # step i: level D-1-i
+        levels = [tuple(a[depth - 1 - lv, :1 << lv] for a in up) for lv in range(depth)]
+    sums, count, hmax = (jnp.concatenate(parts) for parts in zip(*levels, bottom))
+    mass, mx, sx = sums[:, 0], sums[:, 1:4], sums[:, 4:7]
+    com = jnp.where((mass > 0)[:, None], mx / jnp.where(mass > 0, mass, 1.0)[:, None],
+                    sx / jnp.maximum(count, 1)[:, None])
     return count, mass, com, hmax
 
 
-def _level_size(x, v, com, level, layout: TreeLayout):
-    """The size max |x - com| over the real particles of each node of ``level``, from the
-    materialised centres ``com`` (2^depth, 3) (computed in the same pass as com, XLA fused a
-    recomputed com and left 1e-16 for coincident particles)."""
+def _level_size(x, v, com_all, level, layout: TreeLayout):
+    """The size max |x - com| over the real particles of each node of ``level`` (traced;
+    (2^depth,), those past 2^level unused), from the centres of all nodes ``com_all``
+    (n_nodes, 3), level-major."""
     node = jnp.arange(layout.n_pad) // jnp.right_shift(layout.n_pad, level)
-    d2 = jnp.sum((x - com[node]) ** 2, axis=-1)
+    d2 = jnp.sum((x - com_all[(jnp.left_shift(1, level) - 1) + node]) ** 2, axis=-1)
     return jnp.sqrt(jax.ops.segment_max(jnp.where(v, d2, 0.0), node,
                                         num_segments=layout.nodes(layout.depth),
                                         indices_are_sorted=True))
@@ -377,35 +372,55 @@ def from_slots(values, tree: Tree, n: int):
     return permute_from_slots(values, tree.perm, n)
 
 
-def _level_moments(x_slots, m_slots, com, mass, layout: TreeLayout, order: int,
-                   moment_depth: int | None = None) -> tuple:
-    """Moments of every node about its centre of mass, by direct P2M at every level down to
+def _level_moments(x_slots, m_slots, com_all, mass_all, layout: TreeLayout, order: int,
+                   moment_depth: int | None = None):
+    """Moments (n_nodes, M) of every node about its centre of mass (centres ``com_all``
+    (n_nodes, 3) and masses ``mass_all`` (n_nodes,), level-major), for the levels down to
     ``moment_depth`` (None: all levels); the nodes below it get their monopole (mass) only.
 
-    One ``lax.scan`` over the levels with the same traced body (monomials of the offsets of
-    all slots from their node's centre, added per node into the scan's carry by a sorted
-    scatter), so compile time does not grow with the depth; the D + 1 unrolled M2M passes it
-    replaces took 5.5 s of compile at N = 1e4, p = 3. Work O(D N M), exact (no re-expansion
-    round-off). Measured at N = 1e5, p = 5: a per-level segment sum added to the carry 0.52 s,
-    the scatter into the carry 0.45 s."""
+    Direct P2M (eq. 28) at level ``moment_depth``, whose nodes own contiguous equal runs of
+    slots (a reshape and a sum, no scatter), then exact M2M (:func:`fmmjax.expansion.m2m`)
+    up the levels in one ``lax.scan`` with a level-invariant body: each step re-centres the
+    children of up to 2^(moment_depth - 1) parents (the lanes past a level's 2^l nodes are
+    dropped), so compile time does not grow with the depth. Work: one P2M per slot, then
+    moment_depth steps of 2^moment_depth M2Ms (462 products each at p = 5), none per particle
+    above the bottom level. Measured (2-core EPYC, Plummer, float64, tree build with moments,
+    old and new alternated in one process): N = 1e5, leaf 16, p 5 0.65 -> 0.41 s;
+    N = 1e4, p 3 51 -> 41 ms (mutual) and 25 -> 21 ms (phantom's tree). The direct P2M at
+    every level it replaces (O(D N M), a sorted scatter into the scan's carry) agreed to
+    7e-14 of each level's largest moment."""
     offsets = [(1 << level) - 1 for level in range(layout.depth + 1)]
-    com_all = jnp.concatenate(com)
     n_nodes = com_all.shape[0]
-    slot = jnp.arange(layout.n_pad)
+    n_moments = num_components(order)
     last = layout.depth if moment_depth is None else max(0, min(moment_depth, layout.depth))
+    per_node = layout.n_pad >> last
+    y = x_slots - jnp.repeat(com_all[offsets[last]:offsets[last] + (1 << last)], per_node,
+                             axis=0)
+    mono = jax.vmap(lambda v: monomials(v, order, scaled=True))(y) * m_slots[:, None]
+    bottom = mono.reshape(1 << last, per_node, n_moments).sum(axis=1)
+    moments_all = jax.lax.dynamic_update_slice(
+        jnp.zeros((n_nodes, n_moments), x_slots.dtype), bottom, (offsets[last], 0))
+    if last > 0:
+        width = 1 << (last - 1)  # the parents of the deepest step
+        lane = jnp.arange(width)
+        recentre = jax.vmap(lambda moments, shift: m2m(moments, shift, order))
 
-    def one_level(carry, level):
-        node = (jnp.left_shift(1, level) - 1) + slot // jnp.right_shift(layout.n_pad, level)
-        y = x_slots - com_all[node]
-        mono = jax.vmap(lambda v: monomials(v, order, scaled=True))(y) * m_slots[:, None]
-        return carry.at[node].add(mono, indices_are_sorted=True), None
+        def one_level(carry, level):
+            first = jnp.left_shift(1, level) - 1  # level's offset; it has first + 1 nodes
+            live = lane <= first
+            parent = jnp.where(live, first + lane, 0)
+            left = jnp.where(live, 2 * first + 1 + 2 * lane, 0)
+            children = jnp.concatenate([left, left + live])
+            shift = com_all[children] - jnp.concatenate([com_all[parent]] * 2)
+            both = recentre(carry[children], shift)  # one unrolled M2M for both children
+            return carry.at[jnp.where(live, parent, n_nodes)].set(
+                both[:width] + both[width:], mode="drop"), None
 
-    init = jnp.zeros((n_nodes, num_components(order)), x_slots.dtype)
-    moments_all, _ = jax.lax.scan(one_level, init, jnp.arange(last + 1))
+        moments_all, _ = jax.lax.scan(one_level, moments_all, jnp.arange(last - 1, -1, -1))
     if last < layout.depth:  # below: the monopole only
         deep = offsets[last + 1]
-        moments_all = moments_all.at[deep:, 0].set(jnp.concatenate(mass)[deep:])
-    return tuple(moments_all[o:o + layout.nodes(lv)] for lv, o in enumerate(offsets))
+        moments_all = moments_all.at[deep:, 0].set(mass_all[deep:])
+    return moments_all
 
 
 def _seeded_slots(coarse_perm, n: int, coarse_leaf_size: int, layout: TreeLayout):
@@ -441,7 +456,7 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
 
     jit-able (``leaf_size``, ``multipole_order`` and ``moment_depth`` static) and vmap-able
     over a leading batch axis. ``multipole_order`` adds the moments M_m = sum m y^m / m! about
-    each node's centre of mass for |m| <= order (direct P2M at every level), as used by the
+    each node's centre of mass for |m| <= order (P2M at the bottom, M2M above), as used by the
     kernels. ``moment_depth`` (None: every level) limits them to the levels <= moment_depth:
     deeper nodes get their mass as M_0 and zeros above (exact for single particles; the
     mutual walk's gravity asks for the near-field leaf level, below which only single
@@ -479,35 +494,20 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
 
     # every level with one traced body (level-invariant shapes): compile time does not grow
     # with the depth (the unrolled levels took 3.3 s of compile at N = 2000, 8 levels)
-    if layout.split == "median":
-        perm, valid, axes = _median_levels(pos_pad, perm, valid, first, layout)
-        needed = None
-    else:
-        def split(carry, level):
-            perm, valid, axis, needed = _split_level(*carry, pos_pad, m_pad, level, layout)
-            return (perm, valid), (axis, needed)
-
-        (perm, valid), (axes, needed) = jax.lax.scan(split, (perm, valid),
-                                                     jnp.arange(first, layout.depth))
+    perm, valid, axes, needed = _presorted_levels(pos_pad, m_pad, perm, valid, first, layout)
     # the seeded levels' split axes are unknown: -1
     axes = jnp.concatenate([jnp.full((first, layout.nodes(layout.depth)), -1, axes.dtype),
                             axes])
     x_s, m_s, h_s = pos_pad[perm], m_pad[perm], h_pad[perm]
 
-    def properties(_, level):
-        return None, _level_properties(x_s, m_s, h_s, valid, level, layout)
-
-    levels = jnp.arange(layout.depth + 1)
-    _, (count, mass, com, hmax) = jax.lax.scan(properties, None, levels)
-    _, size = jax.lax.scan(lambda _, lc: (None, _level_size(x_s, valid, lc[1], lc[0], layout)),
-                           None, (levels, com))
-    count, mass, com, size, hmax = (tuple(p[lv, :layout.nodes(lv)]
-                                          for lv in range(layout.depth + 1))
-                                    for p in (count, mass, com, size, hmax))
+    count, mass_all, com_all, hmax = _node_properties(x_s, m_s, h_s, valid, layout)
+    _, size = jax.lax.scan(lambda _, lv: (None, _level_size(x_s, valid, com_all, lv, layout)),
+                           None, jnp.arange(layout.depth + 1))
+    size = tuple(size[lv, :layout.nodes(lv)] for lv in range(layout.depth + 1))
     axes = tuple(axes[lv, :layout.nodes(lv)] for lv in range(layout.depth))
     moments = ()
     if multipole_order is not None:
-        moments = _level_moments(x_s, jnp.where(valid, m_s, 0.0), com, mass, layout,
-                                 multipole_order, moment_depth)
-    needed = jnp.max(needed, initial=0.0) if layout.split == "com" else jnp.zeros((), dtype)
+        moments = _by_level(_level_moments(x_s, jnp.where(valid, m_s, 0.0), com_all, mass_all,
+                                           layout, multipole_order, moment_depth), layout)
+    count, mass, com, hmax = (_by_level(a, layout) for a in (count, mass_all, com_all, hmax))
     return Tree(perm, valid, count, mass, com, size, hmax, tuple(axes), moments, needed)

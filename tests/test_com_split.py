@@ -3,6 +3,7 @@ recursive rule (kdtree.F90: a node of more than minpart particles split at its c
 along the longest side of its bounding box, x <= pivot to the left), a too-shallow layout is
 reported and deepened, never cut, and every walk and kernel runs on it."""
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +13,7 @@ import pytest
 from fmmjax import gravity, scenes, simulate
 from fmmjax.direct import direct_gravity
 from fmmjax.metrics import momentum_residual, relative_force_errors
+from fmmjax.multiindex import multi_indices
 from fmmjax.solver import LEARNED_CAPACITIES, gravity_layout
 from fmmjax.tree import build_tree, near_field_leaves, tree_layout
 
@@ -34,6 +36,14 @@ def phantom_leaves(x, m, minpart=10):
     return leaves, deepest
 
 
+def moments_about(x, m, centre, order):
+    """M_n = sum m y^n / n! about ``centre`` for |n| <= order, in numpy (eq. 28)."""
+    y = x - centre
+    return np.array([np.sum(m * np.prod(y ** np.array(n), axis=1))
+                     / (math.factorial(n[0]) * math.factorial(n[1]) * math.factorial(n[2]))
+                     for n in multi_indices(order)])
+
+
 @functools.lru_cache(maxsize=None)
 def particles(n, seed=3):
     rng = np.random.default_rng(seed)
@@ -52,9 +62,9 @@ def tree_leaves(tree, layout):
 def test_leaves_are_phantoms_and_a_shallow_layout_is_reported(n):
     x, m = particles(n)
     ref, deepest = phantom_leaves(x, m)
-    build = jax.jit(build_tree, static_argnames=("layout",))
+    build = jax.jit(build_tree, static_argnames=("layout", "multipole_order"))
     layout = tree_layout(n, 10, split="com", depth=deepest)
-    tree = build(jnp.asarray(x), jnp.asarray(m), layout=layout)
+    tree = build(jnp.asarray(x), jnp.asarray(m), layout=layout, multipole_order=3)
     assert tree_leaves(tree, layout) == ref and float(tree.needed) <= 1
     assert np.asarray(tree.count[layout.depth]).max() <= 10
     # every node's particles are its two children's, and its quantities are its particles'
@@ -69,6 +79,12 @@ def test_leaves_are_phantoms_and_a_shallow_layout_is_reported(n):
                 np.testing.assert_allclose(np.asarray(tree.com[level][k]), com, atol=1e-12)
                 size = np.linalg.norm(x[members] - com, axis=1).max()
                 assert float(tree.size[level][k]) == pytest.approx(size, abs=1e-12)
+                # moments about the centre of mass (P2M at the leaves, M2M above)
+                direct = moments_about(x[members], m[members], com, 3)
+                np.testing.assert_allclose(np.asarray(tree.moments[level][k]), direct,
+                                           rtol=1e-10, atol=1e-12 * float(m[members].sum()))
+            else:  # an empty node (a leaf carried down leaves its right sibling empty)
+                assert np.all(np.asarray(tree.moments[level][k]) == 0.0)
     if deepest > 0 and 10 << (deepest - 1) >= n:  # one level short: the tree is flagged, and still a permutation
         short = tree_layout(n, 10, split="com", depth=deepest - 1)
         tree = build(jnp.asarray(x), jnp.asarray(m), layout=short)
