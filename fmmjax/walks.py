@@ -303,14 +303,6 @@ def _append(buf, count, items, mask):
     return buf.at[target].set(items, mode="drop"), count + jnp.sum(mask, dtype=jnp.int32)
 
 
-def _append_back(buf, count, items, mask):
-    """:func:`_append` from the end of ``buf`` backwards (its last ``count`` entries are
-    taken); what would fall before the start is dropped (and counted)."""
-    pos = buf.shape[0] - count - jnp.cumsum(mask, dtype=jnp.int32)
-    target = jnp.where(mask & (pos >= 0), pos, buf.shape[0])
-    return buf.at[target].set(items, mode="drop"), count + jnp.sum(mask, dtype=jnp.int32)
-
-
 WALK_CHUNK = 8192
 # a failing pair of a leaf-sized node and a node of at most WIDE_LEAVES leaves' particles is
 # summed directly (one leaf x WIDE_LEAVES-leaf tile) instead of taking the leaf apart into
@@ -357,6 +349,7 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     cap_far = capacity.far_per_node * n_leaves
     cap_near = capacity.near_per_leaf * n_leaves
     cap_cand = max(capacity.candidates_per_node * n_leaves, 8 * chunk)  # the stack
+    cap_lists = cap_far + 2 * cap_near  # far | near | wide, one buffer
     sg = jax.lax.stop_gradient
     com = sg(jnp.concatenate(tree.com))
     dtype = com.dtype
@@ -387,8 +380,7 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     lane = jnp.arange(chunk, dtype=jnp.int32)
 
     def body(state):
-        (stack, top, far, n_far, n_far_b, near, n_near, n_near_b, wide, n_wide, most,
-         examined) = state
+        stack, top, lists, counts, most, examined = state
         low = jnp.maximum(top - chunk, 0)  # pop the top chunk (depth first)
         live = low + lane < top
         cand = stack[jnp.minimum(low + lane, cap_cand - 1)]
@@ -407,15 +399,26 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         body_a, body_b = is_body[a], is_body[b]
         with_body = body_a | body_b
         flipped = jnp.where(body_a[:, None], cand[:, ::-1], cand)  # the body second
-        far, n_far = _append(far, n_far, cand, accept & ~with_body)
-        far, n_far_b = _append_back(far, n_far_b, flipped, accept & with_body)
-        near, n_near = _append(near, n_near, cand, to_near & ~with_body)
-        near, n_near_b = _append_back(near, n_near_b, flipped, to_near & with_body)
         small_a = small_node[a]
         to_wide = (failed & ~small & ~same & ~with_body
                    & ((small_a & fits_wide[b]) | (small_node[b] & fits_wide[a])))
         ordered = jnp.where(small_a[:, None], cand, cand[:, ::-1])  # the leaf-sized node first
-        wide, n_wide = _append(wide, n_wide, ordered, to_wide)
+        # each candidate joins at most one list; all five appended by one scatter into
+        # ``lists`` = far (cell-cell from the front, cell-body from the back) | near (node
+        # pairs from the front, node-body from the back) | wide, in the order of the stack
+        kinds = jnp.stack([accept & ~with_body, accept & with_body, to_near & ~with_body,
+                           to_near & with_body, to_wide], axis=1)
+        at = counts + jnp.cumsum(kinds, axis=0, dtype=jnp.int32) - 1  # (chunk, 5)
+        target = jnp.select(
+            [kinds[:, 0] & (at[:, 0] < cap_far), kinds[:, 1] & (at[:, 1] < cap_far),
+             kinds[:, 2] & (at[:, 2] < cap_near), kinds[:, 3] & (at[:, 3] < cap_near),
+             kinds[:, 4] & (at[:, 4] < cap_near)],
+            [at[:, 0], cap_far - 1 - at[:, 1], cap_far + at[:, 2],
+             cap_far + cap_near - 1 - at[:, 3], cap_far + cap_near + at[:, 4]], cap_lists)
+        item = jnp.where((kinds[:, 1] | kinds[:, 3])[:, None], flipped,
+                         jnp.where(kinds[:, 4][:, None], ordered, cand))
+        lists = lists.at[target].set(item, mode="drop")
+        counts = counts + jnp.sum(kinds, axis=0, dtype=jnp.int32)
         split = failed & ~small & ~to_wide
         # which node of a pair to split: the larger one that can be split (not one particle)
         can_a, can_b = can_split[a], can_split[b]
@@ -432,8 +435,8 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         left, right = left_ok[split_node], right_ok[split_node]
         kid_ok = jnp.concatenate([split & left, split & right, split & same & left & right])
         stack, top = _append(stack, low, kids, kid_ok)
-        return (stack, top, far, n_far, n_far_b, near, n_near, n_near_b, wide, n_wide,
-                jnp.maximum(most, top), examined + jnp.sum(live, dtype=jnp.int32))
+        return (stack, top, lists, counts, jnp.maximum(most, top),
+                examined + jnp.sum(live, dtype=jnp.int32))
 
     def more(state):  # stop when the stack is empty, or has overrun (flagged below)
         stack, top, *_, most, _ = state
@@ -441,11 +444,12 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
 
     zero = jnp.zeros((), jnp.int32)
     state = (jnp.zeros((cap_cand, 2), jnp.int32), jnp.ones((), jnp.int32),
-             jnp.zeros((cap_far, 2), jnp.int32), zero, zero,
-             jnp.zeros((cap_near, 2), jnp.int32), zero, zero,
-             jnp.zeros((cap_near, 2), jnp.int32), zero, jnp.ones((), jnp.int32), zero)
-    (_, _, far, n_far, n_far_b, near, n_near, n_near_b, wide, n_wide, most,
-     examined) = jax.lax.while_loop(more, body, state)
+             jnp.zeros((cap_lists, 2), jnp.int32), jnp.zeros((5,), jnp.int32),
+             jnp.ones((), jnp.int32), zero)
+    _, _, lists, counts, most, examined = jax.lax.while_loop(more, body, state)
+    n_far, n_far_b, n_near, n_near_b, n_wide = (counts[k] for k in range(5))
+    far, near = lists[:cap_far], lists[cap_far:cap_far + cap_near]
+    wide = lists[cap_far + cap_near:]
     # an overrun stack stops the walk: what it did not examine is reported as missing. The
     # near kinds share one capacity (the wide tiles have a buffer of their own of that size)
     needed = jnp.stack([(n_far + n_far_b) / cap_far, (n_near + n_near_b + n_wide) / cap_near,
