@@ -369,8 +369,7 @@ def run_chunk(state: State, m, theta, params, damping, t_end, start=False, facto
             if alpha is not None:
                 alpha = jnp.where(starting, jnp.maximum(alpha, d.alpha_loc), alpha)
             new = State(st.t + dt, x_new, v_new, d.h, d.acc, _next_dt(d, cfg, factors),
-                        d.neighbours,
-                        u_new, d.dudt, alpha, d.alpha_loc)
+                        d.neighbours, u_new, d.dudt, alpha, d.alpha_loc)
             diag = _diagnostics(new.t, jnp.where(starting, new.dt, dt), new.x, new.v, m, d,
                                 params, cfg.hydro, u_new, cfg.gravity)
             return new, diag, d.problems

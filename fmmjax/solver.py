@@ -103,8 +103,31 @@ def _chunked(arrays, chunk: int):
     return tuple(out)
 
 
+def _add_to_locals(local, node, values, first: int = 0):
+    """``values`` (P, w) added to the coefficients first .. first + w - 1 of the rows ``node``
+    (P,) of ``local``: one (n_nodes, n) array, or the mutual walk's pair (the cells'
+    (upper, n), the single particles' below them (n_nodes - upper, 4): of those only the
+    coefficients < 4, orders <= 1, are kept; :func:`far_field_locals`)."""
+    width = values.shape[1]
+    if not isinstance(local, tuple):
+        if first == 0 and width == local.shape[1]:
+            return local.at[node].add(values)
+        return local.at[node, first:first + width].add(values)
+    cells, deep = local
+    upper = cells.shape[0]
+    inside = node < upper
+    cells = cells.at[jnp.where(inside, node, upper), first:first + width].add(values,
+                                                                              mode="drop")
+    low = min(width, deep.shape[1] - first)
+    if low > 0:
+        deep = deep.at[jnp.where(inside, deep.shape[0], node - upper), first:first + low].add(
+            values[:, :low], mode="drop")
+    return cells, deep
+
+
 def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, mutual: bool,
-                chunk: int, local=None, cell_body: bool = False):
+                chunk: int, local=None, cell_body: bool = False, upper: int | None = None,
+                fold_monopole=None):
     """Reduced local coefficients (n_nodes, (K + 1)^2) of every node from the far pairs, added
     to ``local`` (zeros when None); :func:`far_field_locals` folds the moments and expands the
     result (:func:`fmmjax.expansion.harmonic_fold`: the far field is Newtonian, so each
@@ -114,7 +137,9 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
     |sum m a| / sum m |a| = 4e-10 for a 1e-4 cluster at 1e4), and Newton's third law needs the
     same terms on both sides.
 
-    reduced_moments: (n_nodes, (P + 1)^2) moments M F. receiver, source, valid: (C,) global node
+    reduced_moments: (n_nodes, (P + 1)^2) moments M F, or with ``upper`` the pair (those of the
+    first ``upper`` nodes, masses (n_nodes,) of all: the deeper nodes' moments are their mass
+    alone). receiver, source, valid: (C,) global node
     indices (level offsets added) and validity. With ``mutual`` each pair is one mutual M2L
     (both nodes receive, eq. 20); otherwise the receiver only gets the one-sided M2L about its
     own centre. ``cell_body``: mutual pairs whose source is a single particle (its moments a
@@ -122,7 +147,14 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
     particle's mass (P2L, source order 0) and the particle's orders |k| <= 1 from the cell's
     moments (M2P), the terms of the full mutual M2L that are not zero, so Newton's third law
     holds as for any pair. The pairs are processed ``chunk`` at a time in a ``lax.scan`` so
-    memory is O(chunk * num_derivatives), not O(C * num_derivatives)."""
+    memory is O(chunk * num_derivatives), not O(C * num_derivatives).
+
+    ``upper`` (mutual walk): the nodes from index ``upper`` on are single particles whenever
+    they are far partners, read to order 1 only, whose reduced moments are their mass times
+    ``fold_monopole`` (the fold's first row); ``local`` is then the pair (locals of the
+    first ``upper`` nodes (upper, (K + 1)^2), orders <= 1 of the others (n_nodes - upper, 4)),
+    so that the scatter-adds of the cells' locals land in an array of the cells alone (at
+    N = 1e5 4.7 MB instead of 75 MB)."""
     dtype = com.dtype
     unit = jnp.array([1.0, 0.0, 0.0], dtype)
     order_k, order_m = kernel.local_order, kernel.multipole_order
@@ -138,6 +170,18 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
     else:
         plan_a, plan_b = expansion.reduced_m2l_plan(order_k, order_m, kernel.allowed)
 
+    def moments_of(node):  # reduced moments (P, (P + 1)^2) of the nodes ``node``
+        if upper is None:
+            return reduced_moments[node]
+        cells, mass = reduced_moments
+        monopole = mass[node][:, None] * fold_monopole
+        return jnp.where((node < upper)[:, None], cells[jnp.minimum(node, upper - 1)], monopole)
+
+    def mass_of(node):  # (P, 1)
+        if upper is None:
+            return reduced_moments[node][:, :1]
+        return reduced_moments[1][node][:, None]
+
     def pairs(local, xs):
         a, b, v = xs
         # unused list slots get a harmless unit separation (their results are masked out)
@@ -145,26 +189,28 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
         derivs = jax.vmap(kernel.derivatives)(sep)
         w = v[:, None].astype(dtype)
         if cell_body:
-            mass_b = reduced_moments[b][:, :1]
+            mass_b = mass_of(b)
             if p2l_is_scaled_copy:  # L_k = m d^k G(r) for every local k (eq. 27, m = 0)
                 la = mass_b * derivs[:, red_k]
             else:
                 la = jax.vmap(lambda d, mb: sum_of_products(cell_plan, mb, d))(derivs, mass_b)
             lb = jax.vmap(lambda d, ma: sum_of_products(body_plan, ma, d))(
-                derivs, reduced_moments[a])
-            return local.at[a].add(la * w).at[b, :lb.shape[1]].add(lb * w), None
-        mb = reduced_moments[b]
+                derivs, moments_of(a))
+            return _add_to_locals(_add_to_locals(local, a, la * w), b, lb * w), None
+        mb = moments_of(b)
         la = jax.vmap(lambda d, m: sum_of_products(plan_a, m, d))(derivs, mb)
         if mutual:
-            lb = jax.vmap(lambda d, m: sum_of_products(plan_b, m, d))(derivs, reduced_moments[a])
-            return local.at[a].add(la * w).at[b].add(lb * w), None
-        return local.at[a].add(la * w), None
+            lb = jax.vmap(lambda d, m: sum_of_products(plan_b, m, d))(derivs, moments_of(a))
+            return _add_to_locals(_add_to_locals(local, a, la * w), b, lb * w), None
+        return _add_to_locals(local, a, la * w), None
 
     def body(local, xs):  # lists are compacted: chunks without a valid pair are skipped
         return jax.lax.cond(any_in_batch(xs[2]), pairs, lambda c, _: (c, None), local, xs)
 
     if local is None:
-        local = jnp.zeros((com.shape[0], n_locals), dtype)
+        local = (jnp.zeros((com.shape[0], n_locals), dtype) if upper is None else
+                 (jnp.zeros((upper, n_locals), dtype),
+                  jnp.zeros((com.shape[0] - upper, min(4, n_locals)), dtype)))
     local, _ = jax.lax.scan(body, local, _chunked((receiver, source, valid), chunk))
     return local
 
@@ -417,7 +463,8 @@ def interaction_lists(tree: Tree, layout: TreeLayout, theta, walk: str, capacity
 
 
 def _angular_locals(kernel: Kernel, com, moments, pairs, valid, local, chunk: int):
-    """``local`` (n_nodes, num_locals) with each mutual far pair's
+    """``local`` (n_nodes, num_locals), or the pair of :func:`far_field_locals`, with each
+    mutual far pair's
     :func:`fmmjax.kernels.angular_corrections` added to both nodes' order-1 coefficients (a
     uniform acceleration c is phi -= c . y, and L2L passes it down exactly). Unused list slots
     get a unit separation and unit mass (their results are masked out)."""
@@ -432,8 +479,8 @@ def _angular_locals(kernel: Kernel, com, moments, pairs, valid, local, chunk: in
         c_a, c_b = jax.vmap(functools.partial(angular_corrections, kernel))(
             z_a, safe(m_a), z_b, safe(m_b))
         w = v[:, None].astype(com.dtype)
-        local = local.at[a, 1:4].add(-c_a * w).at[b, 1:4].add(-c_b * w)
-        return local, None
+        local = _add_to_locals(local, a, -c_a * w, first=1)  # order 1: coefficients 1..3
+        return _add_to_locals(local, b, -c_b * w, first=1), None
 
     def body(local, xs):
         return jax.lax.cond(any_in_batch(xs[2]), step, lambda c, _: (c, None), local, xs)
@@ -443,28 +490,46 @@ def _angular_locals(kernel: Kernel, com, moments, pairs, valid, local, chunk: in
 
 
 def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk: str,
-                     angular: bool = False):
-    """The M2L stage: local coefficients (n_nodes, num_locals) of every node (heap order:
-    level l at offset 2^l - 1). Mutual walk: one mutual M2L per far pair, both nodes receive;
+                     angular: bool = False, leaf_size: int = DEFAULT_LEAF_SIZE):
+    """The M2L stage: local coefficients of every node (heap order: level l at offset
+    2^l - 1), (n_nodes, num_locals) for the phantom walk, and for the mutual walk the pair
+    (the nodes' down to the near-field leaves (upper, num_locals), orders <= 1 of the deeper
+    ones (n_nodes - upper, 4)). Mutual walk: one mutual M2L per far pair, both nodes receive;
     phantom walk: one-sided M2L, only the leaves receive. ``angular`` (mutual walk, symmetric
     kernel): every far pair's forces made the gradient of its truncated pair energy
-    (:func:`_angular_locals`), which conserves angular momentum as well as linear."""
+    (:func:`_angular_locals`), which conserves angular momentum as well as linear.
+
+    Mutual walk, below the level of the near-field leaves of ``leaf_size`` particles: only
+    single particles are far partners (:func:`fmmjax.walks.dual_walk`), whose moments about
+    themselves are their mass alone and whose locals are read to order 1 only
+    (:func:`evaluate_locals`), so those nodes' moments are folded and their locals expanded
+    as the monopole and orders <= 1 (the harmonic fold is the identity there; bitwise the
+    full products, which at N = 1e5 cost 44 + 65 ms for the 94% of the nodes that are
+    deeper), and neither their reduced moments nor their higher local components are
+    materialised (at N = 1e6 two (2^21, 36) and (2^21, 56) float64 arrays, 1.5 GB).
+    ``leaf_size`` must be the one the walk was given (:func:`interaction_lists`): with a
+    larger one, near-field leaves that are far partners would be taken for single
+    particles."""
     com, moments = jnp.concatenate(tree.com), jnp.concatenate(tree.moments)
     dtype = com.dtype
     fold = jnp.asarray(expansion.harmonic_fold(kernel.multipole_order), dtype)
     expand = jnp.asarray(expansion.harmonic_fold(kernel.local_order).T, dtype)
-    reduced = moments @ fold
     if walk == "mutual":
+        upper = min((2 << near_field_leaves(layout, leaf_size)[1]) - 1, com.shape[0])
+        reduced = (moments[:upper] @ fold, moments[:, 0])
+        kw = dict(upper=upper, fold_monopole=fold[0])
         local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
-                            lists.far_valid, True, FAR_CHUNK)
+                            lists.far_valid, True, FAR_CHUNK, **kw)
         local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
-                            lists.far_body_valid, True, FAR_CHUNK, local, cell_body=True)
-        local = local @ expand
+                            lists.far_body_valid, True, FAR_CHUNK, local, cell_body=True, **kw)
+        cells, deep = local  # deep: orders 0 and 1
+        local = (cells @ expand, deep)
         if angular:
             for valid in (lists.far_valid, lists.far_body_valid):
                 local = _angular_locals(kernel, com, moments, lists.far, valid, local,
                                         ANGULAR_CHUNK)
         return local
+    reduced = moments @ fold
     offsets = _level_offsets(layout)
     receiver = jnp.concatenate([f[:, 0] + offsets[layout.depth] for f in lists.far])
     source = jnp.concatenate([f[:, 1] + o for f, o in zip(lists.far, offsets)])
@@ -479,7 +544,9 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
 
 def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel: Kernel,
                     walk: str, leaf_size: int = DEFAULT_LEAF_SIZE):
-    """The L2P stage: far-field accelerations (L, 3) and potentials (L,) in slots' order.
+    """The L2P stage: far-field accelerations (L, 3) and potentials (L,) in slots' order, from
+    the locals of :func:`far_field_locals` (for the mutual walk the pair of the cells' and
+    the single particles' below the near-field leaves).
 
     Mutual walk: a down-pass (Dehnen 2002, Algorithm 2) from the root to the near-field leaves
     (the level D of ``leaf_size`` leaves), one level per scan step on a (2^D, num_locals) carry
@@ -501,6 +568,7 @@ def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel:
         return l2p(local[node], slots.x - com_all[node])
     top = min(near_field_leaves(layout, leaf_size)[1], depth)  # the near-field leaves' level
     lane = jnp.arange(1 << top)
+    local, deep = local  # the cells' (upper, num_locals), the particles' below (.., 4)
 
     def down(carry, level):
         coeffs, centre = carry
@@ -516,9 +584,9 @@ def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel:
     leaf = slots.slot >> (depth - top)
     acc, phi = l2p(coeffs[leaf], slots.x - centre[leaf])
     if depth > top:  # single particles below the leaves: L2P at offset 0
-        below = jnp.stack([offsets[lv] + (slots.slot >> (depth - lv))
+        below = jnp.stack([offsets[lv] - offsets[top + 1] + (slots.slot >> (depth - lv))
                            for lv in range(top + 1, depth + 1)])
-        low = jnp.sum(local[below][:, :, :4], axis=0)
+        low = jnp.sum(deep[below][:, :, :4], axis=0)
         acc, phi = acc - low[:, 1:], phi + low[:, 0]
     return acc, phi
 
@@ -619,7 +687,7 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
                              split=split, tree_depth=tree_depth)
     lists = interaction_lists(tree, layout, theta, walk, capacity, mac, leaf_size)
     slots = slot_arrays(positions, masses, h, tree, layout, walk)
-    local = far_field_locals(tree, layout, lists, kernel, walk, angular)
+    local = far_field_locals(tree, layout, lists, kernel, walk, angular, leaf_size)
     acc_far, phi_far = evaluate_locals(local, tree, layout, slots, kernel, walk, leaf_size)
     acc_near, phi_near = near_field(slots, layout, lists, walk, leaf_size)
     acc = to_particle_order(acc_far + acc_near, slots, n)

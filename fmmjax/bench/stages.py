@@ -65,7 +65,7 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
         tr, layout, th, walk, cap, mac, leaf_size), tree, theta)
     slots = grav.slot_arrays(positions, masses, h, tree, layout, walk)
     local = timed("M2L (far pairs)", lambda tr, li: grav.far_field_locals(
-        tr, layout, li, k, walk), tree, lists)
+        tr, layout, li, k, walk, leaf_size=leaf_size), tree, lists)
     timed("L2P", lambda lo, tr, sl: grav.evaluate_locals(lo, tr, layout, sl, k, walk,
                                                         leaf_size),
           local, tree, slots)
@@ -120,7 +120,7 @@ def sample(dist: str, n: int, seed: int = 0):
 
 def main(argv=None):
     """``python -m fmmjax bench stages [--n N ...] [--dist D] [--walk W] [--kernel K]
-    [--order P] [--theta T] [--repeats R]``: one table per N."""
+    [--order P] [--theta T] [--leaf-size L] [--repeats R]``: one table per N."""
     p = argparse.ArgumentParser(prog="python -m fmmjax bench stages", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, nargs="+", default=[10000, 100000],
@@ -135,6 +135,8 @@ def main(argv=None):
                    help="expansion order of the symmetric kernel (default: 3)")
     p.add_argument("--theta", type=float, default=0.5,
                    help="opening angle in [0, 1] (default: 0.5)")
+    p.add_argument("--leaf-size", type=int, default=10,
+                   help="particles per leaf (default: 10, PHANTOM's minpart)")
     p.add_argument("--repeats", type=int, default=5,
                    help="timed calls per stage; the table gives their median (default: 5)")
     a = p.parse_args(argv)  # first: --help and bad options answer before any work
@@ -144,9 +146,9 @@ def main(argv=None):
     for n in a.n:
         pos, m = sample(a.dist, n, 0)
         rows, info = stage_times(pos, m, theta=a.theta, walk=a.walk, kernel=a.kernel,
-                                 order=a.order, repeats=a.repeats)
+                                 order=a.order, leaf_size=a.leaf_size, repeats=a.repeats)
         print_stage_table(f"{a.dist} N = {n}, {a.walk} walk, {a.kernel} p = {a.order}, "
-                          f"theta = {a.theta}; {info}", rows)
+                          f"theta = {a.theta}, leaf size {a.leaf_size}; {info}", rows)
     return 0
 
 
