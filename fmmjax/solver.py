@@ -516,7 +516,8 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
     expand = jnp.asarray(expansion.harmonic_fold(kernel.local_order).T, dtype)
     if walk == "mutual":
         upper = min((2 << near_field_leaves(layout, leaf_size)[1]) - 1, com.shape[0])
-        reduced = (moments[:upper] @ fold, moments[:, 0])
+        mass = jnp.concatenate(tree.mass)  # the deeper nodes' moment set (tree.moments stops)
+        reduced = (moments[:upper] @ fold, mass)
         kw = dict(upper=upper, fold_monopole=fold[0])
         local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
                             lists.far_valid, True, FAR_CHUNK, **kw)
@@ -524,7 +525,9 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
                             lists.far_body_valid, True, FAR_CHUNK, local, cell_body=True, **kw)
         cells, deep = local  # deep: orders 0 and 1
         local = (cells @ expand, deep)
-        if angular:
+        if angular:  # every node's moments, the deeper ones' their mass
+            moments = jnp.zeros((com.shape[0], moments.shape[1]), dtype).at[:upper].set(
+                moments[:upper]).at[upper:, 0].set(mass[upper:])
             for valid in (lists.far_valid, lists.far_body_valid):
                 local = _angular_locals(kernel, com, moments, lists.far, valid, local,
                                         ANGULAR_CHUNK)

@@ -162,7 +162,9 @@ class Tree(NamedTuple):
     count[l]: (2^l,) int; mass[l]: (2^l,); com[l]: (2^l, 3); size[l]: (2^l,);
     hmax[l]: (2^l,) (zeros when no h was given); split_axis[l]: (2^l,) int for l < D (-1 for
         levels taken from a coarse seed, see :func:`build_tree`);
-    moments[l]: (2^l, num_components(order)) or an empty tuple when no order was given;
+    moments[l]: (2^l, num_components(order)) for the levels l <= moment_depth (every level
+        when :func:`build_tree` was given no ``moment_depth``; below it a node's moment set is
+        its mass, ``mass[l]``), or an empty tuple when no order was given;
     needed: scalar, the largest child count / child slots of any split (com split only, 0 for
         the median split): > 1 means the layout was too shallow for PHANTOM's rule and the tree
         is not the one asked for (some node was split at its median instead): rebuild with a
@@ -298,8 +300,10 @@ def _presorted_levels(pos_pad, m_pad, perm, valid, first: int, layout: TreeLayou
 
 
 def _by_level(values, layout: TreeLayout) -> tuple:
-    """A level-major array of all nodes (n_nodes, ...) as the tuple of its levels 0..D."""
-    return tuple(values[(1 << lv) - 1:(2 << lv) - 1] for lv in range(layout.depth + 1))
+    """A level-major array of the nodes of levels 0..L (2^(L + 1) - 1, ...), L <= D, as the
+    tuple of its levels."""
+    levels = min(layout.depth, (values.shape[0] + 1).bit_length() - 2)
+    return tuple(values[(1 << lv) - 1:(2 << lv) - 1] for lv in range(levels + 1))
 
 
 def _node_properties(x, m, h, v, layout: TreeLayout):
@@ -372,11 +376,13 @@ def from_slots(values, tree: Tree, n: int):
     return permute_from_slots(values, tree.perm, n)
 
 
-def _level_moments(x_slots, m_slots, com_all, mass_all, layout: TreeLayout, order: int,
+def _level_moments(x_slots, m_slots, com_all, layout: TreeLayout, order: int,
                    moment_depth: int | None = None):
-    """Moments (n_nodes, M) of every node about its centre of mass (centres ``com_all``
-    (n_nodes, 3) and masses ``mass_all`` (n_nodes,), level-major), for the levels down to
-    ``moment_depth`` (None: all levels); the nodes below it get their monopole (mass) only.
+    """Moments (2^(moment_depth + 1) - 1, M) of the nodes of the levels down to
+    ``moment_depth`` (None: all levels, (n_nodes, M)) about their centres of mass (centres
+    ``com_all`` (n_nodes, 3), level-major); the deeper nodes' moment set is their mass alone
+    and is not stored (at N = 1e6, p = 5, leaf 16 the mutual walk's full-depth tree would
+    hold (2^21, 56) float64 = 0.94 GB, 94% of it masses and zeros).
 
     Direct P2M (eq. 28) at level ``moment_depth``, whose nodes own contiguous equal runs of
     slots (a reshape and a sum, no scatter), then exact M2M (:func:`fmmjax.expansion.m2m`)
@@ -390,9 +396,9 @@ def _level_moments(x_slots, m_slots, com_all, mass_all, layout: TreeLayout, orde
     every level it replaces (O(D N M), a sorted scatter into the scan's carry) agreed to
     7e-14 of each level's largest moment."""
     offsets = [(1 << level) - 1 for level in range(layout.depth + 1)]
-    n_nodes = com_all.shape[0]
     n_moments = num_components(order)
     last = layout.depth if moment_depth is None else max(0, min(moment_depth, layout.depth))
+    n_nodes = (2 << last) - 1  # the nodes of levels 0..last
     per_node = layout.n_pad >> last
     y = x_slots - jnp.repeat(com_all[offsets[last]:offsets[last] + (1 << last)], per_node,
                              axis=0)
@@ -417,9 +423,6 @@ def _level_moments(x_slots, m_slots, com_all, mass_all, layout: TreeLayout, orde
                 both[:width] + both[width:], mode="drop"), None
 
         moments_all, _ = jax.lax.scan(one_level, moments_all, jnp.arange(last - 1, -1, -1))
-    if last < layout.depth:  # below: the monopole only
-        deep = offsets[last + 1]
-        moments_all = moments_all.at[deep:, 0].set(mass_all[deep:])
     return moments_all
 
 
@@ -457,10 +460,10 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     jit-able (``leaf_size``, ``multipole_order`` and ``moment_depth`` static) and vmap-able
     over a leading batch axis. ``multipole_order`` adds the moments M_m = sum m y^m / m! about
     each node's centre of mass for |m| <= order (P2M at the bottom, M2M above), as used by the
-    kernels. ``moment_depth`` (None: every level) limits them to the levels <= moment_depth:
-    deeper nodes get their mass as M_0 and zeros above (exact for single particles; the
-    mutual walk's gravity asks for the near-field leaf level, below which only single
-    particles are far partners).
+    kernels. ``moment_depth`` (None: every level) limits them to the levels <= moment_depth
+    (``Tree.moments`` then has moment_depth + 1 levels): a deeper node's moment set is its
+    mass (exact for single particles; the mutual walk's gravity asks for the near-field leaf
+    level, below which only single particles are far partners).
 
     ``coarse_perm`` (n_pad of leaf size ``coarse_leaf_size``,) seeds the first levels: the
     slot order of a tree of the same particles with leaves of ``coarse_leaf_size`` (e.g. the
@@ -507,7 +510,7 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     axes = tuple(axes[lv, :layout.nodes(lv)] for lv in range(layout.depth))
     moments = ()
     if multipole_order is not None:
-        moments = _by_level(_level_moments(x_s, jnp.where(valid, m_s, 0.0), com_all, mass_all,
-                                           layout, multipole_order, moment_depth), layout)
+        moments = _by_level(_level_moments(x_s, jnp.where(valid, m_s, 0.0), com_all, layout,
+                                           multipole_order, moment_depth), layout)
     count, mass, com, hmax = (_by_level(a, layout) for a in (count, mass_all, com_all, hmax))
     return Tree(perm, valid, count, mass, com, size, hmax, tuple(axes), moments, needed)

@@ -117,19 +117,16 @@ def test_degenerate_positions():
     np.testing.assert_allclose(t.size[0][0], 7.5)
 
 
-def test_moment_depth_keeps_the_monopole_below():
+def test_moment_depth_stores_the_levels_down_to_it():
     """moment_depth: the levels down to it have the full moments (the same as without it, up
-    to the summation order); the deeper nodes their mass as M_0 and zeros above."""
+    to the summation order); the deeper levels are not stored (their moment set is the mass)."""
     from fmmjax import scenes
     x, m = (jnp.asarray(a) for a in scenes.plummer_positions(300, 5))
     full = build_tree(x, m, leaf_size=1, multipole_order=3)
     cut = build_tree(x, m, leaf_size=1, multipole_order=3, moment_depth=4)
-    for level, (a, b) in enumerate(zip(full.moments, cut.moments)):
-        if level <= 4:
-            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-15)
-        else:
-            np.testing.assert_allclose(b[:, 0], full.mass[level], rtol=1e-14)
-            assert np.all(np.asarray(b[:, 1:]) == 0.0)
+    assert len(full.moments) == len(full.mass) and len(cut.moments) == 5
+    for a, b in zip(full.moments, cut.moments):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-15)
 
 
 @pytest.mark.parametrize("n", [11, 1003])
