@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from .solver import any_in_batch
+from .sorting import stable_argsort_bounded
 from .tree import Tree, TreeLayout, build_tree, to_slots, tree_layout
 from .walks import R_KERN, WalkCapacity, mutual_walk
 
@@ -212,7 +213,7 @@ def _source_table(near, near_valid, n_leaves: int, cap: int):
     src = jnp.concatenate([b, a])
     ok = jnp.concatenate([near_valid, near_valid & (a != b)])
     key = jnp.where(ok, recv, n_leaves)
-    order = jnp.argsort(key, stable=True)
+    order = stable_argsort_bounded(key, n_leaves)  # 60 -> 11 ms at N = 1e4 (fmmjax.sorting)
     recv_sorted, src_sorted = key[order], src[order]
     counts = jax.ops.segment_sum(ok.astype(jnp.int32), jnp.where(ok, recv, 0),
                                  num_segments=n_leaves)
