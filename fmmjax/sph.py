@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity, NeighbourList, neighbour_lists
+from .sorting import ordered_by_group_and_key
 from .tree import (DEFAULT_LEAF_SIZE, from_slots, permute_from_slots, permute_to_slots,
                    to_slots, tree_layout)
 from .validation import check_density_inputs, check_hydro_inputs, check_options
@@ -735,8 +736,11 @@ class NeighbourCache(NamedTuple):
 def partner_displacements(h, d):
     """D_i = max {d_j : h_j <= h_i} (N,) for smoothing lengths h (N,) and displacements d
     (N,): the largest displacement among the particles whose h is at most h_i (ties
-    included), the partner bound of the reuse rule of :class:`NeighbourCache`. One sort."""
-    order = jnp.argsort(h)
+    included), the partner bound of the reuse rule of :class:`NeighbourCache`. One stable
+    argsort as two integer sorts (:func:`fmmjax.sorting.ordered_by_group_and_key`)."""
+    n = h.shape[0]
+    order = ordered_by_group_and_key(jnp.arange(n, dtype=jnp.int32), h,
+                                     jnp.zeros((n,), jnp.int32), 1)
     h_sorted = h[order]
     running = jax.lax.cummax(d[order])
     last = jnp.searchsorted(h_sorted, h, side="right") - 1  # the last j with h_j <= h_i

@@ -23,3 +23,19 @@ def test_equals_the_stable_argsort(bound):
 def test_empty_and_single():
     assert stable_argsort_bounded(jnp.zeros((0,), jnp.int32), 5).shape == (0,)
     np.testing.assert_array_equal(stable_argsort_bounded(jnp.array([4]), 5), [0])
+
+
+@pytest.mark.parametrize("n_groups", [1, 4])
+def test_group_key_order_equals_the_lexsort(n_groups):
+    """Ties in the key (repeated values, +0 and -0, the padding's inf), negative keys, groups."""
+    from fmmjax.sorting import ordered_by_group_and_key
+    rng = np.random.default_rng(n_groups)
+    n = 2048
+    values = rng.permutation(n)
+    key = rng.choice(np.array([-3.5, -1e-300, -0.0, 0.0, 1e-300, 2.0, np.inf]), n)
+    key[: n // 2] = rng.normal(size=n // 2)
+    group = np.sort(rng.integers(0, n_groups, n))
+    want = values[np.lexsort((values, np.where(key == 0, 0.0, key), group))]
+    got = jax.jit(ordered_by_group_and_key, static_argnums=3)(
+        jnp.asarray(values), jnp.asarray(key), jnp.asarray(group), n_groups)
+    np.testing.assert_array_equal(np.asarray(got), want)
