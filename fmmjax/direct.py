@@ -23,7 +23,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from .green import spline_force_kernel, spline_potential_kernel
+from .green import spline_force_kernel, spline_potential_kernel, squared_norm
 from .validation import check_particles
 
 __all__ = ["direct_field_at", "direct_gravity", "pair_interaction", "pair_interaction_r2"]
@@ -33,7 +33,7 @@ def pair_interaction(dx, h_i=None, h_j=None):
     """(G, phi) for separations dx (..., 3) = x_i - x_j: the acceleration of i is -m_j G dx
     (G = |a| / (m_j r)) and the potential m_j phi. Zero separation gives (0, 0) when unsoftened
     and (0, the softened value) otherwise; callers mask self pairs."""
-    return pair_interaction_r2(jnp.sum(dx * dx, axis=-1), h_i, h_j)
+    return pair_interaction_r2(squared_norm(dx), h_i, h_j)
 
 
 def pair_interaction_r2(r2, h_i=None, h_j=None):

@@ -83,6 +83,13 @@ def _check_kind(green: str, method: str | None = None) -> None:
         raise ValueError(f"method must be one of {DERIVATIVE_METHODS}, got {method!r}")
 
 
+def squared_norm(dx):
+    """|dx|^2 (...) of vectors dx (..., 3) as dx_x^2 + dx_y^2 + dx_z^2, written out: XLA's
+    CPU backend lowers ``jnp.sum(dx * dx, axis=-1)`` over the axis of 3 to a reduction fusion
+    that costs several times the elementwise loop (ARCHITECTURE.md, eighteenth session)."""
+    return dx[..., 0] * dx[..., 0] + dx[..., 1] * dx[..., 1] + dx[..., 2] * dx[..., 2]
+
+
 def spline_potential_kernel(q):
     """M4 cubic-spline softened potential phi~(q) in units h = 1; -1/q for q >= 2.
 

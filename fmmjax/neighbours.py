@@ -40,6 +40,7 @@ import jax.numpy as jnp
 
 from .solver import any_in_batch
 from .sorting import stable_argsort_bounded
+from .green import squared_norm
 from .tree import Tree, TreeLayout, build_tree, to_slots, tree_layout
 from .walks import R_KERN, WalkCapacity, mutual_walk
 
@@ -275,13 +276,13 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
         # trial neighbours of the leaf
         d = x_slots[cand] - com[leaf]
         reach_leaf = size[leaf] + r_kern * jnp.maximum(hmax[leaf], hs_slots[cand])
-        near_leaf = cand_ok & (jnp.sum(d * d, axis=-1) < reach_leaf * reach_leaf)
+        near_leaf = cand_ok & (squared_norm(d) < reach_leaf * reach_leaf)
         trial, n_trial = _first_hits(near_leaf[None], cand[None], t, 0)
         trial, n_trial = trial[0], n_trial[0]
         trial_ok = jnp.arange(t) < n_trial
         # neighbours of each particle of the leaf among the trial neighbours
         dx = x_slots[own][:, None, :] - x_slots[trial][None, :, :]
-        r2 = jnp.sum(dx * dx, axis=-1)                                  # (S, T)
+        r2 = squared_norm(dx)                                            # (S, T)
         reach = r_kern * jnp.maximum(hs_slots[own][:, None], hs_slots[trial][None, :])
         hit = (trial_ok[None, :] & valid_slots[own][:, None] & (r2 < reach * reach)
                & (trial[None, :] != own[:, None]))

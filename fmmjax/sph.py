@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from .neighbours import DEFAULT_NEIGHBOUR_CAPACITY, NeighbourCapacity, NeighbourList, neighbour_lists
+from .green import squared_norm
 from .sorting import ordered_by_group_and_key
 from .tree import (DEFAULT_LEAF_SIZE, from_slots, permute_from_slots, permute_to_slots,
                    to_slots, tree_layout)
@@ -220,7 +221,7 @@ def neighbour_distances(x, m, lists: NeighbourList) -> NeighbourDistances:
     tiers of the lists: computed once per neighbour list, reused by every Newton iteration."""
     def block(rows, idx, ok):
         d = x[rows][:, None, :] - x[idx]
-        r = jnp.sqrt(jnp.sum(d * d, axis=-1))
+        r = jnp.sqrt(squared_norm(d))
         return jnp.where(ok, r, 0.0), jnp.where(ok, m[idx], 0.0)
 
     r, mm = _over_row_chunks(block, lists.index, lists.valid)
@@ -452,7 +453,7 @@ def velocity_gradients(x, v, a, m, slot_valid, rho, h, lists: NeighbourList):
         def mine(f):
             return f[rows][:, None]
         dxs = jnp.stack([x[idx, k] - mine(x[:, k]) for k in range(3)], -1)  # x_j - x_i
-        r = jnp.sqrt(jnp.sum(dxs * dxs, axis=-1))
+        r = jnp.sqrt(squared_norm(dxs))
         live = ok & (r > 0)
         ra = jnp.where(live, r, 1.0)
         hh = mine(h)

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from .expansion import m2m
-from .green import monomials
+from .green import monomials, squared_norm
 from .multiindex import num_components
 from .sorting import ordered_by_group_and_key
 
@@ -345,7 +345,7 @@ def _level_size(x, v, com_all, level, layout: TreeLayout):
     (2^depth,), those past 2^level unused), from the centres of all nodes ``com_all``
     (n_nodes, 3), level-major."""
     node = jnp.arange(layout.n_pad) // jnp.right_shift(layout.n_pad, level)
-    d2 = jnp.sum((x - com_all[(jnp.left_shift(1, level) - 1) + node]) ** 2, axis=-1)
+    d2 = squared_norm(x - com_all[(jnp.left_shift(1, level) - 1) + node])
     return jnp.sqrt(jax.ops.segment_max(jnp.where(v, d2, 0.0), node,
                                         num_segments=layout.nodes(layout.depth),
                                         indices_are_sorted=True))

@@ -38,6 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .green import squared_norm
 from .tree import Tree, TreeLayout, near_field_leaves
 
 __all__ = ["WalkCapacity", "InteractionLists", "DualLists", "MutualRules", "PhantomRules",
@@ -137,7 +138,7 @@ class MutualRules:
                                   tree.count[level])
         same = a == b
         empty = (count[a] == 0) | (count[b] == 0)
-        r = jnp.linalg.norm(com[a] - com[b], axis=1)
+        r = jnp.sqrt(squared_norm(com[a] - com[b]))
         reach = size[a] + size[b]
         separated = ((self.theta * r > reach)
                      & (r > reach + self.r_kern * jnp.maximum(hmax[a], hmax[b])))
@@ -196,7 +197,7 @@ class PhantomRules:
         com, size, hmax, count = (tree.com[level], tree.size[level], tree.hmax[level],
                                   tree.count[level])
         empty = (leaf_count[leaf] == 0) | (count[node] == 0)
-        r2 = jnp.sum((leaf_com[leaf] - com[node]) ** 2, axis=1)
+        r2 = squared_norm(leaf_com[leaf] - com[node])
         reach = size[node] if self.mac == "source" else leaf_size[leaf] + size[node]
         overlap = leaf_size[leaf] + size[node] + self.r_kern * jnp.maximum(leaf_h[leaf],
                                                                            hmax[node])
