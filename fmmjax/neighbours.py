@@ -270,8 +270,9 @@ def lists_on_tree(tree: Tree, layout: TreeLayout, x_slots, hs_slots,
         trials), the trial count (among those sources)."""
         leaf, sources, n_sources = args
         sources = sources[:c_used]
-        own = leaf * s + jnp.arange(s)                                   # (S,)
-        cand = (sources[:, None] * s + jnp.arange(s)[None, :]).reshape(-1)  # (c_used S,)
+        lane = jnp.arange(s, dtype=jnp.int32)  # int32 slots (not int64 under x64): half the
+        own = leaf * s + lane                  # traffic of the candidate and result blocks (S,)
+        cand = (sources[:, None] * s + lane[None, :]).reshape(-1)        # (c_used S,)
         cand_ok = jnp.repeat(jnp.arange(c_used) < n_sources, s) & valid_slots[cand]
         # trial neighbours of the leaf
         d = x_slots[cand] - com[leaf]
