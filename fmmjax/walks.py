@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from .green import squared_norm
+from .counting import running_count
 from .tree import Tree, TreeLayout, near_field_leaves
 
 __all__ = ["WalkCapacity", "InteractionLists", "DualLists", "MutualRules", "PhantomRules",
@@ -298,7 +299,7 @@ def _append(buf, count, items, mask):
     """Write items[mask] (K, 2) into ``buf`` (C, 2) after its first ``count`` entries, in order;
     returns (buf, count + how many). What falls past the capacity is dropped, but the count
     still grows by all of them, so the caller sees the overflow."""
-    pos = count + jnp.cumsum(mask, dtype=jnp.int32) - 1
+    pos = count + running_count(mask) - 1
     cap = buf.shape[0]
     target = jnp.where(mask, pos, cap)
     return buf.at[target].set(items, mode="drop"), count + jnp.sum(mask, dtype=jnp.int32)
@@ -409,7 +410,7 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         # pairs from the front, node-body from the back) | wide, in the order of the stack
         kinds = jnp.stack([accept & ~with_body, accept & with_body, to_near & ~with_body,
                            to_near & with_body, to_wide], axis=1)
-        at = counts + jnp.cumsum(kinds, axis=0, dtype=jnp.int32) - 1  # (chunk, 5)
+        at = counts + running_count(kinds, axis=0) - 1  # (chunk, 5)
         target = jnp.select(
             [kinds[:, 0] & (at[:, 0] < cap_far), kinds[:, 1] & (at[:, 1] < cap_far),
              kinds[:, 2] & (at[:, 2] < cap_near), kinds[:, 3] & (at[:, 3] < cap_near),
