@@ -595,9 +595,10 @@ def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel:
     leaf = slots.slot >> (depth - top)
     acc, phi = l2p(coeffs[leaf], slots.x - centre[leaf])
     if depth > top:  # single particles below the leaves: L2P at offset 0
-        below = jnp.stack([offsets[lv] - offsets[top + 1] + (slots.slot >> (depth - lv))
-                           for lv in range(top + 1, depth + 1)])
-        low = jnp.sum(deep[below][:, :, :4], axis=0)
+        # each level's rows gathered and added in turn (jnp.sum over a stacked leading axis
+        # of 4 levels is a YNNPACK reduction: 30 ms of the L2P at N = 1e5, ARCHITECTURE.md)
+        low = sum(deep[offsets[lv] - offsets[top + 1] + (slots.slot >> (depth - lv))][:, :4]
+                  for lv in range(top + 1, depth + 1))
         acc, phi = acc - low[:, 1:], phi + low[:, 0]
     return acc, phi
 

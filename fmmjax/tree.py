@@ -327,8 +327,11 @@ def _node_properties(x, m, h, v, layout: TreeLayout):
         half = leaves // 2
 
         def one_level(carry, _):
+            # the two children added as two slices (a reduction over an axis of 2 is a
+            # YNNPACK fusion on XLA's CPU backend, several times slower; the same sums)
             sums, count, hmax = (a.reshape((half, 2) + a.shape[1:]) for a in carry)
-            parent = (sums.sum(axis=1), count.sum(axis=1), hmax.max(axis=1))
+            parent = (sums[:, 0] + sums[:, 1], count[:, 0] + count[:, 1],
+                      jnp.maximum(hmax[:, 0], hmax[:, 1]))
             return tuple(jnp.concatenate([a, jnp.zeros_like(a)]) for a in parent), parent
 
         _, up = jax.lax.scan(one_level, bottom, None, length=depth)  # step i: level D-1-i
@@ -403,7 +406,11 @@ def _level_moments(x_slots, m_slots, com_all, layout: TreeLayout, order: int,
     y = x_slots - jnp.repeat(com_all[offsets[last]:offsets[last] + (1 << last)], per_node,
                              axis=0)
     mono = jax.vmap(lambda v: monomials(v, order, scaled=True))(y) * m_slots[:, None]
-    bottom = mono.reshape(1 << last, per_node, n_moments).sum(axis=1)
+    mono = mono.reshape(1 << last, per_node, n_moments)
+    # a node's slots added in turn where they are few (a YNNPACK reduction otherwise: 28 ms of
+    # the N = 1e5, p = 5 tree; ARCHITECTURE.md, eighteenth session)
+    bottom = (sum(mono[:, j] for j in range(per_node)) if per_node <= 32
+              else mono.sum(axis=1))
     moments_all = jax.lax.dynamic_update_slice(
         jnp.zeros((n_nodes, n_moments), x_slots.dtype), bottom, (offsets[last], 0))
     if last > 0:
