@@ -1,10 +1,10 @@
 """Running counts (inclusive cumulative sums of integers) for the walks' and lists' compactions.
 
 XLA's CPU backend lowers ``jnp.cumsum`` to a windowed reduction that is 2-2.5x slower than
-``lax.associative_scan`` with an add (measured, 2-2.5x on the 2-core EPYC, int32, min of 20
-calls: (8192, 5) along axis 0 214 -> 119 us, the dual walk's per-round count; (2560, 512)
-along axis 1 4.5 -> 1.8 ms, the neighbour search's hit counts; (1571840,) 8.3 -> 3.5 ms, a
-list compaction). Integer sums are exact, so the values are ``jnp.cumsum``'s bitwise.
+``lax.associative_scan`` with an add (measured on the 2-core EPYC, int32, min of 20 calls:
+(8192, 5) along axis 0 214 -> 119 us, the dual walk's per-round count; (2560, 512) along axis
+1 4.5 -> 1.8 ms, the neighbour search's hit counts; (1571840,) 8.3 -> 3.5 ms, a list
+compaction). Integer sums are exact, so the values are ``jnp.cumsum``'s bitwise.
 
 In isolation, that is: inside the programs the gain is not general (measured, old and new
 alternated in one process). The dual walk's per-round counts and stack pushes gained 13-15%

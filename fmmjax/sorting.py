@@ -53,13 +53,15 @@ def _ordered_bits(x):
 
 def ordered_by_group_and_key(values, key, group, n_groups: int):
     """``values[jnp.lexsort((values, key, group))]``: ``values`` (n,), distinct integers in
-    [0, n) (a permutation, e.g. a tree's slot order), ordered by integer ``group`` (n,) in [0, n_groups) (static bound), then by
-    float ``key`` (n,), then by value. With int64 (``jax_enable_x64``) and
-    n_groups n^2 < 2^63: the key's dense rank r (its order-preserving bits sorted, then
-    searched), then one sort of (group n + r) n + value; otherwise ``jnp.lexsort``. NaN keys
-    give an undefined order (nothing is checked inside jit)."""
+    [0, n) (a permutation, e.g. a tree's slot order), ordered by integer ``group`` (n,) in
+    [0, n_groups) (static bound), then by float ``key`` (n,), then by value. With int64
+    (``jax_enable_x64``), a float32 or float64 key and n_groups n^2 < 2^63: the key's dense
+    rank r (its order-preserving bits sorted, then searched), then one sort of
+    (group n + r) n + value; otherwise ``jnp.lexsort``. NaN keys give an undefined order
+    (nothing is checked inside jit)."""
     n = values.shape[0]
-    if n == 0 or not _int64_available() or n_groups * n * n >= 2**63:
+    if (n == 0 or not _int64_available() or n_groups * n * n >= 2**63
+            or jnp.dtype(key.dtype).itemsize not in (4, 8)):
         return values[jnp.lexsort((values, key, group))]
     bits = _ordered_bits(key)
     rank = jnp.searchsorted(jax.lax.sort(bits), bits, side="left").astype(jnp.int64)

@@ -39,3 +39,17 @@ def test_group_key_order_equals_the_lexsort(n_groups):
     got = jax.jit(ordered_by_group_and_key, static_argnums=3)(
         jnp.asarray(values), jnp.asarray(key), jnp.asarray(group), n_groups)
     np.testing.assert_array_equal(np.asarray(got), want)
+
+
+def test_group_key_order_other_key_dtypes():
+    """float16 keys (no packed path) and float32 keys give the lexsort's order too."""
+    from fmmjax.sorting import ordered_by_group_and_key
+    rng = np.random.default_rng(3)
+    n = 257
+    values = rng.permutation(n)
+    group = np.sort(rng.integers(0, 3, n))
+    for dtype in (np.float16, np.float32):
+        key = rng.normal(size=n).round(1).astype(dtype)  # ties
+        want = values[np.lexsort((values, key, group))]
+        got = ordered_by_group_and_key(jnp.asarray(values), jnp.asarray(key), jnp.asarray(group), 3)
+        np.testing.assert_array_equal(np.asarray(got), want)
