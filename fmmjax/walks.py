@@ -302,7 +302,7 @@ def _append(buf, count, items, mask):
     pos = count + running_count(mask) - 1
     cap = buf.shape[0]
     target = jnp.where(mask, pos, cap)
-    return buf.at[target].set(items, mode="drop"), count + jnp.sum(mask, dtype=jnp.int32)
+    return buf.at[target].set(items, mode="drop"), pos[-1] + 1  # count + how many
 
 
 WALK_CHUNK = 8192
@@ -410,7 +410,7 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         # pairs from the front, node-body from the back) | wide, in the order of the stack
         kinds = jnp.stack([accept & ~with_body, accept & with_body, to_near & ~with_body,
                            to_near & with_body, to_wide], axis=1)
-        at = counts + running_count(kinds, axis=0) - 1  # (chunk, 5)
+        at = counts + running_count(kinds, axis=0) - 1  # (chunk, 5); at[-1] + 1: the new counts
         target = jnp.select(
             [kinds[:, 0] & (at[:, 0] < cap_far), kinds[:, 1] & (at[:, 1] < cap_far),
              kinds[:, 2] & (at[:, 2] < cap_near), kinds[:, 3] & (at[:, 3] < cap_near),
@@ -420,7 +420,7 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         item = jnp.where((kinds[:, 1] | kinds[:, 3])[:, None], flipped,
                          jnp.where(kinds[:, 4][:, None], ordered, cand))
         lists = lists.at[target].set(item, mode="drop")
-        counts = counts + jnp.sum(kinds, axis=0, dtype=jnp.int32)
+        counts = at[-1] + 1
         split = failed & ~small & ~to_wide
         # which node of a pair to split: the larger one that can be split (not one particle)
         can_a, can_b = can_split[a], can_split[b]
