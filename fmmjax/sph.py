@@ -692,7 +692,10 @@ def sph_forces(positions, velocities, masses, h_guess, params: SPHParams, search
     masses, h_guess (N,); jit-able and vmap-able; nothing is validated here. ``u``, ``alpha``,
     ``acc_prev``, ``conductivity_speed``, ``softening_grad_h``: the energy equation, the
     viscosity switch and gravity's grad-h term, as in :func:`sph_forces_cached`."""
-    empty = empty_neighbour_cache(positions.shape[0], leaf_size, capacity, positions.dtype)
+    # behind a barrier: built inside a jit the empty cache is a constant, and XLA spent 2-4 s
+    # of the N = 5e4 compile folding a windowed count over its (R, K_x) spill mask
+    empty = jax.lax.optimization_barrier(
+        empty_neighbour_cache(positions.shape[0], leaf_size, capacity, positions.dtype))
     forces, _ = sph_forces_cached(positions, velocities, masses, h_guess, params,
                                   search_factor, empty, leaf_size=leaf_size, capacity=capacity,
                                   max_searches=max_searches, u=u, alpha=alpha,
