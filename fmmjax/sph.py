@@ -692,7 +692,7 @@ def sph_forces(positions, velocities, masses, h_guess, params: SPHParams, search
     masses, h_guess (N,); jit-able and vmap-able; nothing is validated here. ``u``, ``alpha``,
     ``acc_prev``, ``conductivity_speed``, ``softening_grad_h``: the energy equation, the
     viscosity switch and gravity's grad-h term, as in :func:`sph_forces_cached`."""
-    # behind a barrier: built inside a jit the empty cache is a constant, and XLA spent 2-4 s
+    # behind a barrier: built inside a jit the empty cache is a constant, and XLA spent 1.4-4.2 s
     # of the N = 5e4 compile folding a windowed count over its (R, K_x) spill mask
     empty = jax.lax.optimization_barrier(
         empty_neighbour_cache(positions.shape[0], leaf_size, capacity, positions.dtype))
