@@ -692,10 +692,7 @@ def sph_forces(positions, velocities, masses, h_guess, params: SPHParams, search
     masses, h_guess (N,); jit-able and vmap-able; nothing is validated here. ``u``, ``alpha``,
     ``acc_prev``, ``conductivity_speed``, ``softening_grad_h``: the energy equation, the
     viscosity switch and gravity's grad-h term, as in :func:`sph_forces_cached`."""
-    # behind a barrier: built inside a jit the empty cache is a constant, and XLA spent 1.4-4.2 s
-    # of the N = 5e4 compile folding a windowed count over its (R, K_x) spill mask
-    empty = jax.lax.optimization_barrier(
-        empty_neighbour_cache(positions.shape[0], leaf_size, capacity, positions.dtype))
+    empty = empty_neighbour_cache(positions.shape[0], leaf_size, capacity, positions.dtype)
     forces, _ = sph_forces_cached(positions, velocities, masses, h_guess, params,
                                   search_factor, empty, leaf_size=leaf_size, capacity=capacity,
                                   max_searches=max_searches, u=u, alpha=alpha,
@@ -753,16 +750,19 @@ def partner_displacements(h, d):
 
 def empty_neighbour_cache(n: int, leaf_size: int, capacity: NeighbourCapacity,
                           dtype=jnp.float64) -> NeighbourCache:
-    """A cache that holds no lists (radii 0): the first evaluation searches."""
+    """A cache that holds no lists (radii 0): the first evaluation searches.
+
+    Returned through ``lax.optimization_barrier``: built inside a jit (``sph_forces``, a
+    chunk's cache dropped for another capacity) it would be a constant, and XLA spent 1.4-4.2 s
+    of an N = 5e4 compile folding a windowed count over its (R, K_x) spill mask."""
     layout = tree_layout(n, leaf_size)
     k, _, _, r_spill, k_spill = capacity.sizes(layout)
     n_pad = layout.n_pad
     perm = jnp.arange(n_pad, dtype=jnp.int32)
-    return NeighbourCache(perm, perm < n, jnp.zeros((n_pad, k), jnp.int32),
-                          jnp.zeros((n_pad, k), bool), jnp.zeros((r_spill,), jnp.int32),
-                          jnp.zeros((r_spill, k_spill), jnp.int32),
-                          jnp.zeros((r_spill, k_spill), bool), jnp.zeros((n,), dtype),
-                          jnp.zeros((n, 3), dtype))
+    return jax.lax.optimization_barrier(NeighbourCache(
+        perm, perm < n, jnp.zeros((n_pad, k), jnp.int32), jnp.zeros((n_pad, k), bool),
+        jnp.zeros((r_spill,), jnp.int32), jnp.zeros((r_spill, k_spill), jnp.int32),
+        jnp.zeros((r_spill, k_spill), bool), jnp.zeros((n,), dtype), jnp.zeros((n, 3), dtype)))
 
 
 @functools.partial(jax.jit, static_argnames=("leaf_size", "capacity", "max_searches",
