@@ -154,7 +154,12 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
     ``fold_monopole`` (the fold's first row); ``local`` is then the pair (locals of the
     first ``upper`` nodes (upper, (K + 1)^2), orders <= 1 of the others (n_nodes - upper, 4)),
     so that the scatter-adds of the cells' locals land in an array of the cells alone (at
-    N = 1e5 4.7 MB instead of 75 MB)."""
+    N = 1e5 4.7 MB instead of 75 MB).
+
+    A ``cell_body`` call may get a ``kernel`` of lower total order q than the one the moments
+    and ``local`` were made for (:func:`far_field_locals`, ``body_order``): the first
+    (q + 1)^2 reduced moments are those of orders <= q (the layout is order-major and the
+    fold keeps each order), and its P2L adds to the first (q + 1)^2 local coefficients."""
     dtype = com.dtype
     unit = jnp.array([1.0, 0.0, 0.0], dtype)
     order_k, order_m = kernel.local_order, kernel.multipole_order
@@ -195,7 +200,7 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
             else:
                 la = jax.vmap(lambda d, mb: sum_of_products(cell_plan, mb, d))(derivs, mass_b)
             lb = jax.vmap(lambda d, ma: sum_of_products(body_plan, ma, d))(
-                derivs, moments_of(a))
+                derivs, moments_of(a)[:, :(order_m + 1) ** 2])
             return _add_to_locals(_add_to_locals(local, a, la * w), b, lb * w), None
         mb = moments_of(b)
         la = jax.vmap(lambda d, m: sum_of_products(plan_a, m, d))(derivs, mb)
@@ -489,8 +494,29 @@ def _angular_locals(kernel: Kernel, com, moments, pairs, valid, local, chunk: in
     return local
 
 
+def body_kernel(kernel: Kernel, body_order: int | None) -> Kernel:
+    """The kernel of the mutual walk's cell-body pairs (a particle of a taken-apart leaf
+    against a cell, :func:`fmmjax.walks.dual_walk`): ``kernel`` itself, or for
+    ``body_order`` = q below its order Dehnen's symmetric kernel of total order q (eq. 26-28),
+    whose moments and locals are the first (q + 1)^2 reduced components of the order-p ones.
+
+    Why a lower order can pay (measured, Plummer, leaf 16, p 5, theta 0.5, float64): these
+    pairs carry the forces of the sparse outskirts, a particle against the many small cells
+    around it (at N = 1e5 1.77M cell-body pairs, 90% with the particle outside the 90th
+    percentile radius), and the p99 of the per-particle force error is set by the cell-cell
+    pairs: q = 3 moves it from 7.09e-4 to 7.16e-4 at N = 1e5 (1.03e-3 to 1.13e-3 at 2e4)
+    while a cell-body pair costs about a third (187 against 576 ns at p 3 and 5, ARCHITECTURE.md)."""
+    if body_order is None or body_order == kernel.local_order:
+        return kernel
+    if kernel.name != "symmetric" or not 1 <= body_order < kernel.local_order:
+        raise ValueError(f"body_order must be an int in [1, {kernel.local_order}] with the "
+                         f"symmetric kernel, got {body_order!r} with {kernel.name!r}")
+    return get_kernel("symmetric", body_order)
+
+
 def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk: str,
-                     angular: bool = False, leaf_size: int = DEFAULT_LEAF_SIZE):
+                     angular: bool = False, leaf_size: int = DEFAULT_LEAF_SIZE,
+                     body_order: int | None = None):
     """The M2L stage: local coefficients of every node (heap order: level l at offset
     2^l - 1), (n_nodes, num_locals) for the phantom walk, and for the mutual walk the pair
     (the nodes' down to the near-field leaves (upper, num_locals), orders <= 1 of the deeper
@@ -509,7 +535,11 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
     materialised (at N = 1e6 two (2^21, 36) and (2^21, 56) float64 arrays, 1.5 GB).
     ``leaf_size`` must be the one the walk was given (:func:`interaction_lists`): with a
     larger one, near-field leaves that are far partners would be taken for single
-    particles."""
+    particles.
+
+    ``body_order`` (mutual walk, symmetric kernel): the total order q <= p of the cell-body
+    pairs' P2L + M2P (:func:`body_kernel`); None: the kernel's own. Each such pair is then
+    the mutual M2L of total order q, so Newton's third law still holds term by term."""
     com, moments = jnp.concatenate(tree.com), jnp.concatenate(tree.moments)
     dtype = com.dtype
     fold = jnp.asarray(expansion.harmonic_fold(kernel.multipole_order), dtype)
@@ -521,8 +551,9 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
         kw = dict(upper=upper, fold_monopole=fold[0])
         local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
                             lists.far_valid, True, FAR_CHUNK, **kw)
-        local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
-                            lists.far_body_valid, True, FAR_CHUNK, local, cell_body=True, **kw)
+        local = _far_locals(body_kernel(kernel, body_order), com, reduced, lists.far[:, 0],
+                            lists.far[:, 1], lists.far_body_valid, True, FAR_CHUNK, local,
+                            cell_body=True, **kw)
         cells, deep = local  # deep: orders 0 and 1
         local = (cells @ expand, deep)
         if angular:  # every node's moments, the deeper ones' their mass
@@ -648,11 +679,11 @@ class GravityResult(NamedTuple):
 
 
 @functools.partial(jax.jit, static_argnames=("walk", "kernel", "leaf_size", "capacity", "mac",
-                                             "split", "tree_depth", "angular"))
+                                             "split", "tree_depth", "angular", "body_order"))
 def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf_size: int,
                  capacity: WalkCapacity, mac: str = "source", coarse_perm=None,
                  split: str = "median", tree_depth: int | None = None,
-                 angular: bool = False) -> GravityResult:
+                 angular: bool = False, body_order: int | None = None) -> GravityResult:
     """One evaluation with fixed list capacities, for use inside a caller's own ``jit``,
     ``scan`` or ``vmap``: a :class:`GravityResult` (acc (N, 3), phi (N,), needed (3,), overflow).
 
@@ -691,6 +722,9 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     ``angular=True`` (mutual walk, symmetric kernel): each far pair's forces are the gradient
     of its truncated pair energy (:func:`fmmjax.kernels.angular_corrections`), so the walk
     conserves angular momentum as well as linear (near pairs are exact central forces).
+
+    ``body_order`` (mutual walk, symmetric kernel, not with ``angular``): the total order of
+    the cell-body pairs, <= the kernel's (:func:`body_kernel`); None: the kernel's.
     """
     n = positions.shape[0]
     tree, layout = walk_tree(positions, masses, h, walk=walk, kernel=kernel, leaf_size=leaf_size,
@@ -699,7 +733,7 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
                              split=split, tree_depth=tree_depth)
     lists = interaction_lists(tree, layout, theta, walk, capacity, mac, leaf_size)
     slots = slot_arrays(positions, masses, h, tree, layout, walk)
-    local = far_field_locals(tree, layout, lists, kernel, walk, angular, leaf_size)
+    local = far_field_locals(tree, layout, lists, kernel, walk, angular, leaf_size, body_order)
     acc_far, phi_far = evaluate_locals(local, tree, layout, slots, kernel, walk, leaf_size)
     acc_near, phi_near = near_field(slots, layout, lists, walk, leaf_size)
     acc = to_particle_order(acc_far + acc_near, slots, n)
@@ -711,7 +745,8 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
 def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
             kernel: str = "symmetric", order: int = 3, leaf_size: int = DEFAULT_LEAF_SIZE,
             mac: str = "source", capacity: WalkCapacity | None = None, split: str = "median",
-            tree_depth: int | None = None, angular: bool = False):
+            tree_depth: int | None = None, angular: bool = False,
+            body_order: int | None = None):
     """Self-gravitational accelerations (N, 3) and potentials (N,) of N particles; G = 1.
 
     positions (N, 3), masses (N,) >= 0, h None (Newtonian) or (N,)/scalar M4 softening lengths
@@ -726,6 +761,10 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     one level per retry when the particles need more). Every walk works on either tree.
     ``angular=True`` (mutual walk, symmetric kernel): conserve angular momentum too (each far
     pair's forces are the gradient of its truncated pair energy; :func:`tree_gravity`).
+    ``body_order`` (mutual walk, symmetric kernel, 1 <= body_order <= order, not with
+    ``angular``): the total order of the cell-body pairs, a particle of a taken-apart sparse
+    leaf against a cell (:func:`body_kernel`: on Plummer spheres those pairs cost much and
+    move the p99 error little); None: ``order``.
 
     The computation runs in the dtype of ``positions`` (masses and h are cast to it).
     jit-able and differentiable in positions, masses and h. Interaction lists that overflow are
@@ -735,9 +774,12 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     """
     # every check before the first jnp call (jnp.asarray itself compiles a conversion)
     check_options(leaf_size=leaf_size, walk=walk, mac=mac, kernel=kernel, order=order,
-                  split=split, tree_depth=tree_depth, angular=angular)
+                  split=split, tree_depth=tree_depth, angular=angular,
+                  body_order=body_order)
     check_particles(positions, masses, h, theta)
     k = get_kernel(kernel, order)
+    if body_order == order:
+        body_order = None  # the same program as without it
     positions = jnp.asarray(positions)
     # dtype follows the positions: float64 masses with float32 positions would otherwise
     # promote half the tree and fail inside a scan (measured: a carry dtype mismatch)
@@ -756,7 +798,8 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
         acc, phi, needed, overflow = tree_gravity(positions, masses, h, theta, walk=walk,
                                                   kernel=k, leaf_size=leaf_size,
                                                   capacity=capacity, mac=mac, split=split,
-                                                  tree_depth=tree_depth, angular=angular)
+                                                  tree_depth=tree_depth, angular=angular,
+                                                  body_order=body_order)
         if isinstance(overflow, jax.core.Tracer):
             def _raise(flag, need, capacity=capacity, tree_depth=tree_depth):
                 if flag:

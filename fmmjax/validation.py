@@ -108,14 +108,24 @@ def _positive_int(value, name):
 
 
 def check_options(*, leaf_size=None, walk=None, mac=None, kernel=None, order=None,
-                  split=None, tree_depth=None, angular=False):
+                  split=None, tree_depth=None, angular=False, body_order=None):
     """Static options of the tree solvers: leaf_size int >= 1, walk in
     :data:`fmmjax.walks.WALKS`, mac in :data:`fmmjax.walks.MACS` (and "source" unless the walk is
     "phantom": the mutual walk has one symmetric MAC), kernel name and order (through
     :func:`fmmjax.kernels.get_kernel`), split in :data:`fmmjax.tree.SPLITS`, tree_depth an
     int >= 0 (com split only), angular a bool and only with the mutual walk and the symmetric
     kernel (the stepwise kernel's pair energy differs between the two sides; PHANTOM's walk
-    has no pairs). Raises ValueError naming them."""
+    has no pairs), body_order None or an int in [1, order] with the mutual walk and the
+    symmetric kernel and not with angular (the angular corrections are the full order's).
+    Raises ValueError naming them."""
+    if body_order is not None:
+        if (isinstance(body_order, bool) or not isinstance(body_order, int)
+                or walk not in (None, "mutual") or kernel not in (None, "symmetric")
+                or angular or not isinstance(order, int) or not 1 <= body_order <= order):
+            raise ValueError("body_order must be None or an int in [1, order] with "
+                             "walk='mutual', kernel='symmetric' and angular=False (got "
+                             f"body_order={body_order!r}, order={order!r}, walk={walk!r}, "
+                             f"kernel={kernel!r}, angular={angular!r})")
     if not isinstance(angular, bool):
         raise ValueError(f"angular must be True or False, got {angular!r}")
     if angular and (walk not in (None, "mutual") or kernel not in (None, "symmetric")):

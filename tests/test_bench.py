@@ -192,8 +192,11 @@ def test_interleaved_settings_round_robin_and_bad_specs_refused(tmp_path, capsys
     assert [len(r["times"]) for r in rows] == [3, 3]
     assert rows[0]["p99_err"] == 0 and abs(rows[1]["p99_err"] - 1e-3) < 1e-12
     assert rows[0]["min_s"] <= rows[0]["run_s"]
+    assert interleaved.parse_mutual("16,5,0.5,3") == (16, 5, 0.5, 3)
+    assert interleaved.parse_mutual("16,5,0.5") == (16, 5, 0.5, None)
     for bad in (["--mutual", "16,5"], ["--mutual", "x,5,0.5"], ["--pytreegrav", "octupole,0.5"],
-                ["--mutual", "--pytreegrav"]):
+                ["--mutual", "--pytreegrav"], ["--mutual", "16,5,0.5,6"],
+                ["--mutual", "16,5,0.5,3,1"]):
         with pytest.raises(SystemExit) as exit_:
             interleaved.main(bad + ["--out", str(tmp_path)])
         assert exit_.value.code == 2

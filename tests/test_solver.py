@@ -90,6 +90,29 @@ def test_errors_fall_with_theta_and_order():
     assert p99[4, 0.3] < 6e-4
 
 
+def test_cell_body_pairs_at_a_lower_order():
+    """``body_order``: the mutual walk's cell-body pairs at total order q < p. Each is the
+    mutual M2L of order q, so the momentum stays at round-off; its errors lie between those of
+    the order-p and the order-q kernels (the cell-cell pairs keep order p); q = p is the
+    default's program (bitwise); bad values are refused before any work. The sample and
+    capacity of test_errors_fall_with_theta_and_order (the p = 2 and 4 programs shared)."""
+    pos, m = plummer(2000, seed=4)
+    ref, _ = direct_gravity(pos, m)
+    acc = {q: np.asarray(gravity(pos, m, theta=0.6, order=4, capacity=ROOMY, body_order=q)[0])
+           for q in (None, 4, 2)}
+    acc["p2"] = np.asarray(gravity(pos, m, theta=0.6, order=2, capacity=ROOMY)[0])
+    np.testing.assert_array_equal(acc[4], acc[None])
+    med = {k: np.median(rel_errors(a, ref)) for k, a in acc.items()}
+    assert med[None] < med[2] < med["p2"], med
+    assert momentum_residual(m, acc[2]) < 1e-15
+    for bad in (dict(order=4, body_order=5), dict(order=4, body_order=0),
+                dict(order=4, body_order=2.0), dict(kernel="stepwise", body_order=2),
+                dict(walk="phantom", order=4, body_order=2),
+                dict(order=4, body_order=2, angular=True)):
+        with pytest.raises(ValueError, match="body_order"):
+            gravity(pos, m, theta=0.6, capacity=ROOMY, **bad)
+
+
 @pytest.mark.slow
 def test_overflow_is_detected_and_redone():
     pos, m = uniform_cube(200, seed=9)

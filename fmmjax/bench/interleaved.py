@@ -9,8 +9,9 @@ speed hits every setting alike; the table gives the median and the minimum of th
 error e = |a - a_exact| / |a_exact| (:func:`fmmjax.metrics.force_error_stats`: median, p99,
 max) and the momentum residual |sum m a| / sum m |a|.
 
-Settings: ``--mutual LEAF,P,THETA`` (``fmmjax.gravity``, mutual walk, symmetric kernel of total
-order P, leaf size LEAF) and ``--pytreegrav KERNEL,THETA`` (pytreegrav's ``Field``, monopole or
+Settings: ``--mutual LEAF,P,THETA[,Q]`` (``fmmjax.gravity``, mutual walk, symmetric kernel of
+total order P, leaf size LEAF, cell-body pairs of total order Q <= P, ``body_order``; without Q
+they are of order P) and ``--pytreegrav KERNEL,THETA`` (pytreegrav's ``Field``, monopole or
 quadrupole, ``parallel=True``, zero softening; needs the ``bench`` extra). The sample and its
 exact sum (``fmmjax.direct_gravity``, Newtonian, float64) are those of ``bench gravity``,
 shared through its cache (``exact_<dist>_N<n>_seed<s>.npz`` in ``--out``; computed and saved
@@ -34,16 +35,20 @@ COLUMNS = [("setting", "setting"), ("median e", "med_err", ".2e"), ("p99 e", "p9
 
 
 def parse_mutual(spec: str) -> tuple:
-    """'LEAF,P,THETA' -> (leaf size, order, theta); a clear error for anything else."""
+    """'LEAF,P,THETA[,Q]' -> (leaf size, order, theta, body order or None); a clear error for
+    anything else."""
     parts = spec.split(",")
     try:
         leaf, order, theta = int(parts[0]), int(parts[1]), float(parts[2])
+        body = int(parts[3]) if len(parts) == 4 else None
     except (ValueError, IndexError):
-        raise ValueError(f"--mutual takes LEAF,P,THETA (e.g. 16,5,0.5), got {spec!r}") from None
-    if len(parts) != 3 or leaf < 1 or order < 1 or not 0.0 <= theta <= 1.0:
-        raise ValueError(f"--mutual takes LEAF,P,THETA with LEAF >= 1, P >= 1, 0 <= THETA <= 1,"
-                         f" got {spec!r}")
-    return leaf, order, theta
+        raise ValueError(f"--mutual takes LEAF,P,THETA[,Q] (e.g. 16,5,0.5 or 16,5,0.5,3), got "
+                         f"{spec!r}") from None
+    if (len(parts) not in (3, 4) or leaf < 1 or order < 1 or not 0.0 <= theta <= 1.0
+            or (body is not None and not 1 <= body <= order)):
+        raise ValueError(f"--mutual takes LEAF,P,THETA[,Q] with LEAF >= 1, P >= 1, "
+                         f"0 <= THETA <= 1, 1 <= Q <= P, got {spec!r}")
+    return leaf, order, theta, body
 
 
 def parse_pytreegrav(spec: str) -> tuple:
@@ -86,12 +91,13 @@ def settings(mutual_specs, pytreegrav_specs, pos, m) -> dict:
     from .gravity import pytreegrav_field
 
     calls = {}
-    for leaf, order, theta in mutual_specs:
-        def call(leaf=leaf, order=order, theta=theta):
+    for leaf, order, theta, body in mutual_specs:
+        def call(leaf=leaf, order=order, theta=theta, body=body):
             acc, _ = fmmjax.gravity(pos, m, theta=theta, walk="mutual", kernel="symmetric",
-                                    order=order, leaf_size=leaf)
+                                    order=order, leaf_size=leaf, body_order=body)
             return np.asarray(acc)  # waits for the result
-        calls[f"fmmjax mutual, leaf {leaf}, p {order}, theta {theta}"] = call
+        name = f"fmmjax mutual, leaf {leaf}, p {order}, theta {theta}"
+        calls[name + ("" if body is None else f", cell-body p {body}")] = call
     if pytreegrav_specs:
         import pytreegrav  # noqa: F401  (not installed: the error before any timing)
     for kernel, theta in pytreegrav_specs:
@@ -131,7 +137,7 @@ def main(argv=None):
     p.add_argument("--dist", choices=["plummer", "polytrope"], default="plummer",
                    help="particle distribution (default: plummer)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sample (default: 0)")
-    p.add_argument("--mutual", nargs="*", default=["16,5,0.5"], metavar="LEAF,P,THETA",
+    p.add_argument("--mutual", nargs="*", default=["16,5,0.5"], metavar="LEAF,P,THETA[,Q]",
                    help="fmmjax mutual-walk settings (default: 16,5,0.5)")
     p.add_argument("--pytreegrav", nargs="*", default=["quadrupole,0.5"], metavar="KERNEL,THETA",
                    help="pytreegrav settings (default: quadrupole,0.5)")
