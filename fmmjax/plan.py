@@ -41,12 +41,13 @@ PLAN_LEAF_SIZES = (10, 16)
 class GravityPlan:
     """Gravity settings chosen by :func:`plan`, and what was measured to choose them.
 
-    walk, kernel ("symmetric"), order, theta, leaf_size: the settings (as :func:`fmmjax.gravity`
-    takes them); err_tol, quantile: the target; error: the error quantile on the calibration
+    walk, kernel ("symmetric"), order, theta, leaf_size, body_order: the settings (as
+    :func:`fmmjax.gravity` takes them; body_order None: the cell-body pairs at ``order``); err_tol, quantile: the target; error: the error quantile on the calibration
     targets, held_out_error: on the held-out targets (both per-particle relative force errors
     against direct summation); run_s, compile_s: the chosen setting's median run time and first
     call's extra time (s); n_sample: targets with an exact sum; candidates: one dict per
-    (order, leaf size, theta) tried (order, leaf_size, theta, error, held_out_error, run_s,
+    (order, body order, leaf size, theta) tried (order, body_order, leaf_size, theta, error,
+    held_out_error, run_s,
     compile_s; met: whether both errors met err_tol). Call it like gravity:
     ``acc, phi = plan(positions, masses, h)``."""
 
@@ -63,12 +64,13 @@ class GravityPlan:
     compile_s: float
     n_sample: int
     candidates: tuple
+    body_order: int | None = None
 
     @property
     def settings(self) -> dict:
         """The keyword arguments of :func:`fmmjax.gravity` this plan stands for."""
         return dict(theta=self.theta, walk=self.walk, kernel=self.kernel, order=self.order,
-                    leaf_size=self.leaf_size)
+                    leaf_size=self.leaf_size, body_order=self.body_order)
 
     def __call__(self, positions, masses, h=None):
         """:func:`fmmjax.gravity` with the plan's settings: (acc (N, 3), phi (N,))."""
@@ -77,7 +79,8 @@ class GravityPlan:
     def describe(self) -> str:
         """The choice and its measurement, in words."""
         q = f"p{100 * self.quantile:g}"
-        return (f"{self.walk} walk, symmetric p = {self.order}, theta = {self.theta:g}, leaf "
+        body = "" if self.body_order is None else f" (cell-body pairs p = {self.body_order})"
+        return (f"{self.walk} walk, symmetric p = {self.order}{body}, theta = {self.theta:g}, leaf "
                 f"size {self.leaf_size}: {q} relative force error {self.error:.2e} on "
                 f"{self.n_sample // 2} calibration targets, {self.held_out_error:.2e} on "
                 f"{self.n_sample - self.n_sample // 2} held-out targets (target "
@@ -104,8 +107,8 @@ def _quantile_error(acc, exact, idx, quantile):
 
 def plan(positions, masses, h=None, *, err_tol: float = 1e-3, quantile: float = 0.99,
          walk: str = "mutual", orders=PLAN_ORDERS, thetas=PLAN_THETAS,
-         leaf_sizes=PLAN_LEAF_SIZES, sample: int = 1024, repeats: int = 3,
-         seed: int = 0) -> GravityPlan:
+         leaf_sizes=PLAN_LEAF_SIZES, body_orders=(None,), sample: int = 1024,
+         repeats: int = 3, seed: int = 0) -> GravityPlan:
     """The cheapest gravity settings that reach ``err_tol`` on this particle set.
 
     positions (N, 3), masses (N,), h None or (N,) softening (as :func:`fmmjax.gravity`);
@@ -113,7 +116,9 @@ def plan(positions, masses, h=None, *, err_tol: float = 1e-3, quantile: float = 
     the per-particle relative force error |a - a_exact| / |a_exact|; walk "mutual" or
     "phantom"; candidates: the symmetric kernel at each of ``orders``, each of ``leaf_sizes``,
     theta scanned down ``thetas`` (stopping at the first that meets the target: smaller theta
-    only costs more); ``sample`` random targets (without replacement, ``seed``; all N if
+    only costs more), and with each of ``body_orders`` below the order (None: the cell-body
+    pairs at the order; e.g. (None, 3) also tries them at p = 3, :func:`fmmjax.gravity`'s
+    ``body_order``, mutual walk only); ``sample`` random targets (without replacement, ``seed``; all N if
     fewer) get an exact sum, half for calibration and half held out; run times are the median
     of ``repeats`` calls. Every candidate is one compile per (order, leaf size) -- theta is
     traced -- so a plan costs a few seconds per candidate at N = 1e4 (measured). Raises
@@ -133,6 +138,12 @@ def plan(positions, masses, h=None, *, err_tol: float = 1e-3, quantile: float = 
         check_options(kernel="symmetric", order=p)
     for leaf in leaf_sizes:
         check_options(leaf_size=leaf)
+    body_orders = tuple(body_orders)
+    if not body_orders:
+        raise ValueError("body_orders needs at least one value (None: the order itself)")
+    for q in body_orders:
+        if q is not None:
+            check_options(walk=walk, kernel="symmetric", order=max(orders), body_order=q)
     if any(not (0.0 < float(t) <= 1.0) for t in thetas):
         raise ValueError(f"thetas must lie in (0, 1], got {thetas!r}")
     if int(sample) < 2 or int(repeats) < 1:
@@ -163,19 +174,21 @@ def plan(positions, masses, h=None, *, err_tol: float = 1e-3, quantile: float = 
     rows, best = [], None
     for leaf in leaf_sizes:
         for p in orders:
-            for theta in sorted((float(t) for t in thetas), reverse=True):
-                settings = dict(theta=theta, walk=walk, kernel="symmetric", order=int(p),
-                                leaf_size=int(leaf))
-                acc, run, comp = timed(settings)
-                err = _quantile_error(acc, exact[calib], calib, quantile)
-                held_err = _quantile_error(acc, exact[held], held, quantile)
-                met = err <= err_tol and held_err <= err_tol
-                rows.append(dict(order=int(p), leaf_size=int(leaf), theta=theta, error=err,
-                                 held_out_error=held_err, run_s=run, compile_s=comp, met=met))
-                if met:
-                    if best is None or run < best["run_s"]:
-                        best = rows[-1]
-                    break
+            for q in dict.fromkeys(None if q is None or q >= p else int(q) for q in body_orders):
+                for theta in sorted((float(t) for t in thetas), reverse=True):
+                    settings = dict(theta=theta, walk=walk, kernel="symmetric", order=int(p),
+                                    leaf_size=int(leaf), body_order=q)
+                    acc, run, comp = timed(settings)
+                    err = _quantile_error(acc, exact[calib], calib, quantile)
+                    held_err = _quantile_error(acc, exact[held], held, quantile)
+                    met = err <= err_tol and held_err <= err_tol
+                    rows.append(dict(order=int(p), body_order=q, leaf_size=int(leaf),
+                                     theta=theta, error=err, held_out_error=held_err,
+                                     run_s=run, compile_s=comp, met=met))
+                    if met:
+                        if best is None or run < best["run_s"]:
+                            best = rows[-1]
+                        break
     if best is None:
         reached = min(r["error"] for r in rows)
         raise RuntimeError(f"fmmjax.plan: no candidate reached p{100 * quantile:g} <= "
@@ -186,4 +199,4 @@ def plan(positions, masses, h=None, *, err_tol: float = 1e-3, quantile: float = 
                        quantile=float(quantile), error=best["error"],
                        held_out_error=best["held_out_error"], run_s=best["run_s"],
                        compile_s=best["compile_s"], n_sample=len(targets),
-                       candidates=tuple(rows))
+                       candidates=tuple(rows), body_order=best["body_order"])

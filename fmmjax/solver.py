@@ -502,7 +502,7 @@ def body_kernel(kernel: Kernel, body_order: int | None) -> Kernel:
 
     Why a lower order can pay (measured, Plummer, leaf 16, p 5, theta 0.5, float64): these
     pairs carry the forces of the sparse outskirts, a particle against the many small cells
-    around it (at N = 1e5 1.77M cell-body pairs, 90% with the particle outside the 90th
+    around it (at N = 1e5 1.77M cell-body pairs, 91% with the particle outside the 90th
     percentile radius), and the p99 of the per-particle force error is set by the cell-cell
     pairs: q = 3 moves it from 7.09e-4 to 7.16e-4 at N = 1e5 (1.03e-3 to 1.13e-3 at 2e4)
     while a cell-body pair costs about a third (187 against 576 ns at p 3 and 5, ARCHITECTURE.md)."""
@@ -726,6 +726,9 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     ``body_order`` (mutual walk, symmetric kernel, not with ``angular``): the total order of
     the cell-body pairs, <= the kernel's (:func:`body_kernel`); None: the kernel's.
     """
+    if body_order is not None and (walk != "mutual" or angular):
+        raise ValueError("body_order applies to walk='mutual' without angular (got "
+                         f"walk={walk!r}, angular={angular!r})")
     n = positions.shape[0]
     tree, layout = walk_tree(positions, masses, h, walk=walk, kernel=kernel, leaf_size=leaf_size,
                              coarse_perm=coarse_perm,

@@ -46,6 +46,25 @@ def test_plan_meets_its_target_on_particles_it_never_sampled(plummer, err_tol):
     assert "p99" in pl.describe()
 
 
+def test_plan_tries_the_cell_body_pairs_at_a_lower_order(plummer):
+    """body_orders: each order also with its cell-body pairs at each lower body order (the
+    order itself is the None candidate, not tried twice); the plan's settings carry the
+    choice; bad body orders are refused before any work. The p = 3 program of the tests
+    above."""
+    x, m, exact = plummer
+    pl = fmmjax.plan(x, m, err_tol=2e-2, orders=(3,), thetas=THETAS, leaf_sizes=(10,),
+                     body_orders=(None, 2, 3), sample=400, seed=1)
+    assert {r["body_order"] for r in pl.candidates} == {None, 2}
+    assert pl.settings["body_order"] == pl.body_order
+    acc, _ = pl(x, m)
+    np.testing.assert_array_equal(np.asarray(acc),
+                                  np.asarray(fmmjax.gravity(x, m, **pl.settings)[0]))
+    for bad in (dict(body_orders=(4,)), dict(body_orders=()),
+                dict(body_orders=(2,), walk="phantom")):
+        with pytest.raises(ValueError, match="body_order"):
+            fmmjax.plan(x, m, orders=(3,), thetas=THETAS, leaf_sizes=(10,), **bad)
+
+
 def test_a_stricter_target_never_buys_a_wider_theta(plummer):
     x, m, _ = plummer
     loose = fmmjax.plan(x, m, err_tol=2e-2, orders=(3,), thetas=THETAS, leaf_sizes=(10,),
