@@ -131,6 +131,17 @@ def test_gravity_rows_per_leaf_size():
                max_err=3e-4, rms_err=1e-4, pot_err=1e-5, momentum=1e-17, run_s=0.1,
                compile_s=1.0)
     assert "| mutual, leaf 16 | symmetric p=5 |" in gravity._table([row], 100, "plummer", "")
+    # --body-orders: each mutual symmetric row once more per body order below its order
+    bodies = gravity._rows_for(["mutual"], [0.5], [0.5], [3, 5], [], 128, 2, 1, have,
+                               body_orders=(3, 5))
+    assert [(r["kernel"], r["order"], r["body_order"]) for r in bodies] == [
+        ("stepwise", None, None), ("symmetric", 3, None), ("symmetric", 5, None),
+        ("symmetric", 5, 3)]
+    assert gravity._row_tag("plummer", 100, bodies[3]).endswith("_q3")
+    row = dict(bodies[3], n=100, dist="plummer", status="ok", med_err=1e-4, p99_err=2e-4,
+               max_err=3e-4, rms_err=1e-4, pot_err=1e-5, momentum=1e-17, run_s=0.1,
+               compile_s=1.0)
+    assert "| symmetric p=5, cell-body p=3 |" in gravity._table([row], 100, "plummer", "")
 
 
 # --- the gravity benchmark's row process and one benchmark main ---------------------------------

@@ -141,6 +141,8 @@ def _run_fmmjax(spec, pos, m):
         kw["leaf_size"] = spec["leaf_size"]
     if spec["kernel"] == "symmetric":
         kw["order"] = spec["order"]
+    if spec.get("body_order") is not None:
+        kw["body_order"] = spec["body_order"]
     # the first call is the user's first call (default list capacities, overflow retries and
     # their compiles included); the second, untimed, runs at the capacity gravity() settled on
     t = timing.time_call(lambda: fmmjax.gravity(P, M, **kw), compile="first", warmups=2,
@@ -309,7 +311,7 @@ def _run_row(spec, out_dir, tag, timeout):
 # --- the benchmark --------------------------------------------------------------------------
 
 def _rows_for(groups, thetas, tree_thetas, orders, rungs, n_max, repeats, direct_repeats,
-              have, leaf_sizes=(None,), tree_kernels=("monopole",)):
+              have, leaf_sizes=(None,), tree_kernels=("monopole",), body_orders=(None,)):
     """The row specs of one (N, distribution), without the scene paths; the mutual rows once
     per leaf size in ``leaf_sizes`` (None: fmmjax.gravity's default), the pytreegrav rows
     once per kernel in ``tree_kernels`` (monopole, quadrupole)."""
@@ -322,11 +324,16 @@ def _rows_for(groups, thetas, tree_thetas, orders, rungs, n_max, repeats, direct
             continue
         for kernel, order in [("stepwise", None)] + ([("symmetric", p) for p in orders]
                                                      if walk == "mutual" else []):
+            # the mutual symmetric rows once per body order below their order (None: theirs)
+            bodies = ([None] + [q for q in body_orders if q is not None and q < order]
+                      if walk == "mutual" and kernel == "symmetric" else [None])
             for leaf in (leaf_sizes if walk == "mutual" else (None,)):
-                for th in thetas:
-                    rows.append(dict(method="fmmjax", family=f"fmmjax {walk} {kernel}",
-                                     label="fmmjax.gravity", walk=walk, kernel=kernel,
-                                     order=order, theta=th, repeats=repeats, leaf_size=leaf))
+                for body in dict.fromkeys(bodies):
+                    for th in thetas:
+                        rows.append(dict(method="fmmjax", family=f"fmmjax {walk} {kernel}",
+                                         label="fmmjax.gravity", walk=walk, kernel=kernel,
+                                         order=order, theta=th, repeats=repeats,
+                                         leaf_size=leaf, body_order=body))
     for name, tag_thetas, extra in (("pytreegrav", tree_thetas, {}),
                                     ("jaxfmm", None, {"n_max": n_max})):
         if name not in groups:
@@ -355,18 +362,23 @@ def _row_tag(dist, n, row):
         parts.append(f"t{row['theta']}")
     if row.get("leaf_size") is not None:
         parts.append(f"L{row['leaf_size']}")
+    if row.get("body_order") is not None:
+        parts.append(f"q{row['body_order']}")
     return "_".join(str(p) for p in parts).replace(" ", "-")
 
 
 def _kernel_label(row):
     if row["method"] == "jaxfmm":
         return f"p={row['order']}"
+    if row.get("body_order") is not None:
+        return f"{row['kernel']} p={row['order']}, cell-body p={row['body_order']}"
     if row.get("order") is not None:
         return f"{row['kernel']} p={row['order']}"
     return row["kernel"]
 
 
-COLUMNS = ["n", "dist", "method", "walk", "kernel", "order", "theta", "leaf_size", "status",
+COLUMNS = ["n", "dist", "method", "walk", "kernel", "order", "theta", "leaf_size", "body_order",
+           "status",
            "med_err", "p99_err", "max_err", "rms_err", "pot_err", "momentum", "run_s", "acc_s",
            "compile_s", "first_s", "peak_MiB", "base_MiB", "device_peak_MiB", "repeats", "device",
            "note", "family"]
@@ -434,7 +446,8 @@ def _plot(rows, combos, path):
                        c=colour, marker=marker, label=fam, s=28)
             for r in pts:
                 lab = (f"{r['theta']:g}" + (f"/p{r['order']}" if r.get("order") else "")
-                       + (f"/L{r['leaf_size']}" if r.get("leaf_size") else ""))
+                       + (f"/L{r['leaf_size']}" if r.get("leaf_size") else "")
+                       + (f"/q{r['body_order']}" if r.get("body_order") else ""))
                 ax.annotate(lab, (r["run_s"], max(r["p99_err"], 1e-17)), fontsize=6,
                             xytext=(3, 2), textcoords="offset points", color=colour)
         for r in sel:
@@ -476,7 +489,7 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
                       orders=SYMMETRIC_ORDERS, jaxfmm_rungs=JAXFMM_RUNGS,
                       jaxfmm_nmax=JAXFMM_N_MAX, methods=METHOD_GROUPS, seed=0,
                       direct_repeats=None, timeout=7200.0, leaf_sizes=(None,),
-                      tree_kernels=("monopole", "quadrupole")) -> str:
+                      tree_kernels=("monopole", "quadrupole"), body_orders=(None,)) -> str:
     """Run every row of the benchmark (each in its own process) and return the markdown tables;
     also writes gravity.csv, gravity.md and gravity.png into ``out_dir``."""
     os.makedirs(out_dir, exist_ok=True)
@@ -490,7 +503,8 @@ def gravity_benchmark(ns=(10000, 100000), dists=("plummer", "polytrope"), repeat
             np.savez(scene, pos=pos, m=m)
             exact, sha, cached = exact_cache(out_dir, dist, pos, m, seed)
             rows = _rows_for(methods, thetas, tree_thetas, orders, jaxfmm_rungs, jaxfmm_nmax,
-                             repeats, direct_repeats, have, leaf_sizes, tree_kernels)
+                             repeats, direct_repeats, have, leaf_sizes, tree_kernels,
+                             body_orders)
             if not cached and "direct" not in methods:  # the reference, untimed
                 rows.insert(0, dict(method="direct", family="direct",
                                     label="fmmjax.direct_gravity", walk="direct",
@@ -594,6 +608,10 @@ def main(argv=None) -> int:
     parser.add_argument("--leaf-sizes", type=int, nargs="+", default=None,
                         help="leaf sizes of the mutual-walk rows (default: fmmjax.gravity's, "
                              "10); one row per leaf size")
+    parser.add_argument("--body-orders", type=int, nargs="+", default=None,
+                        help="orders of the mutual walk's cell-body pairs (fmmjax.gravity's "
+                             "body_order): each symmetric row also once per body order below "
+                             "its order")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the particle sample (default: 0)")
     parser.add_argument("--timeout", type=float, default=7200.0, help="seconds per row")
@@ -617,7 +635,8 @@ def main(argv=None) -> int:
                             methods=args.methods, seed=args.seed,
                             direct_repeats=args.direct_repeats, timeout=args.timeout,
                             leaf_sizes=tuple(args.leaf_sizes or (None,)),
-                            tree_kernels=tuple(args.tree_kernels)))
+                            tree_kernels=tuple(args.tree_kernels),
+                            body_orders=tuple(args.body_orders or (None,))))
     return 0
 
 
