@@ -10,7 +10,8 @@ N particles with G = 1 (Phi_i = -sum_(j != i) m_j / r_ij, a_i = -grad_i Phi_i), 
   and is cached on disk (``exact_<dist>_N<n>_seed<s>.npz`` in the output folder);
 * ``fmmjax.gravity(walk="phantom", kernel="stepwise")`` at theta in {0.3, 0.5, 0.7};
 * ``fmmjax.gravity(walk="mutual")`` at theta in {0.3, 0.5, 0.7} with the stepwise kernel and the
-  symmetric kernel of total order p = 2..6;
+  symmetric kernel of total order p = 2..6 (``--body-orders``: the symmetric rows again with
+  their cell-body pairs at each lower order, ``body_order``);
 * pytreegrav's ``Field`` (Barnes-Hut octree, monopole and quadrupole, ``--tree-kernels``,
   accelerations and potentials in one walk, zero softening, ``parallel=True``) at theta in
   {0.3, 0.5, 0.7, 1.0};
