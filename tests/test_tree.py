@@ -21,6 +21,11 @@ def built(n, leaf_size, order, seed=0, with_h=True):
     return pos, mass, h, fn(jnp.asarray(pos), jnp.asarray(mass), None if h is None else jnp.asarray(h))
 
 
+# one jitted program per static configuration: the eager builds of the tests below compiled
+# every primitive on its own (measured, the coarse-seed test at N = 11 and 1003: 17.9 -> 6.9 s)
+jit_build = jax.jit(build_tree, static_argnames=("leaf_size", "multipole_order",
+                                                 "coarse_leaf_size", "moment_depth"))
+
 CASES = [(1, 10), (2, 10), (3, 10), (7, 10), (10, 10), (11, 10), (37, 10), (101, 10), (257, 10),
          (3, 1), (13, 1), (64, 4), (97, 3)]
 
@@ -122,8 +127,8 @@ def test_moment_depth_stores_the_levels_down_to_it():
     to the summation order); the deeper levels are not stored (their moment set is the mass)."""
     from fmmjax import scenes
     x, m = (jnp.asarray(a) for a in scenes.plummer_positions(300, 5))
-    full = build_tree(x, m, leaf_size=1, multipole_order=3)
-    cut = build_tree(x, m, leaf_size=1, multipole_order=3, moment_depth=4)
+    full = jit_build(x, m, leaf_size=1, multipole_order=3)
+    cut = jit_build(x, m, leaf_size=1, multipole_order=3, moment_depth=4)
     assert len(full.moments) == len(full.mass) and len(cut.moments) == 5
     for a, b in zip(full.moments, cut.moments):
         np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-15)
@@ -132,18 +137,23 @@ def test_moment_depth_stores_the_levels_down_to_it():
 @pytest.mark.parametrize("n", [11, 1003])
 def test_a_coarse_seed_at_the_same_positions_gives_the_same_tree(n):
     """The levels taken from a coarse tree's slot order (leaf size 10, as the SPH search's)
-    are the splits the full-depth build makes there: bitwise the same tree."""
+    are the splits the full-depth build makes there: bitwise the same tree (jitted; at N = 11
+    also the eager build, bitwise the jitted one)."""
     rng = np.random.default_rng(n)
     x = jnp.asarray(rng.normal(size=(n, 3)) * np.array([3.0, 1.0, 0.5]))
     m = jnp.asarray(rng.uniform(0.5, 1.5, n))
-    coarse = build_tree(x, m, leaf_size=10)
+    coarse = jit_build(x, m, leaf_size=10)
     for leaf_size in (1, 10):
-        plain = build_tree(x, m, leaf_size=leaf_size, multipole_order=3)
-        seeded = build_tree(x, m, leaf_size=leaf_size, multipole_order=3,
-                            coarse_perm=coarse.perm, coarse_leaf_size=10)
-        for a, b in zip(jax.tree.leaves(plain._replace(split_axis=())),
-                        jax.tree.leaves(seeded._replace(split_axis=()))):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        plain = jit_build(x, m, leaf_size=leaf_size, multipole_order=3)
+        seeded = jit_build(x, m, leaf_size=leaf_size, multipole_order=3,
+                           coarse_perm=coarse.perm, coarse_leaf_size=10)
+        others = [seeded]
+        if n == 11 and leaf_size == 1:
+            others.append(build_tree(x, m, leaf_size=leaf_size, multipole_order=3))
+        for other in others:
+            for a, b in zip(jax.tree.leaves(plain._replace(split_axis=())),
+                            jax.tree.leaves(other._replace(split_axis=()))):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_ties_on_the_split_axis_go_by_particle_index_and_seeds_agree():
@@ -156,20 +166,21 @@ def test_ties_on_the_split_axis_go_by_particle_index_and_seeds_agree():
     m = np.ones(len(x))
     for leaf_size in (1, 10):
         lay = tree_layout(len(x), leaf_size)
-        tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=leaf_size)
+        tree = jit_build(jnp.asarray(x), jnp.asarray(m), leaf_size=leaf_size)
         perm, valid = np.asarray(tree.perm), np.asarray(tree.valid)
+        split_axis = [np.asarray(a) for a in tree.split_axis]
         for level in range(lay.depth):
             s = lay.slots(level)
             for k in range(lay.nodes(level)):
                 members = perm[k * s:(k + 1) * s][valid[k * s:(k + 1) * s]]
-                axis = int(tree.split_axis[level][k])
+                axis = int(split_axis[level][k])
                 ranked = members[np.lexsort((members, x[members, axis]))]
                 left = perm[k * s:k * s + s // 2][valid[k * s:k * s + s // 2]]
                 assert sorted(left.tolist()) == sorted(ranked[:(len(members) + 1) // 2].tolist())
-    coarse = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=10)
-    plain = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1, multipole_order=2)
-    seeded = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1, multipole_order=2,
-                        coarse_perm=coarse.perm, coarse_leaf_size=10)
+    coarse = jit_build(jnp.asarray(x), jnp.asarray(m), leaf_size=10)
+    plain = jit_build(jnp.asarray(x), jnp.asarray(m), leaf_size=1, multipole_order=2)
+    seeded = jit_build(jnp.asarray(x), jnp.asarray(m), leaf_size=1, multipole_order=2,
+                       coarse_perm=coarse.perm, coarse_leaf_size=10)
     for a, b in zip(jax.tree.leaves(plain._replace(split_axis=())),
                     jax.tree.leaves(seeded._replace(split_axis=()))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -186,8 +197,8 @@ def test_a_stale_seed_gives_a_valid_tree_and_the_same_forces():
 
     x0, m = (jnp.asarray(a) for a in scenes.polytrope_n1_positions(600, 1))
     x = x0 + 0.3 * jnp.asarray(np.random.default_rng(2).normal(size=x0.shape))
-    stale = build_tree(x0, m, leaf_size=10).perm
-    tree = build_tree(x, m, leaf_size=1, coarse_perm=stale, coarse_leaf_size=10)
+    stale = jit_build(x0, m, leaf_size=10).perm
+    tree = jit_build(x, m, leaf_size=1, coarse_perm=stale, coarse_leaf_size=10)
     real = np.asarray(tree.perm)[np.asarray(tree.valid)]
     assert sorted(real.tolist()) == list(range(600))
     np.testing.assert_allclose(np.asarray(tree.com[0][0]), np.asarray(m @ x / m.sum()),
