@@ -14,6 +14,10 @@ from fmmjax.walks import WIDE_LEAVES, WalkCapacity, dual_walk, phantom_walk
 # one jitted walk for every test (theta traced), so equal N, leaf size and capacity share a
 # compiled program
 walk = jax.jit(dual_walk, static_argnums=(1, 3, 4))
+# the tree and PHANTOM's walk jitted too: run eagerly they compiled every primitive on its own
+# (measured, the two phantom-walk cases from an empty cache: 9.0-9.8 s each)
+jit_build = jax.jit(build_tree, static_argnames=("leaf_size", "layout"))
+jit_phantom_walk = jax.jit(phantom_walk, static_argnums=(1, 3))
 ROOMY = WalkCapacity(64, 64, 8)
 
 
@@ -33,7 +37,7 @@ def _members(tree, layout):
 def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta):
     x, m = scenes.plummer_positions(n, 3)
     layout = tree_layout(n, 1)
-    tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1)
+    tree = jit_build(jnp.asarray(x), jnp.asarray(m), leaf_size=1)
     lists = walk(tree, layout, theta, ROOMY, leaf_size)
     assert not bool(lists.overflow)
     members = _members(tree, layout)
@@ -81,7 +85,7 @@ def test_dual_walk_flags_every_overflow():
     n = 300  # the first case's N, leaf size and capacity: its compiled walk is reused
     x, m = scenes.plummer_positions(n, 3)
     layout = tree_layout(n, 1)
-    tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1)
+    tree = jit_build(jnp.asarray(x), jnp.asarray(m), leaf_size=1)
     roomy = walk(tree, layout, 0.5, ROOMY, 10)
     assert not bool(roomy.overflow)
     for cap, kind in [(WalkCapacity(1, 64, 8), 0), (WalkCapacity(64, 1, 8), 1)]:
@@ -102,8 +106,8 @@ def test_phantom_walk_lists_near_pairs_receiver_by_receiver(split):
     receiving leaf (they all come from the leaf level, in candidate order)."""
     x, m = scenes.plummer_positions(400, seed=3)
     layout = tree_layout(400, 10, split=split)
-    tree = build_tree(jnp.asarray(x), jnp.asarray(m), jnp.full(400, 0.05), layout=layout)
-    lists = phantom_walk(tree, layout, 0.5, WalkCapacity(96, 96, 192))
+    tree = jit_build(jnp.asarray(x), jnp.asarray(m), jnp.full(400, 0.05), layout=layout)
+    lists = jit_phantom_walk(tree, layout, 0.5, WalkCapacity(96, 96, 192))
     assert not bool(lists.overflow)
     valid = np.asarray(lists.near_valid)
     k = int(valid.sum())
