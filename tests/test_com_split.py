@@ -99,7 +99,8 @@ def test_full_depth_tree_has_phantoms_leaves_at_its_com_levels():
     layout = gravity_layout(400, "mutual", 10, "com", deepest)
     assert layout.leaf_size == 1 and layout.com_depth == deepest
     assert near_field_leaves(layout, 10) == (10, deepest)
-    tree = build_tree(jnp.asarray(x), jnp.asarray(m), leaf_size=1, layout=layout)
+    tree = jax.jit(build_tree, static_argnames=("leaf_size", "layout"))(
+        jnp.asarray(x), jnp.asarray(m), leaf_size=1, layout=layout)
     assert float(tree.needed) <= 1
     assert np.asarray(tree.count[layout.depth]).max() == 1
     # PHANTOM's leaves are the nodes of <= 10 particles whose parent has more
