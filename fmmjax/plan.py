@@ -42,13 +42,13 @@ class GravityPlan:
     """Gravity settings chosen by :func:`plan`, and what was measured to choose them.
 
     walk, kernel ("symmetric"), order, theta, leaf_size, body_order: the settings (as
-    :func:`fmmjax.gravity` takes them; body_order None: the cell-body pairs at ``order``); err_tol, quantile: the target; error: the error quantile on the calibration
+    :func:`fmmjax.gravity` takes them; body_order None: the cell-body pairs at ``order``);
+    err_tol, quantile: the target; error: the error quantile on the calibration
     targets, held_out_error: on the held-out targets (both per-particle relative force errors
     against direct summation); run_s, compile_s: the chosen setting's median run time and first
     call's extra time (s); n_sample: targets with an exact sum; candidates: one dict per
     (order, body order, leaf size, theta) tried (order, body_order, leaf_size, theta, error,
-    held_out_error, run_s,
-    compile_s; met: whether both errors met err_tol). Call it like gravity:
+    held_out_error, run_s, compile_s; met: whether both errors met err_tol). Call it like gravity:
     ``acc, phi = plan(positions, masses, h)``."""
 
     walk: str
@@ -80,8 +80,9 @@ class GravityPlan:
         """The choice and its measurement, in words."""
         q = f"p{100 * self.quantile:g}"
         body = "" if self.body_order is None else f" (cell-body pairs p = {self.body_order})"
-        return (f"{self.walk} walk, symmetric p = {self.order}{body}, theta = {self.theta:g}, leaf "
-                f"size {self.leaf_size}: {q} relative force error {self.error:.2e} on "
+        return (f"{self.walk} walk, symmetric p = {self.order}{body}, theta = "
+                f"{self.theta:g}, leaf size {self.leaf_size}: {q} relative force error "
+                f"{self.error:.2e} on "
                 f"{self.n_sample // 2} calibration targets, {self.held_out_error:.2e} on "
                 f"{self.n_sample - self.n_sample // 2} held-out targets (target "
                 f"{self.err_tol:.2e}); {self.run_s:.3g} s per call (compile "
@@ -118,12 +119,12 @@ def plan(positions, masses, h=None, *, err_tol: float = 1e-3, quantile: float = 
     theta scanned down ``thetas`` (stopping at the first that meets the target: smaller theta
     only costs more), and with each of ``body_orders`` below the order (None: the cell-body
     pairs at the order; e.g. (None, 3) also tries them at p = 3, :func:`fmmjax.gravity`'s
-    ``body_order``, mutual walk only); ``sample`` random targets (without replacement, ``seed``; all N if
-    fewer) get an exact sum, half for calibration and half held out; run times are the median
-    of ``repeats`` calls. Every candidate is one compile per (order, leaf size) -- theta is
-    traced -- so a plan costs a few seconds per candidate at N = 1e4 (measured). Raises
-    ValueError before any work on bad input, and RuntimeError when no candidate meets the
-    target (the message lists the best errors reached)."""
+    ``body_order``, mutual walk only); ``sample`` random targets (without replacement,
+    ``seed``; all N if fewer) get an exact sum, half for calibration and half held out; run
+    times are the median of ``repeats`` calls. Every candidate is one compile per (order, body
+    order, leaf size) -- theta is traced -- so a plan costs a few seconds per candidate at N =
+    1e4 (measured). Raises ValueError before any work on bad input, and RuntimeError when no
+    candidate meets the target (the message lists the best errors reached)."""
     check_particles(positions, masses, h)
     if not (np.isfinite(err_tol) and err_tol > 0):
         raise ValueError(f"err_tol must be finite and > 0, got {err_tol!r}")

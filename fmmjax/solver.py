@@ -505,7 +505,8 @@ def body_kernel(kernel: Kernel, body_order: int | None) -> Kernel:
     around it (at N = 1e5 1.77M cell-body pairs, 91% with the particle outside the 90th
     percentile radius), and the p99 of the per-particle force error is set by the cell-cell
     pairs: q = 3 moves it from 7.09e-4 to 7.16e-4 at N = 1e5 (1.03e-3 to 1.13e-3 at 2e4)
-    while a cell-body pair costs about a third (187 against 576 ns at p 3 and 5, ARCHITECTURE.md)."""
+    while a cell-body pair costs about a third (187 against 576 ns at p 3 and 5,
+    ARCHITECTURE.md, the mutual walk)."""
     if body_order is None or body_order == kernel.local_order:
         return kernel
     if kernel.name != "symmetric" or not 1 <= body_order < kernel.local_order:
