@@ -509,9 +509,7 @@ def body_kernel(kernel: Kernel, body_order: int | None) -> Kernel:
     ARCHITECTURE.md, the mutual walk)."""
     if body_order is None or body_order == kernel.local_order:
         return kernel
-    if kernel.name != "symmetric" or not 1 <= body_order < kernel.local_order:
-        raise ValueError(f"body_order must be an int in [1, {kernel.local_order}] with the "
-                         f"symmetric kernel, got {body_order!r} with {kernel.name!r}")
+    check_options(kernel=kernel.name, order=kernel.local_order, body_order=body_order)
     return get_kernel("symmetric", body_order)
 
 
@@ -727,9 +725,8 @@ def tree_gravity(positions, masses, h, theta, *, walk: str, kernel: Kernel, leaf
     ``body_order`` (mutual walk, symmetric kernel, not with ``angular``): the total order of
     the cell-body pairs, <= the kernel's (:func:`body_kernel`); None: the kernel's.
     """
-    if body_order is not None and (walk != "mutual" or angular):
-        raise ValueError("body_order applies to walk='mutual' without angular (got "
-                         f"walk={walk!r}, angular={angular!r})")
+    if body_order is not None:  # the phantom walk would ignore it; body_kernel checks the kernel
+        check_options(walk=walk, order=kernel.local_order, angular=angular, body_order=body_order)
     n = positions.shape[0]
     tree, layout = walk_tree(positions, masses, h, walk=walk, kernel=kernel, leaf_size=leaf_size,
                              coarse_perm=coarse_perm,

@@ -1,7 +1,9 @@
 """Compiled functions shared across test modules (compile once per kernel, reuse)."""
+import jax
 import jax.numpy as jnp
 
 from fmmjax.kernels import stepwise_kernel, symmetric_kernel
+from fmmjax.tree import build_tree
 from fmmjax.lab.pairs import (jitted_cell_field, jitted_fig2_leading_term, jitted_fig2_residual,
                           jitted_pair_force_residual)
 
@@ -13,6 +15,11 @@ residual_fn = jitted_pair_force_residual
 field_fn = jitted_cell_field
 fig2_fn = jitted_fig2_residual
 leading_fn = jitted_fig2_leading_term
+# the tree build jitted, one program per static configuration: called eagerly it compiled every
+# primitive on its own (measured: tests/test_tree.py 74 -> 48 s, tests/test_walks.py 31 -> 9 s
+# from an empty cache)
+jit_build = jax.jit(build_tree, static_argnames=("leaf_size", "multipole_order",
+                                                 "coarse_leaf_size", "moment_depth", "layout"))
 
 
 

@@ -5,7 +5,6 @@ reported and deepened, never cut, and every walk and kernel runs on it."""
 import functools
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -15,7 +14,9 @@ from fmmjax.direct import direct_gravity
 from fmmjax.metrics import momentum_residual, relative_force_errors
 from fmmjax.multiindex import multi_indices
 from fmmjax.solver import LEARNED_CAPACITIES, gravity_layout
-from fmmjax.tree import build_tree, near_field_leaves, tree_layout
+from fmmjax.tree import near_field_leaves, tree_layout
+
+from _shared import jit_build
 
 
 def phantom_leaves(x, m, minpart=10):
@@ -62,9 +63,8 @@ def tree_leaves(tree, layout):
 def test_leaves_are_phantoms_and_a_shallow_layout_is_reported(n):
     x, m = particles(n)
     ref, deepest = phantom_leaves(x, m)
-    build = jax.jit(build_tree, static_argnames=("layout", "multipole_order"))
     layout = tree_layout(n, 10, split="com", depth=deepest)
-    tree = build(jnp.asarray(x), jnp.asarray(m), layout=layout, multipole_order=3)
+    tree = jit_build(jnp.asarray(x), jnp.asarray(m), layout=layout, multipole_order=3)
     assert tree_leaves(tree, layout) == ref and float(tree.needed) <= 1
     assert np.asarray(tree.count[layout.depth]).max() <= 10
     # every node's particles are its two children's, and its quantities are its particles'
@@ -87,7 +87,7 @@ def test_leaves_are_phantoms_and_a_shallow_layout_is_reported(n):
                 assert np.all(np.asarray(tree.moments[level][k]) == 0.0)
     if deepest > 0 and 10 << (deepest - 1) >= n:  # one level short: the tree is flagged, and still a permutation
         short = tree_layout(n, 10, split="com", depth=deepest - 1)
-        tree = build(jnp.asarray(x), jnp.asarray(m), layout=short)
+        tree = jit_build(jnp.asarray(x), jnp.asarray(m), layout=short)
         assert float(tree.needed) > 1
         perm, valid = np.asarray(tree.perm), np.asarray(tree.valid)
         assert sorted(perm[valid].tolist()) == list(range(n))
@@ -99,8 +99,7 @@ def test_full_depth_tree_has_phantoms_leaves_at_its_com_levels():
     layout = gravity_layout(400, "mutual", 10, "com", deepest)
     assert layout.leaf_size == 1 and layout.com_depth == deepest
     assert near_field_leaves(layout, 10) == (10, deepest)
-    tree = jax.jit(build_tree, static_argnames=("leaf_size", "layout"))(
-        jnp.asarray(x), jnp.asarray(m), leaf_size=1, layout=layout)
+    tree = jit_build(jnp.asarray(x), jnp.asarray(m), leaf_size=1, layout=layout)
     assert float(tree.needed) <= 1
     assert np.asarray(tree.count[layout.depth]).max() == 1
     # PHANTOM's leaves are the nodes of <= 10 particles whose parent has more

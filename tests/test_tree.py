@@ -10,6 +10,8 @@ import pytest
 from fmmjax.expansion import p2m
 from fmmjax.tree import build_tree, tree_layout
 
+from _shared import jit_build
+
 
 @functools.lru_cache(maxsize=None)
 def built(n, leaf_size, order, seed=0, with_h=True):
@@ -21,10 +23,6 @@ def built(n, leaf_size, order, seed=0, with_h=True):
     return pos, mass, h, fn(jnp.asarray(pos), jnp.asarray(mass), None if h is None else jnp.asarray(h))
 
 
-# one jitted program per static configuration: the eager builds of the tests below compiled
-# every primitive on its own (measured, the coarse-seed test at N = 11 and 1003: 17.9 -> 6.9 s)
-jit_build = jax.jit(build_tree, static_argnames=("leaf_size", "multipole_order",
-                                                 "coarse_leaf_size", "moment_depth"))
 
 CASES = [(1, 10), (2, 10), (3, 10), (7, 10), (10, 10), (11, 10), (37, 10), (101, 10), (257, 10),
          (3, 1), (13, 1), (64, 4), (97, 3)]

@@ -8,15 +8,16 @@ import numpy as np
 import pytest
 
 from fmmjax import scenes
-from fmmjax.tree import build_tree, tree_layout
+from fmmjax.tree import tree_layout
 from fmmjax.walks import WIDE_LEAVES, WalkCapacity, dual_walk, phantom_walk
+
+from _shared import jit_build
 
 # one jitted walk for every test (theta traced), so equal N, leaf size and capacity share a
 # compiled program
 walk = jax.jit(dual_walk, static_argnums=(1, 3, 4))
-# the tree and PHANTOM's walk jitted too: run eagerly they compiled every primitive on its own
-# (measured, the two phantom-walk cases from an empty cache: 9.0-9.8 s each)
-jit_build = jax.jit(build_tree, static_argnames=("leaf_size", "layout"))
+# PHANTOM's walk jitted too: run eagerly it compiled every primitive on its own (measured, the
+# two phantom-walk cases from an empty cache: 9.0-9.8 s each, with the eager tree build)
 jit_phantom_walk = jax.jit(phantom_walk, static_argnums=(1, 3))
 ROOMY = WalkCapacity(64, 64, 8)
 
