@@ -410,9 +410,6 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         # pairs from the front, node-body from the back) | wide, in the order of the stack
         kinds = jnp.stack([accept & ~with_body, accept & with_body, to_near & ~with_body,
                            to_near & with_body, to_wide], axis=1)
-        # materialised first: XLA would fuse the kinds' gathers into each level of the running
-        # count's associative scan and recompute them there (measured: 12% of the walk)
-        kinds = jax.lax.optimization_barrier(kinds)
         at = counts + running_count(kinds, axis=0) - 1  # (chunk, 5); at[-1] + 1: the new counts
         target = jnp.select(
             [kinds[:, 0] & (at[:, 0] < cap_far), kinds[:, 1] & (at[:, 1] < cap_far),
