@@ -22,6 +22,7 @@ so the working set is O(N) plus O(chunk) -- no (pairs, S, S, 3) array is ever fo
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -75,18 +76,41 @@ def any_in_batch(valid) -> jax.Array:
         return found
 
 
-def default_capacity(walk: str, n: int, leaf_size: int = DEFAULT_LEAF_SIZE) -> WalkCapacity:
+def theta_room(theta) -> int:
+    """The factor on the mutual walk's far and near starting capacities for the opening angle
+    ``theta`` (a Python or NumPy scalar): 1 for theta >= 0.5, 2 down to 1 / sqrt(8) = 0.354,
+    4 down to 0.25, 8 below (theta = 0 included). Powers of two, so that a scan over theta
+    compiles one program per factor, not one per theta. Measured needs (requested / the
+    theta-independent default, Plummer N = 1e5, leaf 16: far / near): theta 0.5 0.95 / 0.60,
+    0.45 1.09 / 0.76, 0.4 1.28 / 0.98, 0.35 1.58 / 1.31, 0.3 2.06 / 1.83, 0.2 4.17 / 4.30; the
+    n = 1 polytrope's near list 0.39 at 0.5, 1.56 at 0.3, 4.4 at 0.2."""
+    theta = float(theta)
+    if theta >= 0.5:
+        return 1
+    if theta * theta >= 0.125:
+        return 2
+    return 4 if theta >= 0.25 else 8
+
+
+def default_capacity(walk: str, n: int, leaf_size: int = DEFAULT_LEAF_SIZE,
+                     theta=None) -> WalkCapacity:
     """The starting list capacities of ``walk`` for N particles: DEFAULT_CAPACITY, and for the
     mutual walk with leaves of more than 10 particles (ceil(N / 2^D) slots) its far and near
     capacities per leaf scaled by slots / 10, as the pairs per leaf grow with the particles in
     it (measured, Plummer N = 1e5, p 5, theta 0.5: 230 far pairs per leaf of 7 particles, 317
-    per leaf of 13, which overflowed the 256 and cost a second compile)."""
+    per leaf of 13, which overflowed the 256 and cost a second compile). ``theta`` (a concrete
+    scalar, or None for theta >= 0.5): the mutual walk's far and near capacities also times
+    :func:`theta_room`, as the pairs grow at small theta (Plummer N = 1e5, p 5: the first call
+    at theta 0.4 otherwise overflows and compiles twice)."""
     base = DEFAULT_CAPACITY[walk]
-    slots = tree_layout(n, leaf_size).leaf_slots
-    if walk != "mutual" or slots <= 10:
+    if walk != "mutual":
         return base
-    return WalkCapacity(-(-base.far_per_node * slots // 10), -(-base.near_per_leaf * slots // 10),
-                        base.candidates_per_node)
+    slots = max(tree_layout(n, leaf_size).leaf_slots, 10)
+    room = 1 if theta is None else theta_room(theta)
+    if slots == 10 and room == 1:
+        return base
+    return WalkCapacity(-(-base.far_per_node * slots * room // 10),
+                        -(-base.near_per_leaf * slots * room // 10), base.candidates_per_node)
 
 
 def _chunked(arrays, chunk: int):
@@ -789,9 +813,13 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
         h = jnp.broadcast_to(jnp.asarray(h, positions.dtype), masses.shape)
     key = (walk, positions.shape[0], leaf_size, k, mac, split)  # angular changes no list size
     learned_capacity, learned_depth = LEARNED_CAPACITIES.get(key, (None, None))
-    if capacity is None:
-        capacity = (learned_capacity if learned_capacity is not None
-                    else default_capacity(walk, positions.shape[0], leaf_size))
+    chosen_here = capacity is None
+    if capacity is None:  # the larger of what was learned and the start for this theta
+        start = default_capacity(walk, positions.shape[0], leaf_size,
+                                 None if isinstance(theta, jax.core.Tracer) else theta)
+        capacity = start if learned_capacity is None else WalkCapacity(
+            *(max(a, b) for a, b in zip(dataclasses.astuple(learned_capacity),
+                                        dataclasses.astuple(start))))
     if split == "com" and tree_depth is None:
         tree_depth = (learned_depth if learned_depth is not None
                       else gravity_layout(positions.shape[0], "phantom", leaf_size, "com").depth)
@@ -814,6 +842,10 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
             jax.debug.callback(_raise, overflow, needed)
             return acc, phi
         if not bool(overflow):
+            if chosen_here and capacity != (learned_capacity or default_capacity(
+                    walk, positions.shape[0], leaf_size)):
+                # a start grown for a small theta serves the next call of any larger theta
+                LEARNED_CAPACITIES.remember(key, (capacity, tree_depth))
             return acc, phi
         needed = np.asarray(needed)
         capacity = capacity.grown_to(needed[:3])
