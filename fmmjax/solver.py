@@ -795,7 +795,10 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     jit-able and differentiable in positions, masses and h. Interaction lists that overflow are
     rebuilt with more room (a recompile), up to MAX_RETRIES times; under an outer ``jit`` the
     retry is impossible and an overflow raises at run time instead. Pass ``capacity`` (from a
-    previous overflow message) to avoid the retry.
+    previous overflow message) to avoid the retry. Without it the mutual walk starts from
+    :func:`default_capacity` for this ``theta`` (more room below 0.5, :func:`theta_room`) or
+    from what an earlier call with the same walk, N, leaf size, kernel, mac and split
+    learned, whichever is larger, and remembers a start that was grown for a small theta.
     """
     # every check before the first jnp call (jnp.asarray itself compiles a conversion)
     check_options(leaf_size=leaf_size, walk=walk, mac=mac, kernel=kernel, order=order,
