@@ -22,7 +22,6 @@ so the working set is O(N) plus O(chunk) -- no (pairs, S, S, 3) array is ever fo
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -107,10 +106,20 @@ def default_capacity(walk: str, n: int, leaf_size: int = DEFAULT_LEAF_SIZE,
         return base
     slots = max(tree_layout(n, leaf_size).leaf_slots, 10)
     room = 1 if theta is None else theta_room(theta)
-    if slots == 10 and room == 1:
-        return base
     return WalkCapacity(-(-base.far_per_node * slots * room // 10),
                         -(-base.near_per_leaf * slots * room // 10), base.candidates_per_node)
+
+
+def starting_capacity(key: tuple, theta) -> WalkCapacity:
+    """The list capacities :func:`gravity` starts from for ``key`` = (walk, N, leaf_size,
+    kernel, mac, split) at ``theta`` (concrete, or a tracer under an outer jit: then the
+    theta-independent start): the larger of what :data:`LEARNED_CAPACITIES` holds for the key
+    and :func:`default_capacity`. After a call, the capacities it ran with."""
+    walk, n, leaf_size = key[:3]
+    start = default_capacity(walk, n, leaf_size,
+                             None if isinstance(theta, jax.core.Tracer) else theta)
+    learned = LEARNED_CAPACITIES.get(key, (None, None))[0]
+    return start if learned is None else learned.at_least(start)
 
 
 def _chunked(arrays, chunk: int):
@@ -817,12 +826,8 @@ def gravity(positions, masses, h=None, *, theta=0.5, walk: str = "mutual",
     key = (walk, positions.shape[0], leaf_size, k, mac, split)  # angular changes no list size
     learned_capacity, learned_depth = LEARNED_CAPACITIES.get(key, (None, None))
     chosen_here = capacity is None
-    if capacity is None:  # the larger of what was learned and the start for this theta
-        start = default_capacity(walk, positions.shape[0], leaf_size,
-                                 None if isinstance(theta, jax.core.Tracer) else theta)
-        capacity = start if learned_capacity is None else WalkCapacity(
-            *(max(a, b) for a, b in zip(dataclasses.astuple(learned_capacity),
-                                        dataclasses.astuple(start))))
+    if capacity is None:
+        capacity = starting_capacity(key, theta)
     if split == "com" and tree_depth is None:
         tree_depth = (learned_depth if learned_depth is not None
                       else gravity_layout(positions.shape[0], "phantom", leaf_size, "com").depth)

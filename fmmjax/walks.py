@@ -68,6 +68,11 @@ class WalkCapacity:
         return WalkCapacity(self.far_per_node * factor, self.near_per_leaf * factor,
                             self.candidates_per_node * factor)
 
+    def at_least(self, other: "WalkCapacity") -> "WalkCapacity":
+        """Each capacity the larger of this one's and ``other``'s."""
+        return WalkCapacity(*(max(a, b) for a, b in zip(dataclasses.astuple(self),
+                                                          dataclasses.astuple(other))))
+
     def grown_to(self, needed, margin: float = 1.25) -> "WalkCapacity":
         """The capacities that overflowed (needed[i] > 1, in the order far, near, candidates)
         grown to ``margin`` times what was requested; the others unchanged. A truncated

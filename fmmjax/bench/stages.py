@@ -47,9 +47,7 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
     k = get_kernel(kernel, order)
     grav.gravity(positions, masses, h, theta=theta, walk=walk, kernel=kernel, order=order,
                  leaf_size=leaf_size, mac=mac)  # learns the capacities
-    cap = grav.LEARNED_CAPACITIES.get((walk, positions.shape[0], leaf_size, k, mac, "median"),
-                                      (None, None))[0]
-    cap = cap or grav.default_capacity(walk, positions.shape[0], leaf_size)
+    cap = grav.starting_capacity((walk, positions.shape[0], leaf_size, k, mac, "median"), theta)
     rows = []
 
     def timed(name, fn, *args):
