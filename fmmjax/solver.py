@@ -616,6 +616,32 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
                        FAR_CHUNK) @ expand
 
 
+L2P_CHUNK = 65536  # particles per L2P scan step
+
+
+def _l2p_at(kernel: Kernel, local, centre, node, x):
+    """Accelerations (L, 3) and potentials (L,) at x (L, 3) of the local expansions
+    local[node] (rows of (n, num_locals)) about centre[node] ((n, 3)): one L2P per entry.
+
+    The gathered rows and the L2P's (L, 3, num_locals) operands are formed for at most
+    ``L2P_CHUNK`` entries at a time (a ``lax.map`` over chunks, the last one padded; up to
+    ``L2P_CHUNK`` entries: one vmap over all). At N = 1e6, p 5 the operands of one vmap over
+    every particle were among the largest temporaries of the gravity program (three of
+    0.8 GiB; ARCHITECTURE.md, twenty-second session)."""
+    def l2p(node, x):
+        return jax.vmap(kernel.l2p)(local[node], x - centre[node])
+
+    n = node.shape[0]
+    if n <= L2P_CHUNK:
+        return l2p(node, x)
+    n_chunks = -(-n // L2P_CHUNK)
+    pad = n_chunks * L2P_CHUNK - n  # padding entries evaluate row 0 at offset 0, then dropped
+    acc, phi = jax.lax.map(lambda a: l2p(*a), (
+        jnp.pad(node, (0, pad)).reshape(n_chunks, L2P_CHUNK),
+        jnp.pad(x, ((0, pad), (0, 0))).reshape(n_chunks, L2P_CHUNK, 3)))
+    return acc.reshape(-1, 3)[:n], phi.reshape(-1)[:n]
+
+
 def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel: Kernel,
                     walk: str, leaf_size: int = DEFAULT_LEAF_SIZE):
     """The L2P stage: far-field accelerations (L, 3) and potentials (L,) in slots' order, from
@@ -633,13 +659,9 @@ def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel:
     offsets = _level_offsets(layout)
     depth = layout.depth
     com_all = jnp.concatenate(tree.com)
-
-    def l2p(coeffs, offset):
-        return jax.vmap(kernel.l2p)(coeffs, offset)
-
     if walk != "mutual":
         node = offsets[depth] + slots.slot // layout.leaf_slots
-        return l2p(local[node], slots.x - com_all[node])
+        return _l2p_at(kernel, local, com_all, node, slots.x)
     top = min(near_field_leaves(layout, leaf_size)[1], depth)  # the near-field leaves' level
     lane = jnp.arange(1 << top)
     local, deep = local  # the cells' (upper, num_locals), the particles' below (.., 4)
@@ -655,8 +677,7 @@ def evaluate_locals(local, tree: Tree, layout: TreeLayout, slots: Slots, kernel:
     init = (jnp.zeros((1 << top, n_locals), local.dtype),
             jnp.broadcast_to(com_all[0], (1 << top, 3)))
     (coeffs, centre), _ = jax.lax.scan(down, init, jnp.arange(top + 1))
-    leaf = slots.slot >> (depth - top)
-    acc, phi = l2p(coeffs[leaf], slots.x - centre[leaf])
+    acc, phi = _l2p_at(kernel, coeffs, centre, slots.slot >> (depth - top), slots.x)
     if depth > top:  # single particles below the leaves: L2P at offset 0
         # each level's rows gathered and added in turn (jnp.sum over a stacked leading axis
         # of 4 levels is a YNNPACK reduction: 30 ms of the L2P at N = 1e5, ARCHITECTURE.md)

@@ -379,6 +379,9 @@ def from_slots(values, tree: Tree, n: int):
     return permute_from_slots(values, tree.perm, n)
 
 
+P2M_CHUNK_SLOTS = 65536  # slots per step of the tree's bottom-level P2M
+
+
 def _level_moments(x_slots, m_slots, com_all, layout: TreeLayout, order: int,
                    moment_depth: int | None = None):
     """Moments (2^(moment_depth + 1) - 1, M) of the nodes of the levels down to
@@ -403,14 +406,28 @@ def _level_moments(x_slots, m_slots, com_all, layout: TreeLayout, order: int,
     last = layout.depth if moment_depth is None else max(0, min(moment_depth, layout.depth))
     n_nodes = (2 << last) - 1  # the nodes of levels 0..last
     per_node = layout.n_pad >> last
-    y = x_slots - jnp.repeat(com_all[offsets[last]:offsets[last] + (1 << last)], per_node,
-                             axis=0)
-    mono = jax.vmap(lambda v: monomials(v, order, scaled=True))(y) * m_slots[:, None]
-    mono = mono.reshape(1 << last, per_node, n_moments)
-    # a node's slots added in turn where they are few (a YNNPACK reduction otherwise: 28 ms of
-    # the N = 1e5, p = 5 tree; ARCHITECTURE.md, eighteenth session)
-    bottom = (sum(mono[:, j] for j in range(per_node)) if per_node <= 32
-              else mono.sum(axis=1))
+    centres = com_all[offsets[last]:offsets[last] + (1 << last)]
+
+    def p2m(x, m, centre):  # the moments (k, n_moments) of k nodes from their k per_node slots
+        y = x - jnp.repeat(centre, per_node, axis=0)
+        mono = jax.vmap(lambda v: monomials(v, order, scaled=True))(y) * m[:, None]
+        mono = mono.reshape(centre.shape[0], per_node, n_moments)
+        # a node's slots added in turn where they are few (a YNNPACK reduction otherwise:
+        # 28 ms of the N = 1e5, p = 5 tree; ARCHITECTURE.md, eighteenth session)
+        return (sum(mono[:, j] for j in range(per_node)) if per_node <= 32
+                else mono.sum(axis=1))
+
+    # at most P2M_CHUNK_SLOTS slots' monomials at a time (a lax.map over node chunks): at
+    # N = 1e6, p = 5 the whole (n_pad, 56) set and its 56 columns were 0.9 GB, the peak of
+    # the gravity program (ARCHITECTURE.md, twenty-second session)
+    k = 1 << max(0, (P2M_CHUNK_SLOTS // per_node).bit_length() - 1)  # nodes per chunk
+    if (1 << last) <= k:
+        bottom = p2m(x_slots, m_slots, centres)
+    else:
+        c = (1 << last) // k
+        bottom = jax.lax.map(lambda a: p2m(*a), (
+            x_slots.reshape(c, k * per_node, 3), m_slots.reshape(c, k * per_node),
+            centres.reshape(c, k, 3))).reshape(1 << last, n_moments)
     moments_all = jax.lax.dynamic_update_slice(
         jnp.zeros((n_nodes, n_moments), x_slots.dtype), bottom, (offsets[last], 0))
     if last > 0:

@@ -2,6 +2,8 @@
 mutual walk (and not for PHANTOM's), errors falling with theta and p, every walk x kernel
 combination, overflow handling, bad input, gradients."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -282,6 +284,45 @@ def test_small_theta_starts_with_more_room_and_a_theta_scan_compiles_once():
     assert tree_gravity._cache_size() == compiled + 1
     ref, _ = direct_gravity(pos, m)
     assert np.median(rel_errors(small, np.asarray(ref))) < 1e-3
+
+
+@pytest.mark.parametrize("walk,kernel,order", [("mutual", "symmetric", 5),
+                                               ("phantom", "stepwise", 3)])
+def test_chunked_p2m_and_l2p_give_the_same_forces(monkeypatch, walk, kernel, order):
+    """The tree's bottom-level P2M (``tree.P2M_CHUNK_SLOTS`` slots per step) and the L2P
+    (``solver.L2P_CHUNK`` entries per step) run in chunks above those sizes (Plummer N = 1e6,
+    p 5: their whole-set operands were the program's peak; 2.57 -> 2.17 GiB of temporaries)
+    and in one step below them, where every other test runs. Forced down to several chunks
+    (N = 1201: 8 P2M chunks, 3 L2P chunks, the last one padded) the forces and potentials
+    equal the one-step ones to round-off (not bitwise: a chunk's program is compiled for its
+    own shapes; measured 3.6e-15 absolute, 1.7e-13 of the smallest components)."""
+    from fmmjax import solver, tree
+
+    pos, m = plummer(1201, seed=5)
+    k = get_kernel(kernel, order)
+
+    def forces(cap):  # a fresh jit: tree_gravity's cache would return the one-step program
+        fn = jax.jit(functools.partial(tree_gravity.__wrapped__, walk=walk, kernel=k,
+                                       leaf_size=10, capacity=cap))
+        out = fn(pos, m, None, 0.5)
+        return np.asarray(out.acc), np.asarray(out.phi), out
+
+    cap = solver.default_capacity(walk, 1201, 10)
+    *whole, out = forces(cap)
+    if bool(out.overflow):
+        cap = cap.grown_to(np.asarray(out.needed)[:3])
+        *whole, out = forces(cap)
+    assert not bool(out.overflow)
+    monkeypatch.setattr(tree, "P2M_CHUNK_SLOTS", 256)
+    monkeypatch.setattr(solver, "L2P_CHUNK", 500)
+    *chunked, out = forces(cap)
+    assert not bool(out.overflow)
+    scale = np.max(np.linalg.norm(whole[0], axis=1))
+    assert np.max(np.abs(chunked[0] - whole[0])) < 1e-13 * scale
+    assert np.max(np.abs(chunked[1] - whole[1])) < 1e-13 * np.max(np.abs(whole[1]))
+    assert not np.array_equal(chunked[0], np.zeros_like(chunked[0]))
+    ref, _ = direct_gravity(pos, m)  # and they are the forces
+    assert np.median(rel_errors(chunked[0], np.asarray(ref))) < 1e-2
 
 
 @pytest.mark.parametrize("walk,kernel", [("mutual", "symmetric"), ("phantom", "stepwise")])
