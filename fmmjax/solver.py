@@ -23,6 +23,7 @@ so the working set is O(N) plus O(chunk) -- no (pairs, S, S, 3) array is ever fo
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -75,17 +76,22 @@ def any_in_batch(valid) -> jax.Array:
         return found
 
 
-def theta_room(theta) -> int:
+def theta_room(theta) -> float:
     """The factor on the mutual walk's far and near starting capacities for the opening angle
-    ``theta`` (a Python or NumPy scalar): 1 for theta >= 0.5, 2 down to 1 / sqrt(8) = 0.354,
-    4 down to 0.25, 8 below (theta = 0 included). Powers of two, so that a scan over theta
-    compiles one program per factor, not one per theta. Measured needs (requested / the
-    theta-independent default, Plummer N = 1e5, leaf 16: far / near): theta 0.5 0.95 / 0.60,
-    0.45 1.09 / 0.76, 0.4 1.28 / 0.98, 0.35 1.58 / 1.31, 0.3 2.06 / 1.83, 0.2 4.17 / 4.30; the
-    n = 1 polytrope's near list 0.39 at 0.5, 1.56 at 0.3, 4.4 at 0.2."""
+    ``theta`` (a Python or NumPy scalar): 1 for theta >= 0.5, 1.5 down to 0.4, 2 down to
+    1 / sqrt(8) = 0.354, 4 down to 0.25, 8 below (theta = 0 included). A few fixed steps, so
+    that a scan over theta compiles one program per step, not one per theta. Measured needs
+    (requested / the theta-independent default, Plummer N = 1e5, leaf 16: far / near): theta
+    0.5 0.95 / 0.60, 0.45 1.09 / 0.76, 0.4 1.28 / 0.98, 0.35 1.58 / 1.31, 0.3 2.06 / 1.83, 0.2
+    4.17 / 4.30; the n = 1 polytrope's near list 0.39 at 0.5, 1.56 at 0.3, 4.4 at 0.2. The
+    step 1.5 (instead of 2) for 0.4 <= theta < 0.5 keeps Plummer N = 1e6, p 5, theta 0.4
+    within 4 GiB (XLA's temporaries 2.87 -> 2.49 GiB; ARCHITECTURE.md, twenty-second
+    session)."""
     theta = float(theta)
     if theta >= 0.5:
         return 1
+    if theta >= 0.4:
+        return 1.5
     if theta * theta >= 0.125:
         return 2
     return 4 if theta >= 0.25 else 8
@@ -106,8 +112,9 @@ def default_capacity(walk: str, n: int, leaf_size: int = DEFAULT_LEAF_SIZE,
         return base
     slots = max(tree_layout(n, leaf_size).leaf_slots, 10)
     room = 1 if theta is None else theta_room(theta)
-    return WalkCapacity(-(-base.far_per_node * slots * room // 10),
-                        -(-base.near_per_leaf * slots * room // 10), base.candidates_per_node)
+    return WalkCapacity(math.ceil(base.far_per_node * slots * room / 10),
+                        math.ceil(base.near_per_leaf * slots * room / 10),
+                        base.candidates_per_node)
 
 
 def starting_capacity(key: tuple, theta) -> WalkCapacity:

@@ -259,18 +259,20 @@ def test_default_capacity_grows_with_the_particles_per_leaf():
 
 
 def test_small_theta_starts_with_more_room_and_a_theta_scan_compiles_once():
-    """Below theta 0.5 the mutual walk's far and near lists start 2, 4 or 8 times larger
-    (powers of two: Plummer N = 1e5 needs 1.28 / 0.98 times the theta-0.5 start at theta 0.4,
+    """Below theta 0.5 the mutual walk's far and near lists start 1.5, 2, 4 or 8 times larger
+    (fixed steps: Plummer N = 1e5 needs 1.28 / 0.98 times the theta-0.5 start at theta 0.4,
     2.06 / 1.83 at 0.3; solver.theta_room); the phantom walk's start is unchanged. The start
     used is remembered, so a later call at a larger theta reuses the program."""
     from fmmjax.solver import (DEFAULT_CAPACITY, LEARNED_CAPACITIES, default_capacity,
                                theta_room)
 
-    assert [theta_room(t) for t in (1.0, 0.5, 0.45, 0.36, 0.35, 0.25, 0.2, 0.0)] == [
-        1, 1, 2, 2, 4, 4, 8, 8]
+    assert [theta_room(t) for t in (1.0, 0.5, 0.45, 0.4, 0.39, 0.36, 0.35, 0.25, 0.2, 0.0)] == [
+        1, 1, 1.5, 1.5, 2, 2, 4, 4, 8, 8]
     base = DEFAULT_CAPACITY["mutual"]
     assert default_capacity("mutual", 2000, 10, 0.5) == base
     assert default_capacity("mutual", 2000, 10, 0.4) == WalkCapacity(
+        3 * base.far_per_node // 2, 3 * base.near_per_leaf // 2, base.candidates_per_node)
+    assert default_capacity("mutual", 2000, 10, 0.38) == WalkCapacity(
         2 * base.far_per_node, 2 * base.near_per_leaf, base.candidates_per_node)
     assert default_capacity("mutual", 100000, 16, 0.3).far_per_node == 1332  # 256 x 13 x 4 / 10
     assert default_capacity("phantom", 2000, 10, 0.1) == DEFAULT_CAPACITY["phantom"]
