@@ -327,6 +327,36 @@ def test_chunked_p2m_and_l2p_give_the_same_forces(monkeypatch, walk, kernel, ord
     assert np.median(rel_errors(chunked[0], np.asarray(ref))) < 1e-2
 
 
+def test_chunked_l2p_values_and_gradients(monkeypatch):
+    """solver._l2p_at in chunks (``L2P_CHUNK`` forced to 128 for 1000 entries: 8 chunks, the
+    last padded) against one vmap: the same accelerations and potentials, and the same
+    gradients with respect to the positions and the local coefficients."""
+    from fmmjax import solver
+
+    rng = np.random.default_rng(7)
+    k = get_kernel("symmetric", 3)
+    local = jnp.asarray(rng.normal(size=(6, k.num_locals())))
+    centre = jnp.asarray(rng.normal(size=(6, 3)))
+    node = jnp.asarray(rng.integers(0, 6, 1000))
+    x = jnp.asarray(rng.normal(size=(1000, 3)))
+    w = jnp.asarray(rng.normal(size=(1000, 3)))
+
+    def results():  # a new function each time: a fresh trace reads the patched constant
+        def total(x, local):
+            acc, phi = solver._l2p_at(k, local, centre, node, x)
+            return jnp.sum(w * acc) + jnp.sum(phi)
+
+        values = jax.jit(lambda x, local: solver._l2p_at(k, local, centre, node, x))(x, local)
+        return [np.asarray(a) for a in (*values, *jax.jit(jax.grad(total, (0, 1)))(x, local))]
+
+    whole = results()
+    monkeypatch.setattr(solver, "L2P_CHUNK", 128)
+    chunked = results()
+    for a, b in zip(chunked, whole):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.max(np.abs(b)))
+    assert not np.array_equal(whole[3], np.zeros_like(whole[3]))
+
+
 @pytest.mark.parametrize("walk,kernel", [("mutual", "symmetric"), ("phantom", "stepwise")])
 def test_a_named_batch_axis_keeps_the_empty_chunk_skips_branches(walk, kernel):
     """Under ``vmap`` a ``lax.cond`` with a per-member predicate becomes a select that computes

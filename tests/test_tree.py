@@ -211,3 +211,32 @@ def test_a_stale_seed_gives_a_valid_tree_and_the_same_forces():
     e_seeded = relative_force_errors(np.asarray(seeded.acc), ref)
     assert np.percentile(e_seeded, 99) < 1.5 * np.percentile(e_fresh, 99)
     assert momentum_residual(m, seeded.acc) < 1e-15
+
+
+def test_bottom_moments_in_chunks_equal_one_step_with_their_gradient(monkeypatch):
+    """The bottom-level P2M runs in ``lax.map`` chunks of ``tree.P2M_CHUNK_SLOTS`` slots above
+    that size (N = 1e6: the whole-set monomials were 0.9 GB). Forced down to 8 chunks (N = 700,
+    leaf 10: 128 leaves of 6 slots, 16 leaves per chunk) the moments and the gradient of a
+    weighted sum of them with respect to the positions equal the one-step ones to round-off."""
+    from fmmjax import tree as tree_module
+
+    rng = np.random.default_rng(4)
+    pos, m = jnp.asarray(rng.normal(size=(700, 3))), jnp.asarray(rng.uniform(0.5, 1.5, 700))
+    weights = jnp.asarray(rng.normal(size=(255, 10)))  # levels 0..7, p = 2 moments
+
+    def results():  # new functions, so fresh traces that read the patched constant
+        def moments(x):
+            return jnp.concatenate(build_tree(x, m, leaf_size=10, multipole_order=2).moments)
+
+        total = lambda x: jnp.sum(weights * moments(x))  # noqa: E731
+        scans = str(jax.make_jaxpr(moments)(pos)).count("scan[")
+        return (np.asarray(jax.jit(moments)(pos)), np.asarray(jax.jit(jax.grad(total))(pos)),
+                scans)
+
+    *whole, scans = results()
+    monkeypatch.setattr(tree_module, "P2M_CHUNK_SLOTS", 160)
+    *chunked, chunked_scans = results()
+    assert chunked_scans == scans + 1  # the chunks' lax.map
+    assert whole[0].shape == (255, 10)
+    for a, b in zip(chunked, whole):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.max(np.abs(b)))
