@@ -641,11 +641,8 @@ def _l2p_at(kernel: Kernel, local, centre, node, x):
     n = node.shape[0]
     if n <= L2P_CHUNK:
         return l2p(node, x)
-    n_chunks = -(-n // L2P_CHUNK)
-    pad = n_chunks * L2P_CHUNK - n  # padding entries evaluate row 0 at offset 0, then dropped
-    acc, phi = jax.lax.map(lambda a: l2p(*a), (
-        jnp.pad(node, (0, pad)).reshape(n_chunks, L2P_CHUNK),
-        jnp.pad(x, ((0, pad), (0, 0))).reshape(n_chunks, L2P_CHUNK, 3)))
+    # padding entries evaluate row 0 at offset 0, then dropped
+    acc, phi = jax.lax.map(lambda a: l2p(*a), _chunked((node, x), L2P_CHUNK))
     return acc.reshape(-1, 3)[:n], phi.reshape(-1)[:n]
 
 

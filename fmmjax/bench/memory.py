@@ -8,8 +8,8 @@ included) and the second, the peak resident memory of the process (``ru_maxrss``
 each, the list capacities the call ended with and whether the start had to grow, XLA's memory
 plan of that program (``compiled.memory_analysis()``: temporaries, GiB), and the force error on
 ``--sample`` particles drawn at random (seed 1) against direct sums over all N particles
-(``fmmjax.direct.direct_field_at`` in blocks of 25 targets): e = |a - a_exact| / |a_exact|,
-median, p99, max. No exact sum over all N is needed, so N = 1e6 takes minutes, not hours.
+(``fmmjax.direct.direct_field_at`` in blocks of 25 targets, as ``fmmjax.plan`` samples):
+e = |a - a_exact| / |a_exact|, median, p99, max. No exact sum over all N is needed, so N = 1e6 takes minutes, not hours.
 Issue 12's target: N = 1e6 within 4 GiB peak resident.
 """
 from __future__ import annotations
@@ -57,8 +57,8 @@ def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_samp
 
     jax.config.update("jax_enable_x64", True)  # an application entry point, not library code
     from .. import metrics, solver
-    from ..direct import direct_field_at
     from ..kernels import get_kernel
+    from ..plan import _exact_at
     from .gravity import sample
 
     def rss_gib():
@@ -82,9 +82,7 @@ def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_samp
                                          body_order=body).compile()
     temp = compiled.memory_analysis().temp_size_in_bytes / 2**30
     idx = np.random.default_rng(1).choice(n, min(n_sample, n), replace=False)
-    exact = jax.jit(lambda t, i: direct_field_at(t, None, x, mass, None, self_index=i)[0])
-    ref = np.concatenate([np.asarray(exact(x[idx[i:i + 25]], jnp.asarray(idx[i:i + 25])))
-                          for i in range(0, len(idx), 25)])
+    ref = _exact_at(x, mass, None, idx, block=25)  # (25, N, 3) per block: 0.6 GB at N = 1e6
     err = metrics.error_summary(metrics.relative_force_errors(np.asarray(acc)[idx], ref))
     return dict(first_s=times[0][0], second_s=times[1][0], rss1_gib=times[0][1],
                 rss2_gib=times[1][1], temp_gib=temp,
