@@ -333,47 +333,68 @@ def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, 
     return out[:, :3], out[:, 3]
 
 
+def _windows(values, starts, size: int):
+    """The rows values[s : s + size] for each s of ``starts`` (P,): (P, size, ...), one
+    windowed gather (XLA's gather with slice sizes (size, ...)) instead of P x size element
+    gathers. Every window must lie inside ``values`` (a window that does not would be shifted
+    back into range by ``dynamic_slice``): callers pad ``values`` at the end."""
+    return jax.vmap(lambda s: jax.lax.dynamic_slice_in_dim(values, s, size, 0))(starts)
+
+
+_ROW_WINDOWS = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(),
+                                               scatter_dims_to_operand_dims=(0,))
+
+
 def _near_field_nodes(x, m, h, near, near_valid, start, count, block: int, chunk: int,
                       block_b: int | None = None, out=None):
-    """Accelerations (N, 3) and potentials (N,) from near pairs of nodes of the full-depth
-    tree (:func:`fmmjax.walks.dual_walk`), applied as +-F (Newton's third law to round-off).
+    """Accelerations and potentials, rows (L, 4) = (ax, ay, az, phi), added to ``out`` from
+    near pairs of nodes of the full-depth tree (:func:`fmmjax.walks.dual_walk`), applied as
+    +-F (Newton's third law to round-off).
 
-    x (N, 3), m (N,), h (N,) or None: the particles in the tree's order, where node g holds
+    x (L, 3), m (L,), h (L,) or None: the particles in the tree's order, where node g holds
     entries [start[g], start[g] + count[g]), at most ``block`` of them (``block_b`` for the
-    second node of a pair: 1 for the node-body pairs). A pair (a, b) is one (block x block_b)
-    tile of the symmetrised softened interaction (eq. 18) G_ij (and phi_ij),
-    computed once and applied both ways, a self pair (a == b) once. The sums over a tile are
-    matrix products in coordinates relative to the tile's first particle,
+    second node of a pair: 1 for the node-body pairs), followed by at least
+    max(block, block_b) rows of padding (any finite position, mass 0, h 1), so that every
+    node's window of ``block`` entries lies inside the arrays. A pair (a, b) is one
+    (block x block_b) tile of the symmetrised softened interaction (eq. 18) G_ij (and
+    phi_ij), computed once and applied both ways, a self pair (a == b) once. The sums over a
+    tile are matrix products in coordinates relative to the tile's first particle,
 
         a_i = -(y_i sum_j G_ij m_j - sum_j G_ij m_j y_j),   y = x - x_first,
 
     4x faster here than four separate reductions (which XLA's CPU backend fuses into four
     loops, each recomputing G); the relative round-off is eps |y| / |y_i - y_j| (the tile is a
-    few leaf sizes across). One scatter of (ax, ay, az, phi) rows per side."""
-    n = x.shape[0]
+    few leaf sizes across). A node's entries are contiguous, so each side is read as one
+    window per pair and its (ax, ay, az, phi) rows are added back as one window per pair
+    (lanes past the node's count add zeros to the entries after it): measured against one
+    element gather and scatter per entry, bitwise the same sums (the same additions in the
+    same order), Plummer N = 1e4 0.214 -> 0.186 s, 1e5 2.43 -> 2.07 s (min of 7-9
+    alternated calls in a slow hour; ARCHITECTURE.md)."""
     dtype = x.dtype
     block_b = block if block_b is None else block_b
     diag = jnp.eye(block, block_b, dtype=bool)[None]
     lane, lane_b = jnp.arange(block), jnp.arange(block_b)
+    in_bounds = jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS
 
     def pairs(out, xs):
         pair, pv = xs
         a, b = pair[:, 0], pair[:, 1]
-        idx_a = jnp.minimum(start[a][:, None] + lane[None, :], n - 1)
-        idx_b = jnp.minimum(start[b][:, None] + lane_b[None, :], n - 1)
+        start_a, start_b = start[a], start[b]
         ok_a = (lane[None, :] < count[a][:, None]) & pv[:, None]
         ok_b = (lane_b[None, :] < count[b][:, None]) & pv[:, None]
-        origin = x[idx_a[:, 0]][:, None, :]
-        ya, yb = x[idx_a] - origin, x[idx_b] - origin
+        xa, xb = _windows(x, start_a, block), _windows(x, start_b, block_b)
+        origin = xa[:, :1, :]
+        ya, yb = xa - origin, xb - origin
         same = a == b
-        wa = jnp.where(ok_a & ~same[:, None], m[idx_a], 0.0)  # a self pair: one side only
-        wb = jnp.where(ok_b, m[idx_b], 0.0)
+        wa = jnp.where(ok_a & ~same[:, None], _windows(m, start_a, block), 0.0)  # a self
+        wb = jnp.where(ok_b, _windows(m, start_b, block_b), 0.0)          # pair: one side
         dxs = [ya[:, :, None, k] - yb[:, None, :, k] for k in range(3)]
         r2 = dxs[0] * dxs[0] + dxs[1] * dxs[1] + dxs[2] * dxs[2]
         if h is None:
             g, phi = pair_interaction_r2(r2)
         else:
-            g, phi = pair_interaction_r2(r2, h[idx_a][:, :, None], h[idx_b][:, None, :])
+            g, phi = pair_interaction_r2(r2, _windows(h, start_a, block)[:, :, None],
+                                         _windows(h, start_b, block_b)[:, None, :])
         keep = ~(same[:, None, None] & diag)
         g = jnp.where(keep, g, 0.0)
         phi = jnp.where(keep, phi, 0.0)
@@ -391,15 +412,15 @@ def _near_field_nodes(x, m, h, near, near_valid, start, count, block: int, chunk
         acc_b = tb[:, :, :3] - yb * tb[:, :, 3:]
         rows_a = jnp.where(ok_a[:, :, None], jnp.concatenate([acc_a, pa[:, :, None]], 2), 0.0)
         rows_b = jnp.where(ok_b[:, :, None], jnp.concatenate([acc_b, pb[:, :, None]], 2), 0.0)
-        idx = jnp.concatenate([idx_a.reshape(-1), idx_b.reshape(-1)])
-        rows = jnp.concatenate([rows_a.reshape(-1, 4), rows_b.reshape(-1, 4)])
-        return out.at[idx].add(rows), None
+        out = jax.lax.scatter_add(out, start_a[:, None], rows_a, _ROW_WINDOWS, mode=in_bounds)
+        out = jax.lax.scatter_add(out, start_b[:, None], rows_b, _ROW_WINDOWS, mode=in_bounds)
+        return out, None
 
     def body(out, xs):  # lists are compacted: chunks past the requested count are skipped
         return jax.lax.cond(any_in_batch(xs[1]), pairs, lambda c, _: (c, None), out, xs)
 
     if out is None:
-        out = jnp.zeros((n, 4), dtype)
+        out = jnp.zeros((x.shape[0], 4), dtype)
     out, _ = jax.lax.scan(body, out, _chunked((near, near_valid), chunk))
     return out
 
@@ -696,7 +717,12 @@ def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
     """The P2P stage: near-field accelerations (L, 3) and potentials (L,) in slots' order."""
     if walk == "mutual":
         block = near_field_leaves(layout, leaf_size)[0]
-        args = (slots.x, slots.m, slots.h, lists.near)
+        n, pad, dtype = slots.x.shape[0], WIDE_LEAVES * block, slots.x.dtype
+        # room after the last entry for every node's window of the widest tile
+        x = jnp.concatenate([slots.x, jnp.zeros((pad, 3), dtype)])
+        m = jnp.concatenate([slots.m, jnp.zeros((pad,), dtype)])
+        h = None if slots.h is None else jnp.concatenate([slots.h, jnp.ones((pad,), dtype)])
+        args = (x, m, h, lists.near)
         out = _near_field_nodes(*args, lists.near_valid, slots.start, slots.count, block,
                                 near_chunk(block))
         out = _near_field_nodes(*args, lists.near_body_valid, slots.start, slots.count, block,
@@ -715,7 +741,7 @@ def near_field(slots: Slots, layout: TreeLayout, lists, walk: str,
             out = _near_field_nodes(*args[:3], packed, packed_valid, slots.start, slots.count,
                                     block, max(1, near_chunk(block) // width),
                                     block_b=width * block, out=out)
-        return out[:, :3], out[:, 3]
+        return out[:n, :3], out[:n, 3]
     return _near_field(slots.x, slots.m, slots.h, slots.valid, lists.near, lists.near_valid,
                        layout.leaf_slots, near_chunk(layout.leaf_slots))
 

@@ -117,18 +117,30 @@ SHARDED = textwrap.dedent("""
     stars = [scenes.plummer(64, seed=s).replace(h=np.full(64, 0.05)) for s in range(3)]
     kw = dict(theta=[0.3, 0.5, 0.7], walk="mutual", kernel="symmetric", order=2,
               steps_per_chunk=4, progress=False)
-    _, split = integrator.simulate_batch(stars, 0.05, mesh=integrator.batch_mesh(), **kw)
-    _, one = integrator.simulate_batch(stars, 0.05, **kw)
-    for a, b in zip(split, one):
+    state_split, split = integrator.simulate_batch(stars, 0.05, mesh=integrator.batch_mesh(),
+                                                   **kw)
+    state_one, one = integrator.simulate_batch(stars, 0.05, **kw)
+    for name in ("t", "x", "v", "h", "acc", "dt"):  # the members' states: bitwise
+        np.testing.assert_array_equal(np.asarray(getattr(state_split, name))[:3],
+                                      np.asarray(getattr(state_one, name)), err_msg=name)
+    for a, b in zip(split, one):  # the diagnostics' sums over particles: to round-off
         for k in a:
-            np.testing.assert_array_equal(a[k], b[k])
+            scale = np.abs(np.asarray(b[k])).max()
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-14, atol=1e-14 * scale, err_msg=k)
     print("OK", [len(d["t"]) for d in split])
 """)
 
 
 @pytest.mark.slow
 def test_batch_split_over_two_devices_equals_one_device():
-    """jax.sharding on 2 forced host devices (3 members: padded to 4) == unsharded."""
+    """jax.sharding on 2 forced host devices (3 members: padded to 4) == unsharded: the
+    members' states bitwise, their diagnostics (sums over the particles, e.g. the angular
+    momentum) to round-off. Those reductions are compiled per batch shape (each device runs a
+    vmap of 2 members, the unsharded program one of 3) and need not round alike: measured
+    under the suite's compile flags (tests/conftest.py), unsharded batches of 2 and 3 members
+    differ by 2e-16 relative in member 0's diagnostics, and with the near field's windowed
+    gathers (23rd session) the sharded run's angular momentum differed by 1.4e-17 in one
+    element while every state was bitwise the unsharded one (ARCHITECTURE.md, Batches)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
                          env=env, timeout=600)
