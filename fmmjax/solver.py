@@ -167,7 +167,7 @@ def _add_to_locals(local, node, values, first: int = 0):
 
 def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, mutual: bool,
                 chunk: int, local=None, cell_body: bool = False, upper: int | None = None,
-                fold_monopole=None):
+                fold_monopole=None, cells_only: bool = False):
     """Reduced local coefficients (n_nodes, (K + 1)^2) of every node from the far pairs, added
     to ``local`` (zeros when None); :func:`far_field_locals` folds the moments and expands the
     result (:func:`fmmjax.expansion.harmonic_fold`: the far field is Newtonian, so each
@@ -194,7 +194,10 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
     ``fold_monopole`` (the fold's first row); ``local`` is then the pair (locals of the
     first ``upper`` nodes (upper, (K + 1)^2), orders <= 1 of the others (n_nodes - upper, 4)),
     so that the scatter-adds of the cells' locals land in an array of the cells alone (at
-    N = 1e5 4.7 MB instead of 75 MB).
+    N = 1e5 4.7 MB instead of 75 MB). ``cells_only`` (with ``upper``): every node of the list
+    is below ``upper`` (the mutual walk's cell-cell pairs, both nodes at most at the level of
+    the near-field leaves), so the moments are read from the cells' rows and the locals added
+    to them without the selects and the dropped scatter into the deeper nodes' array.
 
     A ``cell_body`` call may get a ``kernel`` of lower total order q than the one the moments
     and ``local`` were made for (:func:`far_field_locals`, ``body_order``): the first
@@ -219,6 +222,8 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
         if upper is None:
             return reduced_moments[node]
         cells, mass = reduced_moments
+        if cells_only:
+            return cells[node]
         monopole = mass[node][:, None] * fold_monopole
         return jnp.where((node < upper)[:, None], cells[jnp.minimum(node, upper - 1)], monopole)
 
@@ -246,6 +251,9 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
         la = jax.vmap(lambda d, m: sum_of_products(plan_a, m, d))(derivs, mb)
         if mutual:
             lb = jax.vmap(lambda d, m: sum_of_products(plan_b, m, d))(derivs, moments_of(a))
+            if cells_only:
+                cells, deep = local
+                return (cells.at[a].add(la * w).at[b].add(lb * w), deep), None
             return _add_to_locals(_add_to_locals(local, a, la * w), b, lb * w), None
         return _add_to_locals(local, a, la * w), None
 
@@ -610,7 +618,7 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
         reduced = (moments[:upper] @ fold, mass)
         kw = dict(upper=upper, fold_monopole=fold[0])
         local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
-                            lists.far_valid, True, FAR_CHUNK, **kw)
+                            lists.far_valid, True, FAR_CHUNK, cells_only=True, **kw)
         local = _far_locals(body_kernel(kernel, body_order), com, reduced, lists.far[:, 0],
                             lists.far[:, 1], lists.far_body_valid, True, FAR_CHUNK, local,
                             cell_body=True, **kw)
