@@ -415,6 +415,11 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         # pairs from the front, node-body from the back) | wide, in the order of the stack
         kinds = jnp.stack([accept & ~with_body, accept & with_body, to_near & ~with_body,
                            to_near & with_body, to_wide], axis=1)
+        # materialised before its running count: XLA's CPU backend otherwise fuses the
+        # producer (the gathers above) into each of the scan's log2(chunk) levels.
+        # Measured (Plummer 1e5, leaf 16, theta 0.52; the lists bitwise the same): the walk
+        # 0.257 -> 0.242 s, the whole call 1.140 -> 1.110 s (min of 9-11 alternated calls)
+        kinds = jax.lax.optimization_barrier(kinds)
         at = counts + running_count(kinds, axis=0) - 1  # (chunk, 5); at[-1] + 1: the new counts
         target = jnp.select(
             [kinds[:, 0] & (at[:, 0] < cap_far), kinds[:, 1] & (at[:, 1] < cap_far),
