@@ -135,24 +135,42 @@ def _gradient_plan(order: int):
     return sel, t.raise_index[:, sel]
 
 
+def _dot_unrolled(a, b, positions_a, positions_b):
+    """sum_t a[positions_a[t]] * b[positions_b[t]] (``a``, ``b``: sequences of scalars) as
+    scalar products and additions unrolled at trace time (no dot): under ``vmap`` XLA fuses
+    it into one elementwise loop. A
+    ``vmap``-ped ``@`` of these sizes lowers to batched matrix-vector products that cost 3.6x
+    (order 5) to 17x (order 3) as much on the 2-core CPU (ARCHITECTURE.md, twenty-second
+    session)."""
+    acc = None
+    for i, j in zip(positions_a, positions_b):
+        t = a[int(i)] * b[int(j)]
+        acc = t if acc is None else acc + t
+    return acc
+
+
 def l2p(local, x, order: int):
     """L2P at offset x (3,) from the expansion centre: (acceleration (3,), potential scalar).
 
     Phi(x) = sum_k L_k x^k/k!; a_i(x) = -sum_n L_(n+e_i) x^n/n! = -d Phi / d x_i exactly
-    (eq. 26, and eq. 8 for the stepwise kernel).
+    (eq. 26, and eq. 8 for the stepwise kernel). ``local``: (num_components(order),).
     """
     mono = monomials(x, order, scaled=True)
-    phi = local @ mono
+    every = range(mono.shape[0])
+    local_s, mono_s = list(local), list(mono)
+    phi = _dot_unrolled(local_s, mono_s, every, every)
     if order == 0:
         return jnp.zeros(3, dtype=local.dtype), phi
     sel, raised = _gradient_plan(order)
-    acc = -(local[raised] @ mono[sel])
+    acc = jnp.stack([-_dot_unrolled(local_s, mono_s, raised[axis], sel) for axis in range(3)])
     return acc, phi
 
 
 def local_potential(local, x, order: int):
     """Phi(x) of a local expansion (the potential part of :func:`l2p`)."""
-    return local @ monomials(x, order, scaled=True)
+    mono = monomials(x, order, scaled=True)
+    every = range(mono.shape[0])
+    return _dot_unrolled(list(local), list(mono), every, every)
 
 
 # --- harmonic (reduced) M2L: the far field is Newtonian, so d^n G is traceless -------------
