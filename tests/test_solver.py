@@ -385,3 +385,62 @@ def test_a_named_batch_axis_keeps_the_empty_chunk_skips_branches(walk, kernel):
     np.testing.assert_array_equal(jax.vmap(any_in_batch)(valid), [True, False])
     np.testing.assert_array_equal(jax.vmap(any_in_batch, axis_name=BATCH_AXIS)(valid),
                                   [True, True])
+
+
+def test_mutual_near_field_windows_equal_a_pair_by_pair_sum():
+    """The mutual walk's P2P (each tile side read and added back as one window of its node's
+    contiguous entries, the arrays padded by the widest tile) against a plain numpy sum over
+    every listed pair's particles, softened, for each list kind (leaf pairs and self pairs,
+    node-body pairs, wide tiles of 2 and 4 leaves); N = 301 so that the last nodes' windows
+    reach past the last particle."""
+    from fmmjax import solver, tree as tree_mod
+    from fmmjax.direct import pair_interaction
+
+    n, leaf, theta = 301, 10, 0.5
+    pos, m = plummer(n, seed=3)
+    h = np.random.default_rng(3).uniform(0.02, 0.2, n)
+    x, mj, hj = jnp.asarray(pos), jnp.asarray(m), jnp.asarray(h)
+    kern = get_kernel("symmetric", 3)
+    layout = solver.gravity_layout(n, "mutual", leaf)
+
+    @jax.jit
+    def stages(x, m, h):
+        tree, _ = solver.walk_tree(x, m, h, walk="mutual", kernel=kern, leaf_size=leaf)
+        lists = solver.interaction_lists(tree, layout, theta, "mutual", ROOMY, "source", leaf)
+        slots = solver.slot_arrays(x, m, h, tree, layout, "mutual")
+        return lists, slots, solver.near_field(slots, layout, lists, "mutual", leaf)
+
+    lists, slots, (acc, phi) = stages(x, mj, hj)
+    assert not bool(lists.overflow)
+    xs, ms = np.asarray(slots.x), np.asarray(slots.m)
+    start, count = np.asarray(slots.start), np.asarray(slots.count)
+    block = tree_mod.near_field_leaves(layout, leaf)[0]
+    ref_acc, ref_phi = np.zeros((n, 3)), np.zeros(n)
+    g_all, p_all = (np.asarray(v) for v in pair_interaction(
+        slots.x[:, None] - slots.x[None], slots.h[:, None], slots.h[None]))
+    kinds = {}
+    for name, pairs, valid in (("near", lists.near, lists.near_valid),
+                               ("node-body", lists.near, lists.near_body_valid),
+                               ("wide", lists.near_wide, lists.near_wide_valid)):
+        for a, b in np.asarray(pairs)[np.asarray(valid)]:
+            ia = np.arange(start[a], start[a] + count[a])
+            ib = np.arange(start[b], start[b] + count[b])
+            kind = name if name != "wide" else f"wide {-(-count[b] // block)}"
+            kinds[kind] = kinds.get(kind, 0) + 1
+            g, p = g_all[np.ix_(ia, ib)], p_all[np.ix_(ia, ib)]
+            if a == b:
+                g, p = np.where(np.eye(len(ia), dtype=bool), 0.0, g), \
+                    np.where(np.eye(len(ia), dtype=bool), 0.0, p)
+            d = xs[ia][:, None] - xs[ib][None]
+            ref_acc[ia] -= np.einsum("ij,ijk->ik", g * ms[ib][None], d)
+            ref_phi[ia] += (p * ms[ib][None]).sum(1)
+            if a != b:
+                ref_acc[ib] += np.einsum("ij,ijk->jk", g * ms[ia][:, None], d)
+                ref_phi[ib] += (p * ms[ia][:, None]).sum(0)
+    assert {"near", "node-body", "wide 2", "wide 4"} <= set(kinds), kinds
+    # the last node's windows run past the arrays' real entries
+    assert max(start[a] + block for a in np.asarray(lists.near)[:, 0]) > n - block
+    scale = np.abs(ref_acc).max()
+    np.testing.assert_allclose(np.asarray(acc), ref_acc, rtol=0, atol=1e-13 * scale)
+    np.testing.assert_allclose(np.asarray(phi), ref_phi, rtol=1e-12,
+                               atol=1e-13 * np.abs(ref_phi).max())
