@@ -520,10 +520,13 @@ def walk_tree(positions, masses, h, *, walk: str, kernel: Kernel | None, leaf_si
     layout = gravity_layout(positions.shape[0], walk, leaf_size, split, tree_depth)
     # below the near-field leaves only single particles are far partners: their mass suffices
     moment_depth = near_field_leaves(layout, leaf_size)[1] if walk == "mutual" else None
+    # and their parts are only taken apart into particles: no geometry below the leaves
+    halved_from = moment_depth if walk == "mutual" and split == "median" else None
     tree = build_tree(positions, masses, h, leaf_size=layout.leaf_size,
                       multipole_order=None if kernel is None else kernel.multipole_order,
                       moment_depth=moment_depth, coarse_perm=coarse_perm,
-                      coarse_leaf_size=coarse_leaf_size, layout=layout)
+                      coarse_leaf_size=coarse_leaf_size, layout=layout,
+                      halved_from=halved_from)
     return tree, layout
 
 

@@ -196,7 +196,35 @@ def _child_position(j, count, n_left, half, left, left_before):
                      jnp.where(pad_rank < half - n_left, n_left + pad_rank, j))
 
 
-def _presorted_levels(pos_pad, m_pad, perm, valid, first: int, layout: TreeLayout):
+def _halved_levels(perm, first: int, layout: TreeLayout):
+    """Median splits of levels ``first`` .. D - 1 without geometry: every node's particles, in
+    their order in ``perm`` (reals first, then padding), the first ceil(count / 2) to the left
+    child and the rest to the right (each child's reals first), one scatter per level in a
+    ``lax.scan``. For the levels below the mutual walk's near-field leaves, whose nodes are
+    only ever taken apart into their particles (:func:`fmmjax.walks.dual_walk`): which halves
+    they are decides only the order in which those particles are listed."""
+    n_pad, max_nodes = layout.n_pad, layout.nodes(layout.depth)
+    slot = jnp.arange(n_pad)
+
+    def level_step(perm, level):
+        slots = jnp.right_shift(n_pad, level)
+        half = slots // 2
+        node = slot // slots
+        count = jax.ops.segment_sum((perm < layout.n).astype(jnp.int32), node,
+                                    num_segments=max_nodes, indices_are_sorted=True)
+        j = slot - node * slots
+        c = count[node]
+        n_left = (c + 1) // 2
+        left = j < n_left
+        pos = _child_position(j, c, n_left, half, left, jnp.minimum(j, n_left))
+        return jnp.zeros_like(perm).at[node * slots + pos].set(perm, unique_indices=True), None
+
+    perm, _ = jax.lax.scan(level_step, perm, jnp.arange(first, layout.depth))
+    return perm
+
+
+def _presorted_levels(pos_pad, m_pad, perm, valid, first: int, layout: TreeLayout,
+                      halved_from: int | None = None):
     """The splits of levels ``first`` .. D - 1 without a sort per level, median or PHANTOM's
     centre-of-mass rule (``layout.split``).
 
@@ -222,10 +250,27 @@ def _presorted_levels(pos_pad, m_pad, perm, valid, first: int, layout: TreeLayou
     levels) 204-221 -> 70-74 ms against a lexsort per level (the three first sorts 22 ms of
     it), of the leaf-10 tree of N = 1e4 45 -> 21 ms; the com tree of the settled N = 1e4
     neutron star (seventeenth session, bitwise the same permutation) 74-86 -> 38-46 ms with
-    p = 3 moments at leaf size 10, 170 -> 87 ms at full depth. Returns (perm (n_pad,) with
-    each leaf's particles in the order of its parent's split axis, valid (n_pad,), split axes
-    (depth - first, 2^depth), needed (scalar; 0 for the median split))."""
+    p = 3 moments at leaf size 10, 170 -> 87 ms at full depth.
+
+    ``halved_from`` (median split only; None: the depth): the levels from it on are split by
+    :func:`_halved_levels` (their split axes -1), each node's particles taken in the order of
+    its parent's split axis (or of ``perm`` when no level above was split here).
+
+    Returns (perm (n_pad,) with each leaf's particles in the order of its parent's split axis,
+    valid (n_pad,), split axes (depth - first, 2^depth), needed (scalar; 0 for the median
+    split))."""
     n_pad, max_nodes = layout.n_pad, layout.nodes(layout.depth)
+    if halved_from is not None and halved_from < layout.depth:
+        if layout.split != "median":
+            raise ValueError("halved levels are median splits: not for a com-split tree")
+        stop = max(first, halved_from)
+        # the levels above ``stop`` on the same slots (a layout of that depth and n_pad)
+        shallow = dataclasses.replace(layout, depth=stop)
+        perm, _, axes, needed = _presorted_levels(pos_pad, m_pad, perm, valid, first, shallow)
+        axes = jnp.pad(axes, ((0, layout.depth - stop), (0, max_nodes - axes.shape[1])),
+                       constant_values=-1)
+        perm = _halved_levels(perm, stop, layout)
+        return perm, perm < layout.n, axes, needed
     slot = jnp.arange(n_pad)
     big = jnp.asarray(jnp.inf, pos_pad.dtype)
     coords = [pos_pad[:, k] for k in range(3)]
@@ -478,7 +523,7 @@ def _seeded_slots(coarse_perm, n: int, coarse_leaf_size: int, layout: TreeLayout
 def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
                multipole_order: int | None = None, moment_depth: int | None = None,
                coarse_perm=None, coarse_leaf_size: int | None = None,
-               layout: TreeLayout | None = None) -> Tree:
+               layout: TreeLayout | None = None, halved_from: int | None = None) -> Tree:
     """Build the balanced kd-tree of (N, 3) ``positions`` with (N,) ``masses`` (and (N,) h).
 
     jit-able (``leaf_size``, ``multipole_order`` and ``moment_depth`` static) and vmap-able
@@ -499,6 +544,13 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
     ``layout`` (static; default ``tree_layout(N, leaf_size)``, the balanced tree) selects the
     split rule: a ``tree_layout(N, 10, split="com", depth=D)`` builds PHANTOM's
     centre-of-mass tree (``tree.needed > 1`` when D was too shallow; no coarse seed).
+
+    ``halved_from`` (static, median split only; None: no level): the levels from it on split
+    each node into the halves of its particles in the order of its parent's split axis, with
+    no geometry (``split_axis`` -1 there): the mutual walk's full-depth tree below its
+    near-field leaves, whose nodes are only ever taken apart into their particles (the
+    sizes, centres and counts of every node are computed as for any split). Measured
+    (Plummer, 2-core EPYC): see ARCHITECTURE.md, twenty-third session.
     """
     n = positions.shape[0]
     if layout is None:
@@ -521,7 +573,8 @@ def build_tree(positions, masses, h=None, *, leaf_size: int = DEFAULT_LEAF_SIZE,
 
     # every level with one traced body (level-invariant shapes): compile time does not grow
     # with the depth (the unrolled levels took 3.3 s of compile at N = 2000, 8 levels)
-    perm, valid, axes, needed = _presorted_levels(pos_pad, m_pad, perm, valid, first, layout)
+    perm, valid, axes, needed = _presorted_levels(pos_pad, m_pad, perm, valid, first, layout,
+                                                  halved_from)
     # the seeded levels' split axes are unknown: -1
     axes = jnp.concatenate([jnp.full((first, layout.nodes(layout.depth)), -1, axes.dtype),
                             axes])

@@ -19,7 +19,8 @@ leading_fn = jitted_fig2_leading_term
 # primitive on its own (measured: tests/test_tree.py 74 -> 48 s, tests/test_walks.py 31 -> 9 s
 # from an empty cache)
 jit_build = jax.jit(build_tree, static_argnames=("leaf_size", "multipole_order",
-                                                 "coarse_leaf_size", "moment_depth", "layout"))
+                                                 "coarse_leaf_size", "moment_depth", "layout",
+                                                 "halved_from"))
 
 
 

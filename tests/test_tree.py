@@ -240,3 +240,67 @@ def test_bottom_moments_in_chunks_equal_one_step_with_their_gradient(monkeypatch
     assert whole[0].shape == (255, 10)
     for a, b in zip(chunked, whole):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.max(np.abs(b)))
+
+
+def test_halved_levels_keep_the_leaves_and_only_reorder_the_walk():
+    """``halved_from`` (the mutual walk's full-depth tree below its near-field leaves): the
+    levels above are the geometric tree's (counts and particle sets bitwise, centres, sizes
+    and moments to round-off), each deeper node holds the first or second half of its
+    parent's particles (split axis -1), a coarse seed gives bitwise the same tree, and the
+    dual walk lists the same pairs (as cells and particles)."""
+    from fmmjax import solver
+    from fmmjax.walks import WalkCapacity
+
+    n, leaf = 301, 10
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.normal(size=(n, 3)) * np.array([3.0, 1.0, 0.5]))
+    m = jnp.asarray(rng.uniform(0.5, 1.5, n) / n)
+    full, top = tree_layout(n, 1), tree_layout(n, leaf).depth
+    kw = dict(leaf_size=1, multipole_order=3, moment_depth=top)
+    geometric = jit_build(x, m, **kw)
+    halved = jit_build(x, m, **kw, halved_from=top)
+    seeded = jit_build(x, m, **kw, halved_from=top,
+                       coarse_perm=jit_build(x, m, leaf_size=leaf).perm, coarse_leaf_size=leaf)
+    for a, b in zip(jax.tree.leaves(halved._replace(split_axis=())),  # a seed's axes: -1
+                    jax.tree.leaves(seeded._replace(split_axis=()))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for lv in range(top + 1):
+        np.testing.assert_array_equal(halved.count[lv], geometric.count[lv])
+        for field in ("mass", "com", "size", "moments"):
+            np.testing.assert_allclose(getattr(halved, field)[lv], getattr(geometric, field)[lv],
+                                       rtol=1e-13, atol=1e-15, err_msg=f"{field}[{lv}]")
+    slots = full.slots(top)
+    for g in range(1 << top):
+        sl = slice(g * slots, (g + 1) * slots)
+        assert set(np.asarray(halved.perm[sl])[np.asarray(halved.valid[sl])]) == \
+            set(np.asarray(geometric.perm[sl])[np.asarray(geometric.valid[sl])])
+    for lv in range(top, full.depth):
+        assert np.all(np.asarray(halved.split_axis[lv]) == -1)
+        parent, kids = np.asarray(halved.count[lv]), np.asarray(halved.count[lv + 1])
+        np.testing.assert_array_equal(kids[0::2], (parent + 1) // 2)
+        np.testing.assert_array_equal(kids[1::2], parent // 2)
+
+    theta, cap = 0.5, WalkCapacity(400, 160, 16)
+    layout = solver.gravity_layout(n, "mutual", leaf)
+    walk = jax.jit(lambda tree: solver.interaction_lists(tree, layout, theta, "mutual", cap,
+                                                         "source", leaf))
+
+    def as_particles(tree, lists):  # the pairs, a single particle's node as -1 - its index
+        perm, count = np.asarray(tree.perm), np.concatenate(tree.count)
+
+        def name(g):
+            if count[g] != 1:
+                return int(g)
+            level = int(np.log2(g + 1))
+            return -1 - int(perm[(g + 1 - (1 << level)) * full.slots(level)])
+
+        out = {}
+        for kind in ("far_valid", "far_body_valid", "near_valid", "near_body_valid"):
+            pairs = np.asarray(lists.far if kind.startswith("far") else lists.near)
+            pairs = pairs[np.asarray(getattr(lists, kind))]
+            out[kind] = sorted((name(a), name(b)) for a, b in pairs)
+        return out
+
+    assert as_particles(halved, walk(halved)) == as_particles(geometric, walk(geometric))
+    with pytest.raises(ValueError, match="median"):  # a com tree's leaves sit at any level
+        jit_build(x, m, leaf_size=1, layout=tree_layout(n, 1, split="com"), halved_from=top)
