@@ -10,7 +10,7 @@
   worst-case            the worst asymmetric pair of section 4 by gradient ascent (a table)
   angular               torque residual and angular momentum of the walks, star at rest and rotating
   bench NAME            a benchmark table; NAME in gravity, stages, momentum, step, batch,
-                        derivatives, interleaved, memory
+                        derivatives, interleaved, memory, profile
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ COMMANDS = {"drift": "fmmjax.lab.drift_report", "pairs": "fmmjax.lab.pair_report
             "worst-case": "fmmjax.lab.worst_case", "angular": "fmmjax.lab.angular"}
 BENCHMARKS = {name: f"fmmjax.bench.{name}"
               for name in ("gravity", "stages", "momentum", "step", "batch", "derivatives",
-                           "interleaved", "memory")}
+                           "interleaved", "memory", "profile")}
 
 
 def _usage(stream) -> int:

@@ -376,8 +376,8 @@ def _near_field_nodes(x, m, h, near, near_valid, start, count, block: int, chunk
     window per pair and its (ax, ay, az, phi) rows are added back as one window per pair
     (lanes past the node's count add zeros to the entries after it): measured against one
     element gather and scatter per entry, bitwise the same sums (the same additions in the
-    same order), Plummer N = 1e4 0.214 -> 0.186 s, 1e5 2.43 -> 2.07 s (min of 7-9
-    alternated calls in a slow hour; ARCHITECTURE.md)."""
+    same order), Plummer N = 1e4 0.206 -> 0.186 s (min of 25 alternated calls), the n = 1
+    polytrope 1e5 1.30 -> 1.18 s (ARCHITECTURE.md, twenty-third session)."""
     dtype = x.dtype
     block_b = block if block_b is None else block_b
     diag = jnp.eye(block, block_b, dtype=bool)[None]

@@ -250,3 +250,24 @@ def test_bench_step_refuses_a_bad_skin_before_any_work(bad):
     with pytest.raises(SystemExit) as exit_:
         step.main(["--n", "100"] + bad)
     assert exit_.value.code == 2
+
+
+def test_profile_charges_the_fused_call_to_its_stages_and_lines():
+    """bench profile: XLA's trace of one fused call read back and charged, through the compiled
+    HLO's stack frames, to the stages of tree_gravity and their source lines (the near field
+    and the walk must appear, every line belongs to a stage listed); bad options answer with a
+    usage error before any work."""
+    from fmmjax.bench import profile
+
+    for bad in (["--mutual", "10,5"], ["--calls", "0"], ["--n", "1"]):
+        with pytest.raises(SystemExit) as exit_:
+            profile.main(bad)
+        assert exit_.value.code == 2
+    wall, stages, lines = profile.profile("plummer", 600, 10, 3, 0.5, None, calls=1, top=10)
+    names = {r["stage"] for r in stages}
+    assert wall > 0 and {"walk_tree", "interaction_lists", "near_field",
+                         "far_field_locals"} <= names
+    assert all(r["thread_ms"] > 0 for r in stages) and len(lines) == 10
+    assert {r["stage"] for r in lines} <= names
+    import re
+    assert all(re.match(r"^\w+\.py:\d+ \S", r["line"]) for r in lines if r["stage"] != "?")
