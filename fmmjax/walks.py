@@ -310,6 +310,23 @@ def _append(buf, count, items, mask):
     return buf.at[target].set(items, mode="drop"), pos[-1] + 1  # count + how many
 
 
+def _packed_running_counts(flags, block: int = 32, bits: int = 6):
+    """``running_count(flags, axis=0)`` of boolean ``flags`` (C, K) with K * bits <= 31: the K
+    columns packed into the bit fields of one int32 (a field counts at most ``block`` < 2^bits
+    rows), counted within blocks of ``block`` rows, then the blocks' totals counted. The same
+    integers as one count of the (C, K) columns, with a tenth of its data: the dual walk's
+    per-round count of its five kinds (ARCHITECTURE.md, twenty-third session)."""
+    c, k = flags.shape
+    if c % block or k * bits > 31 or block >= (1 << bits):
+        return running_count(flags, axis=0)
+    packed = sum(flags[:, j].astype(jnp.int32) << (bits * j) for j in range(k))
+    within = running_count(packed.reshape(c // block, block), axis=1)
+    fields = jnp.stack([(within >> (bits * j)) & ((1 << bits) - 1) for j in range(k)], axis=2)
+    totals = fields[:, -1]
+    before = running_count(totals, axis=0) - totals
+    return (fields + before[:, None, :]).reshape(c, k)
+
+
 WALK_CHUNK = 8192
 # a failing pair of a leaf-sized node and a node of at most WIDE_LEAVES leaves' particles is
 # summed directly (one leaf x WIDE_LEAVES-leaf tile) instead of taking the leaf apart into
@@ -420,7 +437,7 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         # Measured (Plummer 1e5, leaf 16, theta 0.52; the lists bitwise the same): the walk
         # 0.257 -> 0.242 s, the whole call 1.140 -> 1.110 s (min of 9-11 alternated calls)
         kinds = jax.lax.optimization_barrier(kinds)
-        at = counts + running_count(kinds, axis=0) - 1  # (chunk, 5); at[-1] + 1: the new counts
+        at = counts + _packed_running_counts(kinds) - 1  # (chunk, 5); at[-1] + 1: the new counts
         target = jnp.select(
             [kinds[:, 0] & (at[:, 0] < cap_far), kinds[:, 1] & (at[:, 1] < cap_far),
              kinds[:, 2] & (at[:, 2] < cap_near), kinds[:, 3] & (at[:, 3] < cap_near),
