@@ -351,17 +351,12 @@ def _by_level(values, layout: TreeLayout) -> tuple:
     return tuple(values[(1 << lv) - 1:(2 << lv) - 1] for lv in range(levels + 1))
 
 
-PROPERTY_LEVELS_UNROLLED = 4  # the deepest levels of the node sums at their own widths
-
-
 def _node_properties(x, m, h, v, layout: TreeLayout):
     """count, mass, centre of mass, h_max of all nodes, level-major ((n_nodes,) and
     (n_nodes, 3): node k of level l at 2^l - 1 + k), from the slot arrays (n_pad, ...): sums
     over each leaf's contiguous slots, then pairs of children added (h_max: their larger) up
-    the levels: the deepest ``PROPERTY_LEVELS_UNROLLED`` one by one at their own widths, the
-    rest in one ``lax.scan`` whose carry keeps the shape of the last of them (the upper half
-    zero), so compile time does not grow with the depth and the scan's work is 1/16 of the
-    leaf width per level. The centre of mass is
+    the levels in one ``lax.scan`` whose carry keeps the shape of the leaf level (the upper
+    half zero), so compile time does not grow with the depth. The centre of mass is
     sum m x / sum m, or the mean position of a massless node's particles (0 for an empty
     node). Measured (2-core EPYC, Plummer N = 1e5, full depth 17): 0.11 -> 0.02 s against a
     segment sum over all slots per level (the same sums in another order: equal to
@@ -372,32 +367,21 @@ def _node_properties(x, m, h, v, layout: TreeLayout):
     bottom = (per_leaf(jnp.concatenate([mw[:, None], mw[:, None] * x,
                                         jnp.where(v[:, None], x, 0.0)], axis=1)),
               per_leaf(v.astype(jnp.int32)), per_leaf(jnp.where(v, h, 0.0), jnp.max))
-
-    def parents(carry):
-        # the two children added as two slices (a reduction over an axis of 2 is a YNNPACK
-        # fusion on XLA's CPU backend, several times slower; the same sums)
-        half = carry[0].shape[0] // 2
-        sums, count, hmax = (a.reshape((half, 2) + a.shape[1:]) for a in carry)
-        return (sums[:, 0] + sums[:, 1], count[:, 0] + count[:, 1],
-                jnp.maximum(hmax[:, 0], hmax[:, 1]))
-
-    # the deepest levels one by one at their own widths (a fixed number, so compile time
-    # does not grow with the depth), the rest in a scan at the width of the last of them
-    unrolled = min(depth, PROPERTY_LEVELS_UNROLLED)
-    deep, carry = [], bottom
-    for _ in range(unrolled):  # levels D - 1, D - 2, ...
-        carry = parents(carry)
-        deep.insert(0, carry)
     levels = []
-    if depth > unrolled:
+    if depth > 0:
+        half = leaves // 2
+
         def one_level(carry, _):
-            parent = parents(carry)
+            # the two children added as two slices (a reduction over an axis of 2 is a
+            # YNNPACK fusion on XLA's CPU backend, several times slower; the same sums)
+            sums, count, hmax = (a.reshape((half, 2) + a.shape[1:]) for a in carry)
+            parent = (sums[:, 0] + sums[:, 1], count[:, 0] + count[:, 1],
+                      jnp.maximum(hmax[:, 0], hmax[:, 1]))
             return tuple(jnp.concatenate([a, jnp.zeros_like(a)]) for a in parent), parent
 
-        rest = depth - unrolled  # step i: level rest - 1 - i
-        _, up = jax.lax.scan(one_level, carry, None, length=rest)
-        levels = [tuple(a[rest - 1 - lv, :1 << lv] for a in up) for lv in range(rest)]
-    sums, count, hmax = (jnp.concatenate(parts) for parts in zip(*levels, *deep, bottom))
+        _, up = jax.lax.scan(one_level, bottom, None, length=depth)  # step i: level D-1-i
+        levels = [tuple(a[depth - 1 - lv, :1 << lv] for a in up) for lv in range(depth)]
+    sums, count, hmax = (jnp.concatenate(parts) for parts in zip(*levels, bottom))
     mass, mx, sx = sums[:, 0], sums[:, 1:4], sums[:, 4:7]
     com = jnp.where((mass > 0)[:, None], mx / jnp.where(mass > 0, mass, 1.0)[:, None],
                     sx / jnp.maximum(count, 1)[:, None])
