@@ -314,8 +314,10 @@ def _packed_running_counts(flags, block: int = 32, bits: int = 6):
     """``running_count(flags, axis=0)`` of boolean ``flags`` (C, K) with K * bits <= 31: the K
     columns packed into the bit fields of one int32 (a field counts at most ``block`` < 2^bits
     rows), counted within blocks of ``block`` rows, then the blocks' totals counted. The same
-    integers as one count of the (C, K) columns, with a tenth of its data: the dual walk's
-    per-round count of its five kinds (ARCHITECTURE.md, twenty-third session)."""
+    integers as one count of the (C, K) columns, but one int32 column scanned over log2(block)
+    levels and (C / block, K) totals over log2(C / block) instead of (C, K) over log2(C): the
+    dual walk's per-round count of its five kinds (ARCHITECTURE.md, twenty-third session).
+    Other shapes fall back to :func:`fmmjax.counting.running_count`."""
     c, k = flags.shape
     if c % block or k * bits > 31 or block >= (1 << bits):
         return running_count(flags, axis=0)
