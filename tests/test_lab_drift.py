@@ -137,10 +137,11 @@ def test_batch_split_over_two_devices_equals_one_device():
     members' states bitwise, their diagnostics (sums over the particles, e.g. the angular
     momentum) to round-off. Those reductions are compiled per batch shape (each device runs a
     vmap of 2 members, the unsharded program one of 3) and need not round alike: measured
-    under the suite's compile flags (tests/conftest.py), unsharded batches of 2 and 3 members
-    differ by 2e-16 relative in member 0's diagnostics, and with the near field's windowed
-    gathers (23rd session) the sharded run's angular momentum differed by 1.4e-17 in one
-    element while every state was bitwise the unsharded one (ARCHITECTURE.md, Batches)."""
+    under the suite's compile flags (tests/conftest.py) with the near field's windowed gathers
+    alone (23rd session), the sharded run's angular momentum differed by 1.4e-17 in one
+    element while every state was bitwise the unsharded one, and unsharded batches of 2 and
+    3 members differed as much (2e-16 relative) in member 0's diagnostics; with the session's
+    later changes both were bitwise again (ARCHITECTURE.md, twenty-third session)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
                          env=env, timeout=600)
