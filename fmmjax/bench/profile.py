@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import functools
 import glob
 import re
 import tempfile
@@ -86,7 +85,7 @@ def attribute(events, hlo_text: str, calls: int, top: int = 25):
     each a list of dicts sorted by time."""
     instruction_frame, chains = stack_tables(hlo_text)
     by_stage, by_line = collections.Counter(), collections.Counter()
-    for thread, name, ns in events:
+    for _thread, name, ns in events:
         if name.startswith("ThunkExecutor") or name.split(".")[0] in _CONTROL:
             continue
         chain = chains.get(instruction_frame.get(name), [])
@@ -121,10 +120,9 @@ def profile(dist: str, n: int, leaf: int, order: int, theta: float, body, calls:
     solver.gravity(x, mj, theta=theta, walk="mutual", order=order, leaf_size=leaf,
                    body_order=body)  # learns the capacities
     cap = solver.starting_capacity(("mutual", n, leaf, kernel, "source", "median"), theta)
-    program = jax.jit(functools.partial(solver.tree_gravity.__wrapped__, walk="mutual",
-                                        kernel=kernel, leaf_size=leaf, capacity=cap,
-                                        body_order=body))
-    compiled = program.lower(x, mj, None, theta).compile()
+    compiled = solver.tree_gravity.lower(x, mj, None, theta, walk="mutual", kernel=kernel,
+                                         leaf_size=leaf, capacity=cap,
+                                         body_order=body).compile()
     for _ in range(2):
         jax.block_until_ready(compiled(x, mj, None, theta))
     with tempfile.TemporaryDirectory() as folder:
