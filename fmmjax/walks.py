@@ -285,7 +285,8 @@ class DualLists(NamedTuple):
     (first) and a node of at most ``WIDE_LEAVES`` leaves' particles (second), valid where
     ``near_wide_valid``; the three near kinds share the near capacity P. needed: (3,) requested
     / capacity of the far, near (all three kinds together) and candidate lists (> 1 means
-    overflow); overflow: bool; examined: candidate pairs classified."""
+    overflow); overflow: bool; examined: candidate pairs classified (not the self pairs,
+    settled before the walk)."""
 
     far: jax.Array
     far_valid: jax.Array
@@ -300,14 +301,9 @@ class DualLists(NamedTuple):
     examined: jax.Array
 
 
-def _append(buf, count, items, mask):
-    """Write items[mask] (K, 2) into ``buf`` (C, 2) after its first ``count`` entries, in order;
-    returns (buf, count + how many). What falls past the capacity is dropped, but the count
-    still grows by all of them, so the caller sees the overflow."""
-    pos = count + running_count(mask) - 1
-    cap = buf.shape[0]
-    target = jnp.where(mask, pos, cap)
-    return buf.at[target].set(items, mode="drop"), pos[-1] + 1  # count + how many
+# a scatter of (2, 2) windows of rows: each candidate's two children pairs
+_ROW_WINDOWS = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(),
+                                               scatter_dims_to_operand_dims=(0,))
 
 
 def _packed_running_counts(flags, block: int = 32, bits: int = 6):
@@ -316,7 +312,8 @@ def _packed_running_counts(flags, block: int = 32, bits: int = 6):
     rows), counted within blocks of ``block`` rows, then the blocks' totals counted. The same
     integers as one count of the (C, K) columns, but one int32 column scanned over log2(block)
     levels and (C / block, K) totals over log2(C / block) instead of (C, K) over log2(C): the
-    dual walk's per-round count of its five kinds (ARCHITECTURE.md, twenty-third session).
+    dual walk's per-round count of its five kinds and of the pairs it splits (six columns in
+    5-bit fields, blocks of 16; ARCHITECTURE.md, twenty-third and twenty-fourth sessions).
     Other shapes fall back to :func:`fmmjax.counting.running_count`."""
     c, k = flags.shape
     if c % block or k * bits > 31 or block >= (1 << bits):
@@ -360,10 +357,19 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     apart into its particles, which meet cells through cell-body pairs (a P2L for the cell, an
     M2P for the particle: :func:`fmmjax.solver.far_field_locals`).
 
-    The candidates wait on a stack: each round pops the top ``chunk`` of them and pushes the
-    children of those split, so the walk is depth first (the waiting pairs stay few: a
-    breadth-first queue held 5x more at N = 1e4) and its work is proportional to the pairs
-    examined, not to the capacities.
+    Self pairs are settled before the loop, all at once: a node's self pair is reached exactly
+    when its parent holds more than a leaf's slots, and is then listed as near (at most a
+    leaf's particles) or split into its children's self pairs and their cross pair, which
+    starts the stack. The walk itself meets only pairs of distinct nodes, and a split one has
+    exactly two children pairs. The candidates wait on the stack: each round pops the top
+    ``chunk`` of them and pushes both children pairs of each split one as one (2, 2) window
+    at twice its rank among the split (counted with the five kinds in one packed count), so
+    the walk is depth first (the waiting pairs stay few: a breadth-first queue held 5x more at
+    N = 1e4) and its work is proportional to the pairs examined, not to the capacities.
+    Measured against the walk that started from the root's self pair and pushed up to three
+    children per pair through a running count of its own (twenty-fourth session, the same
+    lists as sets): Plummer 1e5, leaf 16, theta 0.52 0.334 -> 0.243 s, N = 1e4 leaf 10
+    0.046 -> 0.031 s (min of 15-25 alternated calls).
     Capacities (static): far pairs ``far_per_node``, near pairs ``near_per_leaf`` and waiting
     candidates ``candidates_per_node``, each per leaf of the ``leaf_size`` tree (2^D leaves).
     Measured (Plummer N = 2e4, theta 0.5, leaf size 10): 0.19M cell-cell and 1.04M cell-body
@@ -375,7 +381,6 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     cap_far = capacity.far_per_node * n_leaves
     cap_near = capacity.near_per_leaf * n_leaves
     cap_cand = max(capacity.candidates_per_node * n_leaves, 8 * chunk)  # the stack
-    cap_lists = cap_far + 2 * cap_near  # far | near | wide, one buffer
     sg = jax.lax.stop_gradient
     com = sg(jnp.concatenate(tree.com))
     dtype = com.dtype
@@ -404,21 +409,45 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     left_ok, right_ok = kids_count[0::2] > 0, kids_count[1::2] > 0
     theta = sg(jnp.asarray(theta, dtype))
     lane = jnp.arange(chunk, dtype=jnp.int32)
+    # self pairs are settled before the walk: a node's self pair is reached when its parent's
+    # count exceeds a leaf's slots (counts shrink downwards, so then every ancestor's does),
+    # and is then either summed directly (at most a leaf's particles; a single particle's
+    # self pair is nothing) or split into its children's self pairs and their cross pair,
+    # which is the walk's first candidate. So the walk meets only pairs of distinct nodes,
+    # each split into exactly two children pairs
+    n_nodes = count.shape[0]
+    node = jnp.arange(n_nodes, dtype=jnp.int32)
+    parent_big = jnp.concatenate([jnp.ones((1,), bool), count[(node[1:] - 1) // 2] > block])
+    reached = parent_big & (count > 0)
+    self_near = reached & small_node & can_split
+    cross = reached & ~small_node & left_ok & right_ok
+    n_self = jnp.sum(self_near, dtype=jnp.int32)
+    n_cross = jnp.sum(cross, dtype=jnp.int32)
+    at_self = running_count(self_near) - 1
+    at_cross = running_count(cross) - 1
+    cap_lists = cap_far + 2 * cap_near  # far | near | wide, one buffer
+    lists = jnp.zeros((cap_lists, 2), jnp.int32).at[
+        jnp.where(self_near & (at_self < cap_near), cap_far + at_self, cap_lists)].set(
+        jnp.stack([node, node], 1), mode="drop")
+    stack = jnp.zeros((cap_cand, 2), jnp.int32).at[jnp.where(cross, at_cross, cap_cand)].set(
+        jnp.stack([2 * node + 1, 2 * node + 2], 1), mode="drop")
+    # a child pair whose node has no particles (the com split's empty right children) is kept
+    # on the stack as this sentinel and is not live when popped
+    empty_pair = jnp.full((2,), -1, jnp.int32)
 
     def body(state):
         stack, top, lists, counts, most, examined = state
         low = jnp.maximum(top - chunk, 0)  # pop the top chunk (depth first)
-        live = low + lane < top
         cand = stack[jnp.minimum(low + lane, cap_cand - 1)]
         a, b = cand[:, 0], cand[:, 1]
-        same = a == b
+        live = (low + lane < top) & (a >= 0)
         size_a, size_b = size[a], size[b]
         d = [c[a] - c[b] for c in centre]
         r = jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
         reach = size_a + size_b
         separated = ((theta * r > reach)
                      & (r > reach + r_kern * jnp.maximum(hmax[a], hmax[b])))
-        accept = live & ~same & separated & may_accept[a] & may_accept[b]
+        accept = live & separated & may_accept[a] & may_accept[b]
         failed = live & ~accept
         small = small_node[a] & small_node[b]
         to_near = failed & small
@@ -426,46 +455,51 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         with_body = body_a | body_b
         flipped = jnp.where(body_a[:, None], cand[:, ::-1], cand)  # the body second
         small_a = small_node[a]
-        to_wide = (failed & ~small & ~same & ~with_body
+        to_wide = (failed & ~small & ~with_body
                    & ((small_a & fits_wide[b]) | (small_node[b] & fits_wide[a])))
         ordered = jnp.where(small_a[:, None], cand, cand[:, ::-1])  # the leaf-sized node first
+        split = failed & ~small & ~to_wide
         # each candidate joins at most one list; all five appended by one scatter into
         # ``lists`` = far (cell-cell from the front, cell-body from the back) | near (node
-        # pairs from the front, node-body from the back) | wide, in the order of the stack
+        # pairs from the front, node-body from the back) | wide, in the order of the stack;
+        # the split ones push their two children pairs, counted in the same packed count
         kinds = jnp.stack([accept & ~with_body, accept & with_body, to_near & ~with_body,
-                           to_near & with_body, to_wide], axis=1)
+                           to_near & with_body, to_wide, split], axis=1)
         # materialised before its running count: XLA's CPU backend otherwise fuses the
         # producer (the gathers above) into each of the scan's log2(chunk) levels.
         # Measured (Plummer 1e5, leaf 16, theta 0.52; the lists bitwise the same): the walk
         # 0.257 -> 0.242 s, the whole call 1.140 -> 1.110 s (min of 9-11 alternated calls)
         kinds = jax.lax.optimization_barrier(kinds)
-        at = counts + _packed_running_counts(kinds) - 1  # (chunk, 5); at[-1] + 1: the new counts
+        at = _packed_running_counts(kinds, block=16, bits=5) - 1  # (chunk, 6)
+        at_list = counts + at[:, :5]
         target = jnp.select(
-            [kinds[:, 0] & (at[:, 0] < cap_far), kinds[:, 1] & (at[:, 1] < cap_far),
-             kinds[:, 2] & (at[:, 2] < cap_near), kinds[:, 3] & (at[:, 3] < cap_near),
-             kinds[:, 4] & (at[:, 4] < cap_near)],
-            [at[:, 0], cap_far - 1 - at[:, 1], cap_far + at[:, 2],
-             cap_far + cap_near - 1 - at[:, 3], cap_far + cap_near + at[:, 4]], cap_lists)
+            [kinds[:, 0] & (at_list[:, 0] < cap_far), kinds[:, 1] & (at_list[:, 1] < cap_far),
+             kinds[:, 2] & (at_list[:, 2] < cap_near), kinds[:, 3] & (at_list[:, 3] < cap_near),
+             kinds[:, 4] & (at_list[:, 4] < cap_near)],
+            [at_list[:, 0], cap_far - 1 - at_list[:, 1], cap_far + at_list[:, 2],
+             cap_far + cap_near - 1 - at_list[:, 3], cap_far + cap_near + at_list[:, 4]],
+            cap_lists)
         item = jnp.where((kinds[:, 1] | kinds[:, 3])[:, None], flipped,
                          jnp.where(kinds[:, 4][:, None], ordered, cand))
         lists = lists.at[target].set(item, mode="drop")
-        counts = at[-1] + 1
-        split = failed & ~small & ~to_wide
+        counts = at_list[-1] + 1
         # which node of a pair to split: the larger one that can be split (not one particle)
         can_a, can_b = can_split[a], can_split[b]
         split_a = can_a & ((size_a >= size_b) | ~can_b | below[a]) & ~below[b]
-        ca, cb = 2 * a + 1, 2 * b + 1
+        split_node = jnp.where(split_a, a, b)
+        kid = 2 * split_node + 1  # its children are kid and kid + 1
         sa = split_a[:, None]
-        one = jnp.where(sa, jnp.stack([ca, b], 1), jnp.stack([a, cb], 1))
-        two = jnp.where(sa, jnp.stack([ca + 1, b], 1), jnp.stack([a, cb + 1], 1))
-        kid1 = jnp.where(same[:, None], jnp.stack([ca, ca], 1), one)
-        kid2 = jnp.where(same[:, None], jnp.stack([ca + 1, ca + 1], 1), two)
-        kids = jnp.concatenate([kid1, kid2, jnp.stack([ca, ca + 1], 1)])
-        # a child pair is kept only when both its nodes hold particles
-        split_node = jnp.where(split_a, a, b)  # a for a self pair (split_a is true there)
-        left, right = left_ok[split_node], right_ok[split_node]
-        kid_ok = jnp.concatenate([split & left, split & right, split & same & left & right])
-        stack, top = _append(stack, low, kids, kid_ok)
+        one = jnp.where(sa, jnp.stack([kid, b], 1), jnp.stack([a, kid], 1))
+        two = jnp.where(sa, jnp.stack([kid + 1, b], 1), jnp.stack([a, kid + 1], 1))
+        one = jnp.where(left_ok[split_node][:, None], one, empty_pair)
+        two = jnp.where(right_ok[split_node][:, None], two, empty_pair)
+        # both children pairs of the k-th split candidate at low + 2k, low + 2k + 1: one
+        # windowed scatter of (2, 2) rows per candidate (the others dropped)
+        n_split = at[-1, 5] + 1
+        push = jnp.where(split, low + 2 * at[:, 5], cap_cand)
+        stack = jax.lax.scatter(stack, push[:, None], jnp.stack([one, two], 1), _ROW_WINDOWS,
+                                mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
+        top = low + 2 * n_split
         return (stack, top, lists, counts, jnp.maximum(most, top),
                 examined + jnp.sum(live, dtype=jnp.int32))
 
@@ -474,9 +508,7 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         return (top > 0) & (most <= cap_cand)
 
     zero = jnp.zeros((), jnp.int32)
-    state = (jnp.zeros((cap_cand, 2), jnp.int32), jnp.ones((), jnp.int32),
-             jnp.zeros((cap_lists, 2), jnp.int32), jnp.zeros((5,), jnp.int32),
-             jnp.ones((), jnp.int32), zero)
+    state = (stack, n_cross, lists, jnp.stack([zero, zero, n_self, zero, zero]), n_cross, zero)
     _, _, lists, counts, most, examined = jax.lax.while_loop(more, body, state)
     n_far, n_far_b, n_near, n_near_b, n_wide = (counts[k] for k in range(5))
     far, near = lists[:cap_far], lists[cap_far:cap_far + cap_near]

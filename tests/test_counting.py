@@ -20,17 +20,20 @@ def test_equals_cumsum(shape, axis):
 
 
 def test_packed_running_counts_equal_cumsum():
-    """The dual walk's per-round count of its kinds (five flag columns packed into 6-bit fields
-    of one int32, counted in blocks of 32): jnp.cumsum's integers, also with several flags in a
-    row, an all-true block (a field's largest count, 32), and a length that is not a multiple
-    of the block (the plain count)."""
+    """The dual walk's per-round count of its kinds (flag columns packed into the bit fields of
+    one int32, counted in blocks): jnp.cumsum's integers for the five columns in 6-bit fields
+    and blocks of 32 and the walk's six in 5-bit fields and blocks of 16, also with several
+    flags in a row, an all-true block (a field's largest count, the block length), and a
+    length that is not a multiple of the block (the plain count)."""
     from fmmjax.walks import _packed_running_counts
 
     rng = np.random.default_rng(0)
-    for rows, p in ((8192, 0.3), (96, 0.9), (100, 0.5)):
-        flags = jnp.asarray(rng.random((rows, 5)) < p)
-        if rows == 96:
-            flags = flags.at[:32].set(True)
-        out = jax.jit(_packed_running_counts)(flags)
-        assert out.dtype == jnp.int32
-        np.testing.assert_array_equal(out, np.cumsum(np.asarray(flags), axis=0))
+    for columns, block, bits in ((5, 32, 6), (6, 16, 5)):
+        count = jax.jit(lambda f: _packed_running_counts(f, block=block, bits=bits))
+        for rows, p in ((8192, 0.3), (96, 0.9), (100, 0.5)):
+            flags = jnp.asarray(rng.random((rows, columns)) < p)
+            if rows == 96:
+                flags = flags.at[:block].set(True)
+            out = count(flags)
+            assert out.dtype == jnp.int32
+            np.testing.assert_array_equal(out, np.cumsum(np.asarray(flags), axis=0))

@@ -34,15 +34,26 @@ def _members(tree, layout):
     return out
 
 
-@pytest.mark.parametrize("n, leaf_size, theta", [(300, 10, 0.5), (64, 1, 0.4)])
-def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta):
+@pytest.mark.parametrize("n, leaf_size, theta, split", [(300, 10, 0.5, "median"),
+                                                        (64, 1, 0.4, "median"),
+                                                        (300, 10, 0.5, "com")])
+def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta, split):
+    """Also on PHANTOM's com tree with one particle 1e30 times heavier than the rest: a node's
+    centre of mass then sits on that particle, and where it is the node's last along the
+    split axis every particle goes left, so split nodes have empty right children (the walk
+    keeps their children pairs on its stack as a sentinel that must never be met)."""
     x, m = scenes.plummer_positions(n, 3)
-    layout = tree_layout(n, 1)
-    tree = jit_build(jnp.asarray(x), jnp.asarray(m), leaf_size=1)
+    if split == "com":
+        m = np.full(n, 1e-30)
+        m[0] = 1.0
+    layout = tree_layout(n, 1, split=split, minpart=leaf_size)
+    tree = jit_build(jnp.asarray(x), jnp.asarray(m), leaf_size=1, layout=layout)
+    count = np.concatenate([np.asarray(c) for c in tree.count])
+    if split == "com":  # the case this parametrisation is for: empty children of split nodes
+        assert np.any((count[1::2] > 1) & (count[2::2] == 0))
     lists = walk(tree, layout, theta, ROOMY, leaf_size)
     assert not bool(lists.overflow)
     members = _members(tree, layout)
-    count = np.concatenate([np.asarray(c) for c in tree.count])
     block = tree_layout(n, leaf_size).leaf_slots
     met = np.zeros((n, n), int)
     kinds = {}
@@ -52,6 +63,7 @@ def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta):
         buffer = {"far": lists.far, "near": lists.near, "near_wide": lists.near_wide}[
             name if name == "near_wide" else name.split("_")[0]]
         pairs = np.asarray(buffer)[np.asarray(mask)]
+        assert np.all(pairs >= 0)  # never the sentinel
         kinds[name] = pairs
         for a, b in pairs:
             if a == b:
