@@ -38,7 +38,7 @@ from .multiindex import sum_of_products
 from .tree import (DEFAULT_LEAF_SIZE, SPLITS, Tree, TreeLayout, build_tree, near_field_leaves,
                    to_slots, tree_layout)
 from .validation import check_options, check_particles
-from .walks import WIDE_LEAVES, WalkCapacity, compact, dual_walk, phantom_walk
+from .walks import ROW_WINDOWS, WIDE_LEAVES, WalkCapacity, compact, dual_walk, phantom_walk
 
 __all__ = ["gravity", "checked_gravity", "tree_gravity", "GravityResult", "DEFAULT_CAPACITY",
            "default_capacity", "LEARNED_CAPACITIES", "Slots", "slot_arrays", "to_particle_order",
@@ -349,10 +349,6 @@ def _windows(values, starts, size: int):
     return jax.vmap(lambda s: jax.lax.dynamic_slice_in_dim(values, s, size, 0))(starts)
 
 
-_ROW_WINDOWS = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(),
-                                               scatter_dims_to_operand_dims=(0,))
-
-
 def _near_field_nodes(x, m, h, near, near_valid, start, count, block: int, chunk: int,
                       block_b: int | None = None, out=None):
     """Accelerations and potentials, rows (L, 4) = (ax, ay, az, phi), added to ``out`` from
@@ -420,8 +416,8 @@ def _near_field_nodes(x, m, h, near, near_valid, start, count, block: int, chunk
         acc_b = tb[:, :, :3] - yb * tb[:, :, 3:]
         rows_a = jnp.where(ok_a[:, :, None], jnp.concatenate([acc_a, pa[:, :, None]], 2), 0.0)
         rows_b = jnp.where(ok_b[:, :, None], jnp.concatenate([acc_b, pb[:, :, None]], 2), 0.0)
-        out = jax.lax.scatter_add(out, start_a[:, None], rows_a, _ROW_WINDOWS, mode=in_bounds)
-        out = jax.lax.scatter_add(out, start_b[:, None], rows_b, _ROW_WINDOWS, mode=in_bounds)
+        out = jax.lax.scatter_add(out, start_a[:, None], rows_a, ROW_WINDOWS, mode=in_bounds)
+        out = jax.lax.scatter_add(out, start_b[:, None], rows_b, ROW_WINDOWS, mode=in_bounds)
         return out, None
 
     def body(out, xs):  # lists are compacted: chunks past the requested count are skipped

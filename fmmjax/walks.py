@@ -301,9 +301,11 @@ class DualLists(NamedTuple):
     examined: jax.Array
 
 
-# a scatter of (2, 2) windows of rows: each candidate's two children pairs
-_ROW_WINDOWS = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(),
-                                               scatter_dims_to_operand_dims=(0,))
+# scatter dimensions for updates (P, w, c) written (or added) as whole windows of w rows at
+# the row starts (P, 1) of a (rows, c) operand: the dual walk's two children pairs per split
+# candidate, the mutual near field's (ax, ay, az, phi) rows of a tile side (fmmjax.solver)
+ROW_WINDOWS = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(),
+                                              scatter_dims_to_operand_dims=(0,))
 
 
 def _packed_running_counts(flags, block: int = 32, bits: int = 6):
@@ -421,16 +423,10 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
     reached = parent_big & (count > 0)
     self_near = reached & small_node & can_split
     cross = reached & ~small_node & left_ok & right_ok
-    n_self = jnp.sum(self_near, dtype=jnp.int32)
-    n_cross = jnp.sum(cross, dtype=jnp.int32)
-    at_self = running_count(self_near) - 1
-    at_cross = running_count(cross) - 1
+    self_pairs, _, n_self = compact(jnp.stack([node, node], 1), self_near, cap_near)
+    stack, _, n_cross = compact(jnp.stack([2 * node + 1, 2 * node + 2], 1), cross, cap_cand)
     cap_lists = cap_far + 2 * cap_near  # far | near | wide, one buffer
-    lists = jnp.zeros((cap_lists, 2), jnp.int32).at[
-        jnp.where(self_near & (at_self < cap_near), cap_far + at_self, cap_lists)].set(
-        jnp.stack([node, node], 1), mode="drop")
-    stack = jnp.zeros((cap_cand, 2), jnp.int32).at[jnp.where(cross, at_cross, cap_cand)].set(
-        jnp.stack([2 * node + 1, 2 * node + 2], 1), mode="drop")
+    lists = jnp.zeros((cap_lists, 2), jnp.int32).at[cap_far:cap_far + cap_near].set(self_pairs)
     # a child pair whose node has no particles (the com split's empty right children) is kept
     # on the stack as this sentinel and is not live when popped
     empty_pair = jnp.full((2,), -1, jnp.int32)
@@ -497,7 +493,7 @@ def dual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity, lea
         # windowed scatter of (2, 2) rows per candidate (the others dropped)
         n_split = at[-1, 5] + 1
         push = jnp.where(split, low + 2 * at[:, 5], cap_cand)
-        stack = jax.lax.scatter(stack, push[:, None], jnp.stack([one, two], 1), _ROW_WINDOWS,
+        stack = jax.lax.scatter(stack, push[:, None], jnp.stack([one, two], 1), ROW_WINDOWS,
                                 mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
         top = low + 2 * n_split
         return (stack, top, lists, counts, jnp.maximum(most, top),
