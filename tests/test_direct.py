@@ -84,17 +84,22 @@ def test_direct_gravity_rejects_bad_input(args, match):
 def test_gravity_gradient_in_masses_only():
     """Value checks skip traced arrays: grad with respect to the masses alone works, and at
     theta = 0 (every pair near: direct summation) equals the direct sum's gradient. The scene,
-    h and walk of notebook 04's tree-code gradient (theta is traced: the same compiled
-    programs, which the notebook's kernel then finds in the suite's compilation cache)."""
+    h, walk and capacity of notebook 04's tree-code gradient at theta 0.5: theta is traced, so
+    these are the notebook's compiled programs, which whichever of the two runs second finds
+    in the suite's compilation cache. (Without the capacity theta 0 would start from 8 times
+    the room, ``solver.theta_room``: another program. At N = 300 every leaf pair fits in the
+    theta-0.5 start.)"""
     from fmmjax import gravity
     from fmmjax.scenes import plummer
+    from fmmjax.solver import DEFAULT_LEAF_SIZE, default_capacity
 
     s = plummer(300, seed=2)
     pos, m = jnp.asarray(s.positions), jnp.asarray(s.masses)
     h = jnp.full(300, 0.05)
+    cap = default_capacity("mutual", 300, DEFAULT_LEAF_SIZE, 0.5)
     g = jax.grad(lambda mm: 0.5 * jnp.sum(mm * direct_gravity(pos, mm, h)[1]))(m)
-    g2 = jax.grad(lambda mm: 0.5 * jnp.sum(mm * gravity(pos, mm, h, theta=0.0,
-                                                         walk="mutual")[1]))(m)
+    g2 = jax.grad(lambda mm: 0.5 * jnp.sum(mm * gravity(pos, mm, h, theta=0.0, walk="mutual",
+                                                         capacity=cap)[1]))(m)
     np.testing.assert_allclose(g2, g, rtol=1e-12)
 
 

@@ -59,7 +59,9 @@ def test_energy_gradient_differs_at_truncation_order():
             return ma @ cell_field(kernel, (x, ma), pb, mb)[1]
 
         acc, _ = field_fn(kernel)(pa, ma, pb, mb)
-        g = jax.grad(energy)(pa)
+        # jitted: op by op the p = 6 gradient took 8.5 s, compiled 6.0 s (p 1, 3: 1.6, 1.9 ->
+        # 0.15, 0.64 s; 2-core EPYC, empty compilation cache)
+        g = jax.jit(jax.grad(energy))(pa)
         mismatch.append(float(jnp.max(jnp.linalg.norm(-g / ma[:, None] - acc, axis=1))
                               / jnp.max(jnp.linalg.norm(acc, axis=1))))
     assert mismatch[0] < 1e-14
