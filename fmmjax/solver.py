@@ -631,24 +631,11 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
                                         ANGULAR_CHUNK)
         return local
     reduced = moments @ fold
-    offsets = _level_offsets(layout)
-    # each level's list is compacted (its valid pairs a prefix): packed one after another
-    # (order kept, so every receiver's sum runs in the same order), the scan skips the chunks
-    # past the pairs (measured, N = 1e4 star: 178579 pairs in 33 of 64 chunks of 8192 -> 22).
-    # Each level's whole buffer is written at the running count of the pairs before it (the
-    # next level overwrites its unused tail; the total capacity leaves room for every write):
-    # no compaction of the concatenated capacity (1.57M pairs on the settled N = 1e4 star)
-    total = sum(f.shape[0] for f in lists.far)
-    pairs = jnp.zeros((total, 2), lists.far[0].dtype)
-    packed = jnp.zeros((), jnp.int32)
-    for f, v, offset in zip(lists.far, lists.far_valid, offsets):
-        rows = jnp.stack([f[:, 0] + offsets[layout.depth], f[:, 1] + offset], axis=1)
-        pairs = jax.lax.dynamic_update_slice(pairs, rows.astype(pairs.dtype),
-                                             (packed, jnp.zeros((), jnp.int32)))
-        packed = packed + jnp.sum(v, dtype=jnp.int32)
-    valid = jnp.arange(total) < packed
-    return _far_locals(kernel, com, reduced, pairs[:, 0], pairs[:, 1], valid, False,
-                       FAR_CHUNK) @ expand
+    # the walk's far list holds every level's pairs one after another as a valid prefix (order
+    # kept, so every receiver's sum runs in the same order): the scan skips the chunks past
+    # the pairs (measured, N = 1e4 star: 178579 pairs in 33 of 64 chunks of 8192 -> 22)
+    return _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1], lists.far_valid,
+                       False, FAR_CHUNK) @ expand
 
 
 L2P_CHUNK = 65536  # particles per L2P scan step

@@ -86,16 +86,19 @@ class WalkCapacity:
 
 
 class InteractionLists(NamedTuple):
-    """far[l]: (C_l, 2) pairs at level l, far_valid[l]: (C_l,) bool; near: (P, 2) leaf pairs
-    (a == b for a leaf's self interaction), near_valid: (P,); needed: the largest requested
-    size / capacity ratio of each kind of list, (3,) for (far, near, candidates), over all
-    levels (> 1 means overflow); overflow: bool.
-    Mutual walk: both entries of a far pair are nodes of level l, each pair stands for both
-    directions. Phantom walk: entry 0 is the receiving *leaf*, entry 1 the source node of level
-    l; near pairs are (receiving leaf, source leaf), one direction only."""
+    """far: (C, 2) int32 far pairs of heap indices (node k of level l is 2^l - 1 + k) of every
+    level, level after level (root first), each level's in candidate order; far_valid: (C,)
+    bool, a prefix; C is the sum of the levels' capacities (``rules.far_capacity``), each
+    level's pairs past its own capacity dropped. near: (P, 2) leaf pairs (indices within the
+    leaf level; a == b for a leaf's self interaction), near_valid: (P,); needed: the largest
+    requested size / capacity ratio of each kind of list, (3,) for (far, near, candidates), over
+    all levels (> 1 means overflow); overflow: bool.
+    Mutual walk: both entries of a far pair are nodes of one level, each pair stands for both
+    directions. Phantom walk: entry 0 is the receiving *leaf*, entry 1 the source node; near
+    pairs are (receiving leaf, source leaf), one direction only."""
 
-    far: tuple
-    far_valid: tuple
+    far: jax.Array
+    far_valid: jax.Array
     near: jax.Array
     near_valid: jax.Array
     needed: jax.Array
@@ -118,7 +121,7 @@ def compact(items, mask, capacity: int):
 def _lists(far, far_valid, near, near_valid, ratios) -> InteractionLists:
     needed = jnp.stack([jnp.max(jnp.stack([r for k, r in ratios if k == kind] or [jnp.zeros(())]))
                         for kind in range(3)])
-    return InteractionLists(tuple(far), tuple(far_valid), near, near_valid, needed,
+    return InteractionLists(far, far_valid, near, near_valid, needed,
                             jnp.any(needed > 1))
 
 
@@ -166,6 +169,10 @@ class MutualRules:
 
     def far_capacity(self, capacity: WalkCapacity, layout: TreeLayout, level: int) -> int:
         return capacity.far_per_node * layout.nodes(level)
+
+    def heap_offsets(self, layout: TreeLayout, level: int) -> tuple:
+        """The heap index offsets of a candidate's two entries at ``level``."""
+        return ((1 << level) - 1, (1 << level) - 1)
 
     def near_capacity(self, capacity: WalkCapacity, layout: TreeLayout) -> int:
         return capacity.near_per_leaf * layout.nodes(layout.depth)
@@ -220,6 +227,10 @@ class PhantomRules:
     def far_capacity(self, capacity: WalkCapacity, layout: TreeLayout, level: int) -> int:
         return layout.nodes(layout.depth) * min(capacity.far_per_node, layout.nodes(level))
 
+    def heap_offsets(self, layout: TreeLayout, level: int) -> tuple:
+        """The heap index offsets of a candidate's entries: the leaf's, the node's."""
+        return ((1 << layout.depth) - 1, (1 << level) - 1)
+
     def near_capacity(self, capacity: WalkCapacity, layout: TreeLayout) -> int:
         return layout.nodes(layout.depth) * min(capacity.near_per_leaf,
                                                 layout.nodes(layout.depth))
@@ -229,22 +240,55 @@ class PhantomRules:
                                                 layout.nodes(level))
 
 
+# candidates classified per step of a level of :func:`level_walk`: the classification gathers a
+# dozen per-candidate quantities (centres, sizes, h_max, counts of both nodes), each one array
+# over the level's candidates, so at N = 1e6 (phantom walk, leaf 10: 2^17 leaves x 160
+# candidates = 21M per level) they were most of the program's 6.72 GiB of temporaries
+# (ARCHITECTURE.md, twenty-fifth session). The flags are the same, in chunks or not.
+CLASSIFY_CHUNK = 1 << 20
+
+
+def _classify_in_chunks(rules, tree: Tree, layout: TreeLayout, level: int, cand, cand_valid):
+    """``rules.classify`` of (K, 2) candidates, in steps of at most CLASSIFY_CHUNK (a
+    ``lax.map``; the tail padded with invalid candidates, which classify as neither)."""
+    k = cand.shape[0]
+    if k <= CLASSIFY_CHUNK:
+        return rules.classify(tree, layout, level, cand, cand_valid)
+    pad = -k % CLASSIFY_CHUNK
+    chunks = (jnp.pad(cand, ((0, pad), (0, 0))).reshape(-1, CLASSIFY_CHUNK, 2),
+              jnp.pad(cand_valid, (0, pad)).reshape(-1, CLASSIFY_CHUNK))
+    accept, split = jax.lax.map(lambda xs: rules.classify(tree, layout, level, *xs), chunks)
+    return accept.reshape(-1)[:k], split.reshape(-1)[:k]
+
+
 def level_walk(tree: Tree, layout: TreeLayout, rules, capacity: WalkCapacity) -> InteractionLists:
     """The one level-synchronous walk loop (falcON's interactor: the walk asks its ``rules``).
 
     At every level l the candidate pairs are classified by ``rules.classify`` into accepted
     (-> the far list of level l) and split; at the leaf level the split pairs become the near
     list, above it ``rules.children`` gives the next level's candidates. Every list is
-    compacted into its static capacity (``rules.*_capacity``) and reports what it needed."""
+    compacted into its static capacity (``rules.*_capacity``) and reports what it needed.
+
+    The far pairs of all levels go into one buffer (heap indices), each level's written at
+    the count of the pairs before it and cut at its own capacity: the per-level lists and
+    their copy into one list for the M2L are gone (the phantom walk at N = 1e6 held twelve
+    (12.6M, 2) lists and a (155M, 2) copy of them; ARCHITECTURE.md, twenty-fifth session), the
+    pairs and their order are the same."""
     cand, cand_valid = rules.start(layout)
-    far, far_valid, ratios = [], [], []
+    far_total = sum(rules.far_capacity(capacity, layout, lv) for lv in range(layout.depth + 1))
+    far = jnp.zeros((far_total, 2), jnp.int32)
+    filled = jnp.zeros((), jnp.int32)  # far pairs written so far
+    ratios = []
     near = near_valid = None
     for level in range(layout.depth + 1):
-        accept, split = rules.classify(tree, layout, level, cand, cand_valid)
+        accept, split = _classify_in_chunks(rules, tree, layout, level, cand, cand_valid)
         cap_far = rules.far_capacity(capacity, layout, level)
-        buf, val, req = compact(cand, accept, cap_far)
-        far.append(buf)
-        far_valid.append(val)
+        pos = jnp.cumsum(accept.astype(jnp.int32)) - 1
+        req = pos[-1] + 1
+        target = jnp.where(accept & (pos < cap_far), filled + pos, far_total)
+        heap = (cand + jnp.asarray(rules.heap_offsets(layout, level), jnp.int32)).astype(jnp.int32)
+        far = far.at[target].set(heap, mode="drop")
+        filled = filled + jnp.minimum(req, cap_far)
         ratios.append((0, req / cap_far))
         if level == layout.depth:
             cap_near = rules.near_capacity(capacity, layout)
@@ -255,7 +299,7 @@ def level_walk(tree: Tree, layout: TreeLayout, rules, capacity: WalkCapacity) ->
         cap_next = rules.candidate_capacity(capacity, layout, level + 1)
         cand, cand_valid, req = compact(kids.reshape(-1, 2), kid_ok.reshape(-1), cap_next)
         ratios.append((2, req / cap_next))
-    return _lists(far, far_valid, near, near_valid, ratios)
+    return _lists(far, jnp.arange(far_total) < filled, near, near_valid, ratios)
 
 
 def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = WalkCapacity(),

@@ -130,3 +130,42 @@ def test_phantom_walk_lists_near_pairs_receiver_by_receiver(split):
     # every leaf's self pair is there, so every receiver appears
     assert set(receivers) == set(range(layout.nodes(layout.depth))) - set(
         np.flatnonzero(np.asarray(tree.count[layout.depth]) == 0))
+
+
+def test_phantom_walk_far_list_every_source_once_pooled_by_level_and_chunked(monkeypatch):
+    """PHANTOM's walk gives every receiving leaf each particle exactly once, through its far
+    nodes or its near leaves. The far pairs of all levels share one list (heap indices, a
+    valid prefix, level after level, the order the M2L sums in), and classifying a level's
+    candidates in chunks (``walks.CLASSIFY_CHUNK``, forced down to 48 here: 3 to 86 chunks a
+    level, the last one padded) gives the same lists bitwise."""
+    from fmmjax import walks
+
+    n = 400
+    x, m = scenes.plummer_positions(n, seed=3)
+    layout = tree_layout(n, 10)
+    tree = jit_build(jnp.asarray(x), jnp.asarray(m), jnp.full(n, 0.05), layout=layout)
+    cap = WalkCapacity(96, 96, 192)
+    lists = jit_phantom_walk(tree, layout, 0.5, cap)
+    assert not bool(lists.overflow)
+    far, valid = np.asarray(lists.far), np.asarray(lists.far_valid)
+    k = int(valid.sum())
+    assert k > 0 and valid[:k].all() and not valid[k:].any()
+    depth, first_leaf = layout.depth, (1 << layout.depth) - 1
+    assert np.all((far[:k, 0] >= first_leaf) & (far[:k, 0] < 2 * first_leaf + 1))
+    source_level = np.floor(np.log2(far[:k, 1] + 1)).astype(int)
+    assert np.all(np.diff(source_level) >= 0) and source_level.min() > 0
+    members = _members(tree, layout)
+    got = {leaf: [] for leaf in range(layout.nodes(depth))}
+    for a, b in far[:k]:
+        got[a - first_leaf].append(members[b])
+    near, near_valid = np.asarray(lists.near), np.asarray(lists.near_valid)
+    for a, b in near[near_valid]:
+        got[a].append(members[first_leaf + b])
+    for leaf, parts in got.items():
+        if len(members[first_leaf + leaf]):
+            np.testing.assert_array_equal(np.sort(np.concatenate(parts)), np.arange(n))
+    monkeypatch.setattr(walks, "CLASSIFY_CHUNK", 48)
+    # a new function: a new jit of phantom_walk itself would reuse the program traced above
+    chunked = jax.jit(lambda t, th: phantom_walk(t, layout, th, cap))(tree, 0.5)
+    for name in ("far", "far_valid", "near", "near_valid", "needed"):
+        np.testing.assert_array_equal(getattr(chunked, name), getattr(lists, name))

@@ -89,7 +89,7 @@ def stage_times(positions, masses, h=None, *, theta=0.5, walk="mutual", kernel="
         p2p = [r for r in rows if r[0].startswith("P2P")][0][1]
         info["P2P ns per particle pair"] = round(p2p / info["direct particle pairs"] * 1e9, 1)
     else:
-        info.update({"far pairs": int(jnp.concatenate(lists.far_valid).sum()),
+        info.update({"far pairs": int(lists.far_valid.sum()),
                      "near leaf pairs": int(lists.near_valid.sum())})
     return rows, info
 

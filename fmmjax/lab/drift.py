@@ -765,7 +765,7 @@ def list_census(scene, thetas, *, walk: str = "phantom", leaf_size: int = 10):
             return (jnp.sum(lists.far_valid) + jnp.sum(lists.far_body_valid),
                     jnp.sum(lists.near_valid) + jnp.sum(lists.near_body_valid)
                     + jnp.sum(lists.near_wide_valid), lists.overflow)
-        return (jnp.sum(jnp.concatenate(lists.far_valid)), jnp.sum(lists.near_valid),
+        return (jnp.sum(lists.far_valid), jnp.sum(lists.near_valid),
                 lists.overflow)
 
     rows = []
