@@ -134,6 +134,7 @@ class MutualRules:
     four children pairs. Capacities scale with the nodes of the level."""
 
     children_per_pair = 4
+    every_child_kept = False  # a self pair has three children, not four
 
     def __init__(self, theta, r_kern: float = R_KERN):
         self.theta, self.r_kern = theta, r_kern
@@ -190,6 +191,7 @@ class PhantomRules:
     the number of leaves (a leaf has at most 2^l candidates at level l)."""
 
     children_per_pair = 2
+    every_child_kept = True  # a split pair's children are all candidates (none masked)
 
     def __init__(self, theta, r_kern: float = R_KERN, mac: str = "source"):
         if mac not in MACS:  # phantom_walk is public: never fall through to a criterion
@@ -240,6 +242,14 @@ class PhantomRules:
                                                 layout.nodes(level))
 
 
+# scatter dimensions for updates (P, w, c) written (or added) as whole windows of w rows at
+# the row starts (P, 1) of a (rows, c) operand: the children pairs of a split candidate (the
+# level walk's and the dual walk's), the mutual near field's (ax, ay, az, phi) rows of a tile
+# side (fmmjax.solver)
+ROW_WINDOWS = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(),
+                                              scatter_dims_to_operand_dims=(0,))
+
+
 # candidates classified per step of a level of :func:`level_walk`: the classification gathers a
 # dozen per-candidate quantities (centres, sizes, h_max, counts of both nodes), each one array
 # over the level's candidates, so at N = 1e6 (phantom walk, leaf 10: 2^17 leaves x 160
@@ -259,6 +269,23 @@ def _classify_in_chunks(rules, tree: Tree, layout: TreeLayout, level: int, cand,
               jnp.pad(cand_valid, (0, pad)).reshape(-1, CLASSIFY_CHUNK))
     accept, split = jax.lax.map(lambda xs: rules.classify(tree, layout, level, *xs), chunks)
     return accept.reshape(-1)[:k], split.reshape(-1)[:k]
+
+
+def _push_children(kids, split, capacity: int):
+    """The children (K, c, 2) of the split candidates (``split`` (K,)) packed into a
+    (capacity, 2) buffer, the k-th split candidate's c children at rows c k .. c k + c - 1
+    (one windowed scatter, the others dropped): (buffer, valid, requested), the buffer and
+    counts :func:`compact` gives for ``kids.reshape(-1, 2)`` with every child of a split
+    candidate kept, without its (c K,) running count and scatter targets. ``capacity`` a
+    multiple of c, so a window is either written whole or dropped whole."""
+    c = kids.shape[1]
+    rank = jnp.cumsum(split.astype(jnp.int32)) - 1
+    requested = c * (rank[-1] + 1)
+    start = jnp.where(split, c * rank, capacity)
+    buf = jax.lax.scatter(jnp.zeros((capacity, 2), kids.dtype), start[:, None], kids,
+                          ROW_WINDOWS, mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
+    valid = jnp.arange(capacity) < jnp.minimum(requested, capacity)
+    return buf, valid, requested
 
 
 def level_walk(tree: Tree, layout: TreeLayout, rules, capacity: WalkCapacity) -> InteractionLists:
@@ -297,7 +324,10 @@ def level_walk(tree: Tree, layout: TreeLayout, rules, capacity: WalkCapacity) ->
             break
         kids, kid_ok = rules.children(cand, split)
         cap_next = rules.candidate_capacity(capacity, layout, level + 1)
-        cand, cand_valid, req = compact(kids.reshape(-1, 2), kid_ok.reshape(-1), cap_next)
+        if rules.every_child_kept and cap_next % rules.children_per_pair == 0:
+            cand, cand_valid, req = _push_children(kids, split, cap_next)
+        else:
+            cand, cand_valid, req = compact(kids.reshape(-1, 2), kid_ok.reshape(-1), cap_next)
         ratios.append((2, req / cap_next))
     return _lists(far, jnp.arange(far_total) < filled, near, near_valid, ratios)
 
@@ -343,13 +373,6 @@ class DualLists(NamedTuple):
     needed: jax.Array
     overflow: jax.Array
     examined: jax.Array
-
-
-# scatter dimensions for updates (P, w, c) written (or added) as whole windows of w rows at
-# the row starts (P, 1) of a (rows, c) operand: the dual walk's two children pairs per split
-# candidate, the mutual near field's (ax, ay, az, phi) rows of a tile side (fmmjax.solver)
-ROW_WINDOWS = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(),
-                                              scatter_dims_to_operand_dims=(0,))
 
 
 def _packed_running_counts(flags, block: int = 32, bits: int = 6):
