@@ -250,51 +250,85 @@ ROW_WINDOWS = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserte
                                               scatter_dims_to_operand_dims=(0,))
 
 
-# candidates classified per step of a level of :func:`level_walk`: the classification gathers a
-# dozen per-candidate quantities (centres, sizes, h_max, counts of both nodes), each one array
-# over the level's candidates, so at N = 1e6 (phantom walk, leaf 10: 2^17 leaves x 160
-# candidates = 21M per level) they were most of the program's 6.72 GiB of temporaries
-# (ARCHITECTURE.md, twenty-fifth session). The flags are the same, in chunks or not.
-CLASSIFY_CHUNK = 1 << 20
+# candidates processed per step of a level of :func:`level_walk`: classifying them gathers a
+# dozen per-candidate quantities (centres, sizes, h_max, counts of both nodes) and their far
+# pairs and children need running counts and scatter targets, each an array over the
+# level's candidates; at N = 1e6 (phantom walk, leaf 10: 2^17 leaves x 160 candidates = 21M
+# per level) those were most of the program's 6.72 GiB of temporaries (ARCHITECTURE.md,
+# twenty-fifth session). The lists are the same, in steps or not.
+LEVEL_CHUNK = 1 << 20
 
 
-def _classify_in_chunks(rules, tree: Tree, layout: TreeLayout, level: int, cand, cand_valid):
-    """``rules.classify`` of (K, 2) candidates, in steps of at most CLASSIFY_CHUNK (a
-    ``lax.map``; the tail padded with invalid candidates, which classify as neither)."""
+def _level_step(rules, tree: Tree, layout: TreeLayout, level: int, cand, cand_valid, far,
+                far_base, cap_far: int, cap_out: int):
+    """One level of :func:`level_walk`: the candidates (K, 2) classified, the accepted ones
+    appended to ``far`` (the pooled far list, heap indices) from row ``far_base`` on, at most
+    ``cap_far`` of them, the split ones packed into the next list of ``cap_out`` rows (the
+    near list at the leaf level, the next level's candidates above it). Returns (far, far
+    pairs requested, next list, its valid mask, its rows requested).
+
+    The candidates are taken LEVEL_CHUNK at a time in a ``lax.scan`` (one step when they are
+    fewer; the tail padded with invalid candidates, which are neither accepted nor split),
+    each step writing at the counts of the steps before it, so the lists are those of one
+    step over all of them. Where the rule keeps every child of a split pair (PHANTOM's two)
+    and ``cap_out`` is a multiple of their number, the k-th split candidate's children go to
+    rows c k .. c k + c - 1 as one window (written whole or dropped whole), without a running
+    count over the children."""
+    leaf_level = level == layout.depth
+    c = rules.children_per_pair
+    by_rank = not leaf_level and rules.every_child_kept and cap_out % c == 0
+    offsets = jnp.asarray(rules.heap_offsets(layout, level), jnp.int32)
+    drop = jax.lax.GatherScatterMode.FILL_OR_DROP
+
+    def step(carry, chunk):
+        far, n_far, out, n_out = carry
+        pairs, valid = chunk
+        accept, split = rules.classify(tree, layout, level, pairs, valid)
+        pos = n_far + jnp.cumsum(accept.astype(jnp.int32)) - 1   # within the level
+        target = jnp.where(accept & (pos < cap_far), far_base + pos, far.shape[0])
+        far = far.at[target].set((pairs + offsets).astype(jnp.int32), mode="drop")
+        n_far = n_far + jnp.sum(accept, dtype=jnp.int32)
+        if leaf_level:
+            items, keep = pairs, split
+        else:
+            items, keep = rules.children(pairs, split)
+        if by_rank:  # keep: (k, c) all equal to split
+            rank = n_out + jnp.cumsum(split.astype(jnp.int32)) - 1
+            start = jnp.where(split, c * rank, cap_out)
+            out = jax.lax.scatter(out, start[:, None], items.astype(out.dtype), ROW_WINDOWS,
+                                  mode=drop)
+            n_out = n_out + jnp.sum(split, dtype=jnp.int32)
+        else:
+            items, keep = items.reshape(-1, 2), keep.reshape(-1)
+            at = n_out + jnp.cumsum(keep.astype(jnp.int32)) - 1
+            out = out.at[jnp.where(keep, at, cap_out)].set(items.astype(out.dtype), mode="drop")
+            n_out = n_out + jnp.sum(keep, dtype=jnp.int32)
+        return (far, n_far, out, n_out), None
+
+    zero = jnp.zeros((), jnp.int32)
+    carry = (far, zero, jnp.zeros((cap_out, 2), cand.dtype), zero)
     k = cand.shape[0]
-    if k <= CLASSIFY_CHUNK:
-        return rules.classify(tree, layout, level, cand, cand_valid)
-    pad = -k % CLASSIFY_CHUNK
-    chunks = (jnp.pad(cand, ((0, pad), (0, 0))).reshape(-1, CLASSIFY_CHUNK, 2),
-              jnp.pad(cand_valid, (0, pad)).reshape(-1, CLASSIFY_CHUNK))
-    accept, split = jax.lax.map(lambda xs: rules.classify(tree, layout, level, *xs), chunks)
-    return accept.reshape(-1)[:k], split.reshape(-1)[:k]
-
-
-def _push_children(kids, split, capacity: int):
-    """The children (K, c, 2) of the split candidates (``split`` (K,)) packed into a
-    (capacity, 2) buffer, the k-th split candidate's c children at rows c k .. c k + c - 1
-    (one windowed scatter, the others dropped): (buffer, valid, requested), the buffer and
-    counts :func:`compact` gives for ``kids.reshape(-1, 2)`` with every child of a split
-    candidate kept, without its (c K,) running count and scatter targets. ``capacity`` a
-    multiple of c, so a window is either written whole or dropped whole."""
-    c = kids.shape[1]
-    rank = jnp.cumsum(split.astype(jnp.int32)) - 1
-    requested = c * (rank[-1] + 1)
-    start = jnp.where(split, c * rank, capacity)
-    buf = jax.lax.scatter(jnp.zeros((capacity, 2), kids.dtype), start[:, None], kids,
-                          ROW_WINDOWS, mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
-    valid = jnp.arange(capacity) < jnp.minimum(requested, capacity)
-    return buf, valid, requested
+    if k <= LEVEL_CHUNK:
+        carry, _ = step(carry, (cand, cand_valid))
+    else:
+        pad = -k % LEVEL_CHUNK
+        chunks = (jnp.pad(cand, ((0, pad), (0, 0))).reshape(-1, LEVEL_CHUNK, 2),
+                  jnp.pad(cand_valid, (0, pad)).reshape(-1, LEVEL_CHUNK))
+        carry, _ = jax.lax.scan(step, carry, chunks)
+    far, n_far, out, n_out = carry
+    out_requested = c * n_out if by_rank else n_out
+    return far, n_far, out, jnp.arange(cap_out) < jnp.minimum(out_requested, cap_out), \
+        out_requested
 
 
 def level_walk(tree: Tree, layout: TreeLayout, rules, capacity: WalkCapacity) -> InteractionLists:
     """The one level-synchronous walk loop (falcON's interactor: the walk asks its ``rules``).
 
     At every level l the candidate pairs are classified by ``rules.classify`` into accepted
-    (-> the far list of level l) and split; at the leaf level the split pairs become the near
-    list, above it ``rules.children`` gives the next level's candidates. Every list is
-    compacted into its static capacity (``rules.*_capacity``) and reports what it needed.
+    (-> the far list) and split; at the leaf level the split pairs become the near list,
+    above it ``rules.children`` gives the next level's candidates (:func:`_level_step`).
+    Every list is compacted into its static capacity (``rules.*_capacity``) and reports what
+    it needed.
 
     The far pairs of all levels go into one buffer (heap indices), each level's written at
     the count of the pairs before it and cut at its own capacity: the per-level lists and
@@ -306,30 +340,18 @@ def level_walk(tree: Tree, layout: TreeLayout, rules, capacity: WalkCapacity) ->
     far = jnp.zeros((far_total, 2), jnp.int32)
     filled = jnp.zeros((), jnp.int32)  # far pairs written so far
     ratios = []
-    near = near_valid = None
     for level in range(layout.depth + 1):
-        accept, split = _classify_in_chunks(rules, tree, layout, level, cand, cand_valid)
         cap_far = rules.far_capacity(capacity, layout, level)
-        pos = jnp.cumsum(accept.astype(jnp.int32)) - 1
-        req = pos[-1] + 1
-        target = jnp.where(accept & (pos < cap_far), filled + pos, far_total)
-        heap = (cand + jnp.asarray(rules.heap_offsets(layout, level), jnp.int32)).astype(jnp.int32)
-        far = far.at[target].set(heap, mode="drop")
-        filled = filled + jnp.minimum(req, cap_far)
-        ratios.append((0, req / cap_far))
-        if level == layout.depth:
-            cap_near = rules.near_capacity(capacity, layout)
-            near, near_valid, req = compact(cand, split, cap_near)
-            ratios.append((1, req / cap_near))
-            break
-        kids, kid_ok = rules.children(cand, split)
-        cap_next = rules.candidate_capacity(capacity, layout, level + 1)
-        if rules.every_child_kept and cap_next % rules.children_per_pair == 0:
-            cand, cand_valid, req = _push_children(kids, split, cap_next)
-        else:
-            cand, cand_valid, req = compact(kids.reshape(-1, 2), kid_ok.reshape(-1), cap_next)
-        ratios.append((2, req / cap_next))
-    return _lists(far, jnp.arange(far_total) < filled, near, near_valid, ratios)
+        leaf_level = level == layout.depth
+        cap_out = (rules.near_capacity(capacity, layout) if leaf_level
+                   else rules.candidate_capacity(capacity, layout, level + 1))
+        far, req_far, cand, cand_valid, req = _level_step(rules, tree, layout, level, cand,
+                                                          cand_valid, far, filled, cap_far,
+                                                          cap_out)
+        filled = filled + jnp.minimum(req_far, cap_far)
+        ratios.append((0, req_far / cap_far))
+        ratios.append((1 if leaf_level else 2, req / cap_out))
+    return _lists(far, jnp.arange(far_total) < filled, cand, cand_valid, ratios)
 
 
 def mutual_walk(tree: Tree, layout: TreeLayout, theta, capacity: WalkCapacity = WalkCapacity(),

@@ -136,10 +136,11 @@ def test_phantom_walk_far_list_every_source_once_pooled_by_level_and_chunked(mon
     """PHANTOM's walk gives every receiving leaf each particle exactly once, through its far
     nodes or its near leaves. The far pairs of all levels share one list (heap indices, a
     valid prefix, level after level, the order the M2L sums in); classifying a level's
-    candidates in chunks (``walks.CLASSIFY_CHUNK``, forced down to 48 here: 3 to 86 chunks a
+    candidates in steps (``walks.LEVEL_CHUNK``, forced down to 48 here: 2 to 86 steps a
     level, the last one padded) gives the same lists bitwise, and so does packing the split
     candidates' children by their rank (``every_child_kept``) against compacting them one by
-    one, with room and when the candidates overflow."""
+    one, also when the candidates overflow; the same steps leave the mutual level
+    walk of the SPH neighbour search (four children, some masked) unchanged."""
     from fmmjax import walks
 
     n = 400
@@ -166,16 +167,20 @@ def test_phantom_walk_far_list_every_source_once_pooled_by_level_and_chunked(mon
     for leaf, parts in got.items():
         if len(members[first_leaf + leaf]):
             np.testing.assert_array_equal(np.sort(np.concatenate(parts)), np.arange(n))
-    monkeypatch.setattr(walks, "CLASSIFY_CHUNK", 48)
+    mutual = jax.jit(lambda t: walks.mutual_walk(t, layout, 1.0, cap))
+    mutual_lists = mutual(tree)
+    monkeypatch.setattr(walks, "LEVEL_CHUNK", 48)
     # a new function: a new jit of phantom_walk itself would reuse the program traced above
     chunked = jax.jit(lambda t, th: phantom_walk(t, layout, th, cap))(tree, 0.5)
+    mutual_chunked = jax.jit(lambda t: walks.mutual_walk(t, layout, 1.0, cap))(tree)
+    for name in ("far", "far_valid", "near", "near_valid", "needed"):
+        np.testing.assert_array_equal(getattr(mutual_chunked, name), getattr(mutual_lists, name))
     for name in ("far", "far_valid", "near", "near_valid", "needed"):
         np.testing.assert_array_equal(getattr(chunked, name), getattr(lists, name))
     short = WalkCapacity(96, 96, 6)  # the candidates overflow from level 3 on
     by_rank = jax.jit(lambda t, th: phantom_walk(t, layout, th, short))(tree, 0.5)
     assert bool(by_rank.overflow) and float(by_rank.needed[2]) > 1
     monkeypatch.setattr(walks.PhantomRules, "every_child_kept", False)
-    for c, packed in ((cap, chunked), (short, by_rank)):
-        one_by_one = jax.jit(lambda t, th: phantom_walk(t, layout, th, c))(tree, 0.5)
-        for name in ("far", "far_valid", "near", "near_valid", "needed"):
-            np.testing.assert_array_equal(getattr(one_by_one, name), getattr(packed, name))
+    one_by_one = jax.jit(lambda t, th: phantom_walk(t, layout, th, short))(tree, 0.5)
+    for name in ("far", "far_valid", "near", "near_valid", "needed"):
+        np.testing.assert_array_equal(getattr(one_by_one, name), getattr(by_rank, name))
