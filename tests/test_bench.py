@@ -223,14 +223,16 @@ def test_interleaved_settings_round_robin_and_bad_specs_refused(tmp_path, capsys
 def test_memory_row_fields_and_bad_settings_refused():
     """bench memory: one setting measured in this process (the command runs each in a fresh
     one): both calls timed, peak RSS non-decreasing, XLA's plan and the list capacities
-    reported, errors on sampled particles against direct sums; malformed settings answer
-    with a usage error before any work."""
+    reported, errors on sampled particles against direct sums, for the mutual walk and for
+    PHANTOM's (``--walk phantom``, its stepwise kernel); malformed settings answer with a usage
+    error before any work."""
     from fmmjax.bench import memory
 
     assert memory.parse_setting("5,0.4") == (5, 0.4, 10, None)
     assert memory.parse_setting("5,0.5,16,3") == (5, 0.5, 16, 3)
     for bad in (["--settings", "5"], ["--settings", "x,0.5"], ["--settings", "3,0.5,10,4"],
-                ["--settings", "3,1.5"], ["--n", "0"]):
+                ["--settings", "3,1.5"], ["--n", "0"], ["--walk", "leaf"],
+                ["--walk", "phantom", "--settings", "5,0.5,16,3"]):
         with pytest.raises(SystemExit) as exit_:
             memory.main(bad)
         assert exit_.value.code == 2
@@ -240,6 +242,10 @@ def test_memory_row_fields_and_bad_settings_refused():
     assert 0 < row["rss1_gib"] <= row["rss2_gib"] and row["temp_gib"] > 0
     assert row["capacity"] == "256/80/96" and row["grown"] == "no"
     assert 0 < row["med_err"] <= row["p99_err"] <= row["max_err"] < 0.2
+    row = memory.measure(dist="plummer", n=400, order=3, theta=0.5, leaf=10, body=None,
+                         n_sample=60, walk="phantom", kernel="stepwise")
+    assert row["temp_gib"] > 0 and row["capacity"] == "96/96/160"
+    assert 0 < row["med_err"] <= row["p99_err"] <= row["max_err"] < 0.5
 
 
 @pytest.mark.parametrize("bad", [["--search-factor", "0.9"], ["--search-factor", "nan"],

@@ -1,9 +1,10 @@
 """``python -m fmmjax bench memory``: peak memory and time of ``fmmjax.gravity`` at large N.
 
 Each setting runs in a fresh process (so its peak resident memory is its own): the sample of
-``bench gravity`` (``--dist``, seed 0, Newtonian, float64), then ``fmmjax.gravity`` (mutual
-walk, symmetric kernel of total order P, opening angle THETA, leaf size LEAF, cell-body pairs of
-total order Q) called twice; the table gives the first call (compile and any capacity retry
+``bench gravity`` (``--dist``, seed 0, Newtonian, float64), then ``fmmjax.gravity`` (``--walk``,
+mutual by default; ``--kernel``, Dehnen's symmetric kernel of total order P by default, or
+PHANTOM's stepwise one; opening angle THETA, leaf size LEAF, the mutual walk's cell-body pairs
+of total order Q) called twice; the table gives the first call (compile and any capacity retry
 included) and the second, the peak resident memory of the process (``ru_maxrss``, GiB) after
 each, the list capacities the call ended with and whether the start had to grow, XLA's memory
 plan of that program (``compiled.memory_analysis()``: temporaries, GiB), and the force error on
@@ -46,7 +47,8 @@ def parse_setting(spec: str) -> tuple:
     return order, theta, leaf, body
 
 
-def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_sample: int) -> dict:
+def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_sample: int,
+            walk: str = "mutual", kernel: str = "symmetric") -> dict:
     """One setting, in this process (call it in a fresh one): the row's fields."""
     import resource
     import time
@@ -66,9 +68,10 @@ def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_samp
 
     pos, m = sample(dist, n, 0)
     x, mass = jnp.asarray(pos), jnp.asarray(m)
-    kw = dict(theta=theta, walk="mutual", order=order, leaf_size=leaf, body_order=body)
-    kernel = get_kernel("symmetric", order)
-    key = ("mutual", n, leaf, kernel, "source", "median")
+    kw = dict(theta=theta, walk=walk, kernel=kernel, order=order, leaf_size=leaf,
+              body_order=body)
+    kernel = get_kernel(kernel, order)
+    key = (walk, n, leaf, kernel, "source", "median")
     start = solver.starting_capacity(key, theta)
     times = []
     for _ in range(2):
@@ -77,7 +80,7 @@ def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_samp
         jax.block_until_ready(acc)
         times.append((time.perf_counter() - t0, rss_gib()))
     used = solver.starting_capacity(key, theta)
-    compiled = solver.tree_gravity.lower(x, mass, None, theta, walk="mutual", kernel=kernel,
+    compiled = solver.tree_gravity.lower(x, mass, None, theta, walk=walk, kernel=kernel,
                                          leaf_size=leaf, capacity=used,
                                          body_order=body).compile()
     temp = compiled.memory_analysis().temp_size_in_bytes / 2**30
@@ -92,13 +95,19 @@ def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_samp
 
 
 def main(argv=None) -> int:
-    """``python -m fmmjax bench memory [--n N] [--dist D] [--settings P,THETA[,LEAF[,Q]] ...]
-    [--sample S] [--timeout T]``: one row per setting, each in a fresh process."""
+    """``python -m fmmjax bench memory [--n N] [--dist D] [--walk W] [--kernel K]
+    [--settings P,THETA[,LEAF[,Q]] ...] [--sample S] [--timeout T]``: one row per setting, each
+    in a fresh process."""
     p = argparse.ArgumentParser(prog="python -m fmmjax bench memory", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, default=1000000, help="particles (default: 1000000)")
     p.add_argument("--dist", choices=["plummer", "polytrope"], default="plummer",
                    help="particle distribution (default: plummer)")
+    p.add_argument("--walk", choices=["mutual", "phantom"], default="mutual",
+                   help="the tree walk (default: mutual)")
+    p.add_argument("--kernel", choices=["symmetric", "stepwise"], default="symmetric",
+                   help="symmetric of total order P, or PHANTOM's stepwise (P ignored; "
+                        "default: symmetric)")
     p.add_argument("--settings", nargs="+", default=["3,0.5", "5,0.5", "5,0.4"],
                    help="P,THETA[,LEAF[,Q]] each (default: 3,0.5 5,0.5 5,0.4; leaf 10)")
     p.add_argument("--sample", type=int, default=2000,
@@ -116,14 +125,17 @@ def main(argv=None) -> int:
         p.error(str(exc))
     if a.n < 1 or a.sample < 1:
         p.error("--n and --sample must be >= 1")
+    if a.walk == "phantom" and any(body is not None for *_, body in settings):
+        p.error("Q (cell-body pairs) is the mutual walk's; the phantom walk takes P,THETA[,LEAF]")
     from ..lab.tables import markdown_table
     from .timing import machine_line
 
     rows = []
     for spec_text, (order, theta, leaf, body) in zip(a.settings, settings):
         spec = dict(dist=a.dist, n=a.n, order=order, theta=theta, leaf=leaf, body=body,
-                    n_sample=a.sample)
-        label = (f"p {order}, theta {theta}, leaf {leaf}"
+                    n_sample=a.sample, walk=a.walk, kernel=a.kernel)
+        label = (("stepwise" if a.kernel == "stepwise" else f"p {order}")
+                 + f", theta {theta}, leaf {leaf}"
                  + ("" if body is None else f", cell-body p {body}"))
         try:
             out = subprocess.run([sys.executable, "-m", "fmmjax", "bench", "memory",
@@ -137,7 +149,7 @@ def main(argv=None) -> int:
             row = dict(grown=f"over {a.timeout:g} s")
         rows.append(dict(row, setting=label))
         print(f"{spec_text}: {row}", file=sys.stderr, flush=True)
-    print(f"\n{a.dist} N = {a.n} (seed 0), Newtonian, float64, fmmjax.gravity mutual walk; "
+    print(f"\n{a.dist} N = {a.n} (seed 0), Newtonian, float64, fmmjax.gravity {a.walk} walk; "
           f"error on {min(a.sample, a.n)} sampled particles against direct sums\n")
     print(machine_line("float64") + "\n")
     print(markdown_table(rows, COLUMNS))
