@@ -105,15 +105,24 @@ class InteractionLists(NamedTuple):
     overflow: jax.Array
 
 
+def _append(buf, items, mask, count, base=0, limit=None):
+    """items[mask] (K, ...) written into ``buf`` at rows base + count, base + count + 1, ...
+    in order, the ones past ``buf``'s end (or past the first ``limit`` of these rows)
+    dropped: (buf, count + how many ``mask`` holds). ``count`` is what earlier appends of the
+    same run requested, so a run of appends writes what one append of everything would."""
+    pos = count + jnp.cumsum(mask.astype(jnp.int32)) - 1  # int32 even under x64: half the memory
+    keep = mask if limit is None else mask & (pos < limit)
+    buf = buf.at[jnp.where(keep, base + pos, buf.shape[0])].set(items, mode="drop")
+    return buf, count + jnp.sum(mask, dtype=jnp.int32)
+
+
 def compact(items, mask, capacity: int):
     """Pack items[mask] (K, ...) into a (capacity, ...) buffer: (buffer, valid, requested).
 
     Entries past the capacity are dropped here, but ``requested`` reports how many there were,
     so the caller can detect the overflow and retry."""
-    pos = jnp.cumsum(mask.astype(jnp.int32)) - 1  # int32 even under x64: halves the memory
-    requested = pos[-1] + 1 if mask.shape[0] else jnp.zeros((), jnp.int32)
-    target = jnp.where(mask, pos, capacity)
-    buf = jnp.zeros((capacity,) + items.shape[1:], items.dtype).at[target].set(items, mode="drop")
+    buf, requested = _append(jnp.zeros((capacity,) + items.shape[1:], items.dtype), items, mask,
+                             jnp.zeros((), jnp.int32))
     valid = jnp.arange(capacity) < jnp.minimum(requested, capacity)
     return buf, valid, requested
 
@@ -284,10 +293,8 @@ def _level_step(rules, tree: Tree, layout: TreeLayout, level: int, cand, cand_va
         far, n_far, out, n_out = carry
         pairs, valid = chunk
         accept, split = rules.classify(tree, layout, level, pairs, valid)
-        pos = n_far + jnp.cumsum(accept.astype(jnp.int32)) - 1   # within the level
-        target = jnp.where(accept & (pos < cap_far), far_base + pos, far.shape[0])
-        far = far.at[target].set((pairs + offsets).astype(jnp.int32), mode="drop")
-        n_far = n_far + jnp.sum(accept, dtype=jnp.int32)
+        far, n_far = _append(far, (pairs + offsets).astype(jnp.int32), accept, n_far,
+                             base=far_base, limit=cap_far)
         if leaf_level:
             items, keep = pairs, split
         else:
@@ -299,10 +306,8 @@ def _level_step(rules, tree: Tree, layout: TreeLayout, level: int, cand, cand_va
                                   mode=drop)
             n_out = n_out + jnp.sum(split, dtype=jnp.int32)
         else:
-            items, keep = items.reshape(-1, 2), keep.reshape(-1)
-            at = n_out + jnp.cumsum(keep.astype(jnp.int32)) - 1
-            out = out.at[jnp.where(keep, at, cap_out)].set(items.astype(out.dtype), mode="drop")
-            n_out = n_out + jnp.sum(keep, dtype=jnp.int32)
+            out, n_out = _append(out, items.reshape(-1, 2).astype(out.dtype), keep.reshape(-1),
+                                 n_out)
         return (far, n_far, out, n_out), None
 
     zero = jnp.zeros((), jnp.int32)

@@ -70,8 +70,8 @@ def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_samp
     x, mass = jnp.asarray(pos), jnp.asarray(m)
     kw = dict(theta=theta, walk=walk, kernel=kernel, order=order, leaf_size=leaf,
               body_order=body)
-    kernel = get_kernel(kernel, order)
-    key = (walk, n, leaf, kernel, "source", "median")
+    expansion = get_kernel(kernel, order)
+    key = (walk, n, leaf, expansion, "source", "median")
     start = solver.starting_capacity(key, theta)
     times = []
     for _ in range(2):
@@ -80,7 +80,7 @@ def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_samp
         jax.block_until_ready(acc)
         times.append((time.perf_counter() - t0, rss_gib()))
     used = solver.starting_capacity(key, theta)
-    compiled = solver.tree_gravity.lower(x, mass, None, theta, walk=walk, kernel=kernel,
+    compiled = solver.tree_gravity.lower(x, mass, None, theta, walk=walk, kernel=expansion,
                                          leaf_size=leaf, capacity=used,
                                          body_order=body).compile()
     temp = compiled.memory_analysis().temp_size_in_bytes / 2**30
