@@ -92,7 +92,7 @@ class InteractionLists(NamedTuple):
     level's pairs past its own capacity dropped. near: (P, 2) leaf pairs (indices within the
     leaf level; a == b for a leaf's self interaction), near_valid: (P,); needed: the largest
     requested size / capacity ratio of each kind of list, (3,) for (far, near, candidates), over
-    all levels (> 1 means overflow); overflow: bool.
+    all levels (> 1 means overflow); overflow: bool. Unused rows of far and near are zeros.
     Mutual walk: both entries of a far pair are nodes of one level, each pair stands for both
     directions. Phantom walk: entry 0 is the receiving *leaf*, entry 1 the source node; near
     pairs are (receiving leaf, source leaf), one direction only."""
@@ -311,7 +311,11 @@ def _level_step(rules, tree: Tree, layout: TreeLayout, level: int, cand, cand_va
         return (far, n_far, out, n_out), None
 
     zero = jnp.zeros((), jnp.int32)
-    carry = (far, zero, jnp.zeros((cap_out, 2), cand.dtype), zero)
+    # the next list's zeros made from this level's candidates (indices are >= 0, so the
+    # minimum is 0): XLA merges equal constant zeros into one and gave every level's loop
+    # its copy of it at the program's start, all live together (N = 1e6, PHANTOM's walk:
+    # ten (21M, 2) lists, 1.6 GB; ARCHITECTURE.md, twenty-sixth session)
+    carry = (far, zero, jnp.full((cap_out, 2), jnp.minimum(cand[0, 0], 0), cand.dtype), zero)
     k = cand.shape[0]
     if k <= LEVEL_CHUNK:
         carry, _ = step(carry, (cand, cand_valid))

@@ -140,7 +140,9 @@ def test_phantom_walk_far_list_every_source_once_pooled_by_level_and_chunked(mon
     level, the last one padded) gives the same lists bitwise, and so does packing the split
     candidates' children by their rank (``every_child_kept``) against compacting them one by
     one, also when the candidates overflow; the same steps leave the mutual level
-    walk of the SPH neighbour search (four children, some masked) unchanged."""
+    walk of the SPH neighbour search (four children, some masked) unchanged. Unused rows
+    of the lists are zeros (node 0: every gather of an invalid entry stays in range; the
+    leaf level's zeros are made from its candidates, ``walks._level_step``)."""
     from fmmjax import walks
 
     n = 400
@@ -162,6 +164,7 @@ def test_phantom_walk_far_list_every_source_once_pooled_by_level_and_chunked(mon
     for a, b in far[:k]:
         got[a - first_leaf].append(members[b])
     near, near_valid = np.asarray(lists.near), np.asarray(lists.near_valid)
+    assert not far[k:].any() and not near[~near_valid].any()  # unused rows: zeros, in range
     for a, b in near[near_valid]:
         got[a].append(members[first_leaf + b])
     for leaf, parts in got.items():
