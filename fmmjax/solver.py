@@ -143,6 +143,31 @@ def _chunked(arrays, chunk: int):
     return tuple(out)
 
 
+def _scan_pair_chunks(body, carry, pairs, valid, chunk: int):
+    """``lax.scan`` of ``body(carry, (a, b, v)) -> (carry, None)`` over the list ``pairs``
+    (C, 2), ``valid`` (C,) in consecutive chunks of ``chunk`` rows (a, b: the chunk's two
+    columns, v its validity): the chunks of :func:`_chunked`, but each read from the list
+    itself by a dynamic slice, so neither a padded copy of the list nor a copy of each
+    column is made. Where C is not a multiple of ``chunk`` the last chunk is the list's last
+    ``chunk`` rows, those of them that the chunk before holds masked invalid. Returns the
+    carry."""
+    c = valid.shape[0]
+    if c == 0:
+        return carry
+    chunk = max(1, min(chunk, c))
+    rows = jnp.arange(chunk, dtype=jnp.int32)
+
+    def step(carry, i):
+        first = i * chunk
+        start = jnp.minimum(first, c - chunk)
+        block = jax.lax.dynamic_slice_in_dim(pairs, start, chunk)
+        v = jax.lax.dynamic_slice_in_dim(valid, start, chunk) & (start + rows >= first)
+        return body(carry, (block[:, 0], block[:, 1], v))
+
+    carry, _ = jax.lax.scan(step, carry, jnp.arange(-(-c // chunk), dtype=jnp.int32))
+    return carry
+
+
 def _add_to_locals(local, node, values, first: int = 0):
     """``values`` (P, w) added to the coefficients first .. first + w - 1 of the rows ``node``
     (P,) of ``local``: one (n_nodes, n) array, or the mutual walk's pair (the cells'
@@ -165,7 +190,7 @@ def _add_to_locals(local, node, values, first: int = 0):
     return cells, deep
 
 
-def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, mutual: bool,
+def _far_locals(kernel: Kernel, com, reduced_moments, pairs, valid, mutual: bool,
                 chunk: int, local=None, cell_body: bool = False, upper: int | None = None,
                 fold_monopole=None, cells_only: bool = False):
     """Reduced local coefficients (n_nodes, (K + 1)^2) of every node from the far pairs, added
@@ -179,8 +204,8 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
 
     reduced_moments: (n_nodes, (P + 1)^2) moments M F, or with ``upper`` the pair (those of the
     first ``upper`` nodes, masses (n_nodes,) of all: the deeper nodes' moments are their mass
-    alone). receiver, source, valid: (C,) global node
-    indices (level offsets added) and validity. With ``mutual`` each pair is one mutual M2L
+    alone). pairs: (C, 2) global node indices (level offsets added) of (receiver, source),
+    valid: (C,) their validity. With ``mutual`` each pair is one mutual M2L
     (both nodes receive, eq. 20); otherwise the receiver only gets the one-sided M2L about its
     own centre. ``cell_body``: mutual pairs whose source is a single particle (its moments a
     monopole, its local expansion needed at its own position only): the cell's local from the
@@ -232,7 +257,7 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
             return reduced_moments[node][:, :1]
         return reduced_moments[1][node][:, None]
 
-    def pairs(local, xs):
+    def interact(local, xs):
         a, b, v = xs
         # unused list slots get a harmless unit separation (their results are masked out)
         sep = jnp.where(v[:, None], com[a] - com[b], unit)
@@ -258,14 +283,13 @@ def _far_locals(kernel: Kernel, com, reduced_moments, receiver, source, valid, m
         return _add_to_locals(local, a, la * w), None
 
     def body(local, xs):  # lists are compacted: chunks without a valid pair are skipped
-        return jax.lax.cond(any_in_batch(xs[2]), pairs, lambda c, _: (c, None), local, xs)
+        return jax.lax.cond(any_in_batch(xs[2]), interact, lambda c, _: (c, None), local, xs)
 
     if local is None:
         local = (jnp.zeros((com.shape[0], n_locals), dtype) if upper is None else
                  (jnp.zeros((upper, n_locals), dtype),
                   jnp.zeros((com.shape[0] - upper, min(4, n_locals)), dtype)))
-    local, _ = jax.lax.scan(body, local, _chunked((receiver, source, valid), chunk))
-    return local
+    return _scan_pair_chunks(body, local, pairs, valid, chunk)
 
 
 def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, chunk: int,
@@ -558,8 +582,7 @@ def _angular_locals(kernel: Kernel, com, moments, pairs, valid, local, chunk: in
     def body(local, xs):
         return jax.lax.cond(any_in_batch(xs[2]), step, lambda c, _: (c, None), local, xs)
 
-    local, _ = jax.lax.scan(body, local, _chunked((pairs[:, 0], pairs[:, 1], valid), chunk))
-    return local
+    return _scan_pair_chunks(body, local, pairs, valid, chunk)
 
 
 def body_kernel(kernel: Kernel, body_order: int | None) -> Kernel:
@@ -616,11 +639,10 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
         mass = jnp.concatenate(tree.mass)  # the deeper nodes' moment set (tree.moments stops)
         reduced = (moments[:upper] @ fold, mass)
         kw = dict(upper=upper, fold_monopole=fold[0])
-        local = _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1],
-                            lists.far_valid, True, FAR_CHUNK, cells_only=True, **kw)
-        local = _far_locals(body_kernel(kernel, body_order), com, reduced, lists.far[:, 0],
-                            lists.far[:, 1], lists.far_body_valid, True, FAR_CHUNK, local,
-                            cell_body=True, **kw)
+        local = _far_locals(kernel, com, reduced, lists.far, lists.far_valid, True, FAR_CHUNK,
+                            cells_only=True, **kw)
+        local = _far_locals(body_kernel(kernel, body_order), com, reduced, lists.far,
+                            lists.far_body_valid, True, FAR_CHUNK, local, cell_body=True, **kw)
         cells, deep = local  # deep: orders 0 and 1
         local = (cells @ expand, deep)
         if angular:  # every node's moments, the deeper ones' their mass
@@ -634,8 +656,8 @@ def far_field_locals(tree: Tree, layout: TreeLayout, lists, kernel: Kernel, walk
     # the walk's far list holds every level's pairs one after another as a valid prefix (order
     # kept, so every receiver's sum runs in the same order): the scan skips the chunks past
     # the pairs (measured, N = 1e4 star: 178579 pairs in 33 of 64 chunks of 8192 -> 22)
-    return _far_locals(kernel, com, reduced, lists.far[:, 0], lists.far[:, 1], lists.far_valid,
-                       False, FAR_CHUNK) @ expand
+    return _far_locals(kernel, com, reduced, lists.far, lists.far_valid, False,
+                       FAR_CHUNK) @ expand
 
 
 L2P_CHUNK = 65536  # particles per L2P scan step
