@@ -95,12 +95,13 @@ def test_energy_equation_matches_brute_force_and_conserves_energy(blob, speed):
 def test_entropy_start_gives_the_barotropic_forces(blob):
     """u = K rho^(gamma - 1) / (gamma - 1) makes (gamma - 1) rho u = K rho^gamma and the same
     sound speed: the adiabatic forces equal the barotropic ones (the start of an adiabatic run
-    from a polytrope)."""
+    from a polytrope), with the switch's per-particle alpha as well (then the adiabatic forces
+    are the program of the brute-force test above)."""
     params = sph.SPHParams(K=0.7, gamma=2.0)
-    baro = forces(blob, params, with_u=False, with_alpha=False)
+    baro = forces(blob, params, with_u=False)
     pos, m, vel, _, alpha, acc_prev, h0 = blob
     u = np.asarray(sph.entropy_energy(baro.rho, params))
-    adia = forces((pos, m, vel, u, alpha, acc_prev, h0), params, with_alpha=False)
+    adia = forces((pos, m, vel, u, alpha, acc_prev, h0), params)
     np.testing.assert_allclose(adia.acc, baro.acc, rtol=1e-12, atol=1e-12 * np.abs(baro.acc).max())
     np.testing.assert_allclose(adia.vsig, baro.vsig, rtol=1e-12)
 

@@ -288,43 +288,38 @@ def test_small_theta_starts_with_more_room_and_a_theta_scan_compiles_once():
     assert np.median(rel_errors(small, np.asarray(ref))) < 1e-3
 
 
-@pytest.mark.parametrize("walk,kernel,order", [("mutual", "symmetric", 5),
-                                               ("phantom", "stepwise", 3)])
-def test_chunked_p2m_and_l2p_give_the_same_forces(monkeypatch, walk, kernel, order):
+@pytest.mark.parametrize("walk,order,theta,cap", [("mutual", 4, 0.6, ROOMY),
+                                                  ("phantom", 3, 0.5, PHANTOM_ROOMY)])
+def test_chunked_p2m_and_l2p_give_the_same_forces(monkeypatch, plummer_2000, walk, order,
+                                                  theta, cap):
     """The tree's bottom-level P2M (``tree.P2M_CHUNK_SLOTS`` slots per step) and the L2P
     (``solver.L2P_CHUNK`` entries per step) run in chunks above those sizes (Plummer N = 1e6,
     p 5: their whole-set operands were the program's peak; 2.57 -> 2.17 GiB of temporaries)
     and in one step below them, where every other test runs. Forced down to several chunks
-    (N = 1201: 8 P2M chunks, 3 L2P chunks, the last one padded) the forces and potentials
+    (N = 2000: 8 P2M chunks, 4 L2P chunks, the last one padded) the forces and potentials
     equal the one-step ones to round-off (not bitwise: a chunk's program is compiled for its
-    own shapes; measured 3.6e-15 absolute, 1.7e-13 of the smallest components)."""
+    own shapes; measured 3.6e-15 absolute, 1.7e-13 of the smallest components). The one-step
+    forces are ``gravity``'s program of test_errors_fall_with_theta_and_order (mutual, p 4)
+    and of test_phantom_pair_mac_is_stricter (phantom), compiled once for both."""
     from fmmjax import solver, tree
 
-    pos, m = plummer(1201, seed=5)
-    k = get_kernel(kernel, order)
-
-    def forces(cap):  # a fresh jit: tree_gravity's cache would return the one-step program
-        fn = jax.jit(functools.partial(tree_gravity.__wrapped__, walk=walk, kernel=k,
-                                       leaf_size=10, capacity=cap))
-        out = fn(pos, m, None, 0.5)
-        return np.asarray(out.acc), np.asarray(out.phi), out
-
-    cap = solver.default_capacity(walk, 1201, 10)
-    *whole, out = forces(cap)
-    if bool(out.overflow):
-        cap = cap.grown_to(np.asarray(out.needed)[:3])
-        *whole, out = forces(cap)
-    assert not bool(out.overflow)
+    pos, m, ref, _ = plummer_2000
+    whole = [np.asarray(a) for a in gravity(pos, m, theta=theta, walk=walk, order=order,
+                                            capacity=cap)]
     monkeypatch.setattr(tree, "P2M_CHUNK_SLOTS", 256)
-    monkeypatch.setattr(solver, "L2P_CHUNK", 500)
-    *chunked, out = forces(cap)
+    monkeypatch.setattr(solver, "L2P_CHUNK", 600)
+    # a fresh jit: tree_gravity's cache would return the one-step program
+    fn = jax.jit(functools.partial(tree_gravity.__wrapped__, walk=walk,
+                                   kernel=get_kernel("symmetric", order), leaf_size=10,
+                                   capacity=cap))
+    out = fn(jnp.asarray(pos), jnp.asarray(m), None, theta)
     assert not bool(out.overflow)
+    chunked = np.asarray(out.acc), np.asarray(out.phi)
     scale = np.max(np.linalg.norm(whole[0], axis=1))
     assert np.max(np.abs(chunked[0] - whole[0])) < 1e-13 * scale
     assert np.max(np.abs(chunked[1] - whole[1])) < 1e-13 * np.max(np.abs(whole[1]))
     assert not np.array_equal(chunked[0], np.zeros_like(chunked[0]))
-    ref, _ = direct_gravity(pos, m)  # and they are the forces
-    assert np.median(rel_errors(chunked[0], np.asarray(ref))) < 1e-2
+    assert np.median(rel_errors(chunked[0], ref)) < 1e-2  # and they are the forces
 
 
 def test_pair_chunks_read_from_the_list_equal_padded_chunks():
