@@ -222,7 +222,7 @@ def test_interleaved_settings_round_robin_and_bad_specs_refused(tmp_path, capsys
 
 def test_memory_row_fields_and_bad_settings_refused():
     """bench memory: one setting measured in this process (the command runs each in a fresh
-    one): both calls timed, peak RSS non-decreasing, XLA's plan and the list capacities
+    one): both calls and the compile timed, peak RSS non-decreasing, XLA's plan and the list capacities
     reported, errors on sampled particles against direct sums, for the mutual walk and for
     PHANTOM's (``--walk phantom``, its stepwise kernel); malformed settings answer with a usage
     error before any work."""
@@ -238,7 +238,7 @@ def test_memory_row_fields_and_bad_settings_refused():
         assert exit_.value.code == 2
     row = memory.measure(dist="plummer", n=400, order=2, theta=0.5, leaf=10, body=None,
                          n_sample=60)
-    assert row["first_s"] > 0 and row["second_s"] > 0
+    assert row["first_s"] > 0 and row["second_s"] > 0 and row["compile_s"] > 0
     assert 0 < row["rss1_gib"] <= row["rss2_gib"] and row["temp_gib"] > 0
     assert row["capacity"] == "256/80/96" and row["grown"] == "no"
     assert 0 < row["med_err"] <= row["p99_err"] <= row["max_err"] < 0.2

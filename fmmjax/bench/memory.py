@@ -6,7 +6,9 @@ mutual by default; ``--kernel``, Dehnen's symmetric kernel of total order P by d
 PHANTOM's stepwise one; opening angle THETA, leaf size LEAF, the mutual walk's cell-body pairs
 of total order Q) called twice; the table gives the first call (compile and any capacity retry
 included) and the second, the peak resident memory of the process (``ru_maxrss``, GiB) after
-each, the list capacities the call ended with and whether the start had to grow, XLA's memory
+each, XLA's compile of the program alone (seconds; from a persistent compilation cache if
+the environment sets one), the list capacities the call ended with and whether the start had
+to grow, XLA's memory
 plan of that program (``compiled.memory_analysis()``: temporaries, GiB), and the force error on
 ``--sample`` particles drawn at random (seed 1) against direct sums over all N particles
 (``fmmjax.direct.direct_field_at`` in blocks of 25 targets, as ``fmmjax.plan`` samples):
@@ -21,7 +23,8 @@ import subprocess
 import sys
 
 COLUMNS = [("setting", "setting"), ("first call s", "first_s", ".3g"),
-           ("second call s", "second_s", ".3g"), ("RSS after 1st (GiB)", "rss1_gib", ".2f"),
+           ("second call s", "second_s", ".3g"), ("compile s", "compile_s", ".3g"),
+           ("RSS after 1st (GiB)", "rss1_gib", ".2f"),
            ("RSS after 2nd (GiB)", "rss2_gib", ".2f"),
            ("XLA temporaries (GiB)", "temp_gib", ".2f"),
            ("capacity", "capacity"), ("grown", "grown"), ("median e", "med_err", ".1e"),
@@ -80,14 +83,17 @@ def measure(dist: str, n: int, order: int, theta: float, leaf: int, body, n_samp
         jax.block_until_ready(acc)
         times.append((time.perf_counter() - t0, rss_gib()))
     used = solver.starting_capacity(key, theta)
-    compiled = solver.tree_gravity.lower(x, mass, None, theta, walk=walk, kernel=expansion,
-                                         leaf_size=leaf, capacity=used,
-                                         body_order=body).compile()
+    lowered = solver.tree_gravity.lower(x, mass, None, theta, walk=walk, kernel=expansion,
+                                        leaf_size=leaf, capacity=used, body_order=body)
+    t0 = time.perf_counter()
+    compiled = lowered.compile()  # XLA's compile alone (the trace is the first call's)
+    compile_s = time.perf_counter() - t0
     temp = compiled.memory_analysis().temp_size_in_bytes / 2**30
     idx = np.random.default_rng(1).choice(n, min(n_sample, n), replace=False)
     ref = _exact_at(x, mass, None, idx, block=25)  # (25, N, 3) per block: 0.6 GB at N = 1e6
     err = metrics.error_summary(metrics.relative_force_errors(np.asarray(acc)[idx], ref))
-    return dict(first_s=times[0][0], second_s=times[1][0], rss1_gib=times[0][1],
+    return dict(first_s=times[0][0], second_s=times[1][0], compile_s=compile_s,
+                rss1_gib=times[0][1],
                 rss2_gib=times[1][1], temp_gib=temp,
                 capacity=f"{used.far_per_node}/{used.near_per_leaf}/{used.candidates_per_node}",
                 grown="no" if used == start else "yes", med_err=err["median"],
