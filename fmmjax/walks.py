@@ -33,6 +33,7 @@ does) -- a list is never silently truncated.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from typing import NamedTuple
 
 import jax
@@ -62,6 +63,13 @@ class WalkCapacity:
     far_per_node: int = 48
     near_per_leaf: int = 48
     candidates_per_node: int = 48
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(f"WalkCapacity.{field.name} must be an integer >= 1, got "
+                                 f"{value!r}")
 
     def grown(self, factor: int = 2) -> "WalkCapacity":
         """Every capacity multiplied by ``factor``."""
@@ -311,11 +319,12 @@ def _level_step(rules, tree: Tree, layout: TreeLayout, level: int, cand, cand_va
         return (far, n_far, out, n_out), None
 
     zero = jnp.zeros((), jnp.int32)
-    # the next list's zeros made from this level's candidates (indices are >= 0, so the
-    # minimum is 0): XLA merges equal constant zeros into one and gave every level's loop
+    # the next list's zeros made from this level's candidates (indices are >= 0, so their
+    # minimum with 0 is 0): XLA merges equal constant zeros into one and gave every level's loop
     # its copy of it at the program's start, all live together (N = 1e6, PHANTOM's walk:
     # ten (21M, 2) lists, 1.6 GB; ARCHITECTURE.md, twenty-sixth session)
-    carry = (far, zero, jnp.full((cap_out, 2), jnp.minimum(cand[0, 0], 0), cand.dtype), zero)
+    start = jnp.min(cand[:1, 0], initial=0)  # 0, but from the data (and for no candidates)
+    carry = (far, zero, jnp.full((cap_out, 2), start, cand.dtype), zero)
     k = cand.shape[0]
     if k <= LEVEL_CHUNK:
         carry, _ = step(carry, (cand, cand_valid))

@@ -93,6 +93,15 @@ def test_dual_walk_meets_every_pair_exactly_once(n, leaf_size, theta, split):
     assert not np.any(np.asarray(lists.far_valid) & np.asarray(lists.far_body_valid))
 
 
+def test_a_capacity_below_one_row_is_refused():
+    """A list capacity is a whole number of rows per node, at least one: zero, a negative, a
+    fraction or a bool is refused when the capacity is made, before any walk."""
+    for bad in ((0, 8, 8), (8, -1, 8), (8, 8, 2.5), (True, 8, 8)):
+        with pytest.raises(ValueError, match="integer >= 1"):
+            WalkCapacity(*bad)
+    assert WalkCapacity(np.int64(3), 1, 1).far_per_node == 3
+
+
 def test_dual_walk_flags_every_overflow():
     """Too little room in any list is reported (needed > 1), never silently cut."""
     n = 300  # the first case's N, leaf size and capacity: its compiled walk is reused
