@@ -222,8 +222,8 @@ def test_interleaved_settings_round_robin_and_bad_specs_refused(tmp_path, capsys
 
 def test_memory_row_fields_and_bad_settings_refused():
     """bench memory: one setting measured in this process (the command runs each in a fresh
-    one): both calls and the compile timed, peak RSS non-decreasing, XLA's plan and the list capacities
-    reported, errors on sampled particles against direct sums, for the mutual walk and for
+    one): both calls and the compile timed, peak RSS non-decreasing, XLA's plan and the list
+    capacities reported, errors on sampled particles against direct sums, for the mutual walk and for
     PHANTOM's (``--walk phantom``, its stepwise kernel); malformed settings answer with a usage
     error before any work."""
     from fmmjax.bench import memory

@@ -297,8 +297,9 @@ def test_chunked_p2m_and_l2p_give_the_same_forces(monkeypatch, plummer_2000, wal
     p 5: their whole-set operands were the program's peak; 2.57 -> 2.17 GiB of temporaries)
     and in one step below them, where every other test runs. Forced down to several chunks
     (N = 2000: 8 P2M chunks, 4 L2P chunks, the last one padded) the forces and potentials
-    equal the one-step ones to round-off (not bitwise: a chunk's program is compiled for its
-    own shapes; measured 3.6e-15 absolute, 1.7e-13 of the smallest components). The one-step
+    equal the one-step ones to round-off (a chunk's program is compiled for its own shapes:
+    at N = 1201 they differed by 3.6e-15 absolute; here, measured, they are bitwise equal, and
+    the chunked program has the two extra loops). The one-step
     forces are ``gravity``'s program of test_errors_fall_with_theta_and_order (mutual, p 4)
     and of test_phantom_pair_mac_is_stricter (phantom), compiled once for both."""
     from fmmjax import solver, tree

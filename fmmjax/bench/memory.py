@@ -8,11 +8,11 @@ of total order Q) called twice; the table gives the first call (compile and any 
 included) and the second, the peak resident memory of the process (``ru_maxrss``, GiB) after
 each, XLA's compile of the program alone (seconds; from a persistent compilation cache if
 the environment sets one), the list capacities the call ended with and whether the start had
-to grow, XLA's memory
-plan of that program (``compiled.memory_analysis()``: temporaries, GiB), and the force error on
-``--sample`` particles drawn at random (seed 1) against direct sums over all N particles
-(``fmmjax.direct.direct_field_at`` in blocks of 25 targets, as ``fmmjax.plan`` samples):
-e = |a - a_exact| / |a_exact|, median, p99, max. No exact sum over all N is needed, so N = 1e6 takes minutes, not hours.
+to grow, XLA's memory plan of that program (``compiled.memory_analysis()``: temporaries,
+GiB), and the force error on ``--sample`` particles drawn at random (seed 1) against direct
+sums over all N particles (``fmmjax.direct.direct_field_at`` in blocks of 25 targets, as
+``fmmjax.plan`` samples): e = |a - a_exact| / |a_exact|, median, p99, max. No exact sum over
+all N is needed, so N = 1e6 takes minutes, not hours.
 Issue 12's target: N = 1e6 within 4 GiB peak resident.
 """
 from __future__ import annotations
