@@ -38,7 +38,8 @@ from .multiindex import sum_of_products
 from .tree import (DEFAULT_LEAF_SIZE, SPLITS, Tree, TreeLayout, build_tree, near_field_leaves,
                    to_slots, tree_layout)
 from .validation import check_options, check_particles
-from .walks import ROW_WINDOWS, WIDE_LEAVES, WalkCapacity, compact, dual_walk, phantom_walk
+from .walks import (ROW_WINDOWS, WIDE_LEAVES, WalkCapacity, compact, dual_walk, phantom_walk,
+                    scan_row_chunks)
 
 __all__ = ["gravity", "checked_gravity", "tree_gravity", "GravityResult", "DEFAULT_CAPACITY",
            "default_capacity", "LEARNED_CAPACITIES", "Slots", "slot_arrays", "to_particle_order",
@@ -143,31 +144,6 @@ def _chunked(arrays, chunk: int):
     return tuple(out)
 
 
-def _scan_pair_chunks(body, carry, pairs, valid, chunk: int):
-    """``lax.scan`` of ``body(carry, (a, b, v)) -> (carry, None)`` over the list ``pairs``
-    (C, 2), ``valid`` (C,) in consecutive chunks of ``chunk`` rows (a, b: the chunk's two
-    columns, v its validity): the chunks of :func:`_chunked`, but each read from the list
-    itself by a dynamic slice, so neither a padded copy of the list nor a copy of each
-    column is made. Where C is not a multiple of ``chunk`` the last chunk is the list's last
-    ``chunk`` rows, those of them that the chunk before holds masked invalid. Returns the
-    carry."""
-    c = valid.shape[0]
-    if c == 0:
-        return carry
-    chunk = max(1, min(chunk, c))
-    rows = jnp.arange(chunk, dtype=jnp.int32)
-
-    def step(carry, i):
-        first = i * chunk
-        start = jnp.minimum(first, c - chunk)
-        block = jax.lax.dynamic_slice_in_dim(pairs, start, chunk)
-        v = jax.lax.dynamic_slice_in_dim(valid, start, chunk) & (start + rows >= first)
-        return body(carry, (block[:, 0], block[:, 1], v))
-
-    carry, _ = jax.lax.scan(step, carry, jnp.arange(-(-c // chunk), dtype=jnp.int32))
-    return carry
-
-
 def _add_to_locals(local, node, values, first: int = 0):
     """``values`` (P, w) added to the coefficients first .. first + w - 1 of the rows ``node``
     (P,) of ``local``: one (n_nodes, n) array, or the mutual walk's pair (the cells'
@@ -258,7 +234,8 @@ def _far_locals(kernel: Kernel, com, reduced_moments, pairs, valid, mutual: bool
         return reduced_moments[1][node][:, None]
 
     def interact(local, xs):
-        a, b, v = xs
+        pair, v = xs
+        a, b = pair[:, 0], pair[:, 1]
         # unused list slots get a harmless unit separation (their results are masked out)
         sep = jnp.where(v[:, None], com[a] - com[b], unit)
         derivs = jax.vmap(kernel.derivatives)(sep)
@@ -283,13 +260,13 @@ def _far_locals(kernel: Kernel, com, reduced_moments, pairs, valid, mutual: bool
         return _add_to_locals(local, a, la * w), None
 
     def body(local, xs):  # lists are compacted: chunks without a valid pair are skipped
-        return jax.lax.cond(any_in_batch(xs[2]), interact, lambda c, _: (c, None), local, xs)
+        return jax.lax.cond(any_in_batch(xs[1]), interact, lambda c, _: (c, None), local, xs)
 
     if local is None:
         local = (jnp.zeros((com.shape[0], n_locals), dtype) if upper is None else
                  (jnp.zeros((upper, n_locals), dtype),
                   jnp.zeros((com.shape[0] - upper, min(4, n_locals)), dtype)))
-    return _scan_pair_chunks(body, local, pairs, valid, chunk)
+    return scan_row_chunks(body, local, pairs, valid, chunk)
 
 
 def _near_field(x_slots, m_slots, h_slots, valid, near, near_valid, leaf_slots, chunk: int,
@@ -568,7 +545,8 @@ def _angular_locals(kernel: Kernel, com, moments, pairs, valid, local, chunk: in
     unit = jnp.array([1.0, 0.0, 0.0], com.dtype)
 
     def step(local, xs):
-        a, b, v = xs
+        pair, v = xs
+        a, b = pair[:, 0], pair[:, 1]
         z_a = com[a]
         z_b = jnp.where(v[:, None], com[b], z_a - unit)
         m_a, m_b = moments[a], moments[b]
@@ -580,9 +558,9 @@ def _angular_locals(kernel: Kernel, com, moments, pairs, valid, local, chunk: in
         return _add_to_locals(local, b, -c_b * w, first=1), None
 
     def body(local, xs):
-        return jax.lax.cond(any_in_batch(xs[2]), step, lambda c, _: (c, None), local, xs)
+        return jax.lax.cond(any_in_batch(xs[1]), step, lambda c, _: (c, None), local, xs)
 
-    return _scan_pair_chunks(body, local, pairs, valid, chunk)
+    return scan_row_chunks(body, local, pairs, valid, chunk)
 
 
 def body_kernel(kernel: Kernel, body_order: int | None) -> Kernel:

@@ -124,6 +124,31 @@ def _append(buf, items, mask, count, base=0, limit=None):
     return buf, count + jnp.sum(mask, dtype=jnp.int32)
 
 
+def scan_row_chunks(body, carry, rows, valid, chunk: int):
+    """``lax.scan`` of ``body(carry, (block, v)) -> (carry, None)`` over ``rows`` (C, ...) and
+    ``valid`` (C,) in consecutive chunks of ``chunk`` rows, each read from the arrays
+    themselves by a dynamic slice: neither a padded copy nor a copy per column is made (at N
+    = 1e6, PHANTOM's walk: the M2L's column copies of its far list were 1.18 GB;
+    ARCHITECTURE.md, twenty-sixth session). Where C is not a multiple of ``chunk`` the last
+    chunk is the last ``chunk`` rows, those of them that the chunk before holds masked
+    invalid. Returns the carry (``carry`` itself for C = 0)."""
+    c = valid.shape[0]
+    if c == 0:
+        return carry
+    chunk = max(1, min(chunk, c))
+    offsets = jnp.arange(chunk, dtype=jnp.int32)
+
+    def step(carry, i):
+        first = i * chunk
+        start = jnp.minimum(first, c - chunk)
+        block = jax.lax.dynamic_slice_in_dim(rows, start, chunk)
+        v = jax.lax.dynamic_slice_in_dim(valid, start, chunk) & (start + offsets >= first)
+        return body(carry, (block, v))
+
+    carry, _ = jax.lax.scan(step, carry, jnp.arange(-(-c // chunk), dtype=jnp.int32))
+    return carry
+
+
 def compact(items, mask, capacity: int):
     """Pack items[mask] (K, ...) into a (capacity, ...) buffer: (buffer, valid, requested).
 
@@ -284,8 +309,9 @@ def _level_step(rules, tree: Tree, layout: TreeLayout, level: int, cand, cand_va
     near list at the leaf level, the next level's candidates above it). Returns (far, far
     pairs requested, next list, its valid mask, its rows requested).
 
-    The candidates are taken LEVEL_CHUNK at a time in a ``lax.scan`` (one step when they are
-    fewer; the tail padded with invalid candidates, which are neither accepted nor split),
+    The candidates are taken LEVEL_CHUNK at a time (:func:`scan_row_chunks`; one step when
+    they are fewer; the last step's rows already taken are masked invalid, and an invalid
+    candidate is neither accepted nor split),
     each step writing at the counts of the steps before it, so the lists are those of one
     step over all of them. Where the rule keeps every child of a split pair (PHANTOM's two)
     and ``cap_out`` is a multiple of their number, the k-th split candidate's children go to
@@ -325,14 +351,10 @@ def _level_step(rules, tree: Tree, layout: TreeLayout, level: int, cand, cand_va
     # ten (21M, 2) lists, 1.6 GB; ARCHITECTURE.md, twenty-sixth session)
     start = jnp.min(cand[:1, 0], initial=0)  # 0, but from the data (and for no candidates)
     carry = (far, zero, jnp.full((cap_out, 2), start, cand.dtype), zero)
-    k = cand.shape[0]
-    if k <= LEVEL_CHUNK:
+    if cand.shape[0] <= LEVEL_CHUNK:
         carry, _ = step(carry, (cand, cand_valid))
     else:
-        pad = -k % LEVEL_CHUNK
-        chunks = (jnp.pad(cand, ((0, pad), (0, 0))).reshape(-1, LEVEL_CHUNK, 2),
-                  jnp.pad(cand_valid, (0, pad)).reshape(-1, LEVEL_CHUNK))
-        carry, _ = jax.lax.scan(step, carry, chunks)
+        carry = scan_row_chunks(step, carry, cand, cand_valid, LEVEL_CHUNK)
     far, n_far, out, n_out = carry
     out_requested = c * n_out if by_rank else n_out
     return far, n_far, out, jnp.arange(cap_out) < jnp.minimum(out_requested, cap_out), \

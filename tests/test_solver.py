@@ -323,32 +323,33 @@ def test_chunked_p2m_and_l2p_give_the_same_forces(monkeypatch, plummer_2000, wal
     assert np.median(rel_errors(chunked[0], ref)) < 1e-2  # and they are the forces
 
 
-def test_pair_chunks_read_from_the_list_equal_padded_chunks():
-    """solver._scan_pair_chunks (the M2L's and the angular correction's scan over a far list,
-    each chunk a dynamic slice of the list: no padded or per-column copy) against the padded
-    chunks of solver._chunked it replaced: a scatter-add of per-pair values over 37 pairs
-    with random validity, in chunks of 8 (the last one the list's last 8 rows, 3 of them
+def test_row_chunks_read_from_the_list_equal_padded_chunks():
+    """walks.scan_row_chunks (the M2L's, the angular correction's and the level walk's scan
+    over a list, each chunk a dynamic slice of the list: no padded or per-column copy) against
+    the padded chunks of solver._chunked it replaced: a scatter-add of per-pair values over 37
+    pairs with random validity, in chunks of 8 (the last one the list's last 8 rows, 3 of them
     masked as the chunk before holds them), 37, 64 and 1, jitted and under vmap over two
     lists: the same sums bitwise, every valid pair counted once; an empty list leaves the
     carry as it is."""
     from fmmjax import solver
+    from fmmjax.walks import scan_row_chunks
 
     rng = np.random.default_rng(11)
     pairs = jnp.asarray(rng.integers(0, 9, (2, 37, 2)), jnp.int32)
     valid = jnp.asarray(rng.random((2, 37)) < 0.7)
     weight = jnp.asarray(rng.normal(size=9))
 
-    def add(local, xs):
-        a, b, v = xs
+    def add(local, a, b, v):
         return local.at[a, 0].add(jnp.where(v, weight[b], 0.0)).at[b, 1].add(v.astype(float)), None
 
     def padded(pairs, valid, chunk):
-        local, _ = jax.lax.scan(add, jnp.zeros((9, 2)),
+        local, _ = jax.lax.scan(lambda c, xs: add(c, *xs), jnp.zeros((9, 2)),
                                 solver._chunked((pairs[:, 0], pairs[:, 1], valid), chunk))
         return local
 
     def sliced(pairs, valid, chunk):
-        return solver._scan_pair_chunks(add, jnp.zeros((9, 2)), pairs, valid, chunk)
+        return scan_row_chunks(lambda c, xs: add(c, xs[0][:, 0], xs[0][:, 1], xs[1]),
+                               jnp.zeros((9, 2)), pairs, valid, chunk)
 
     for chunk in (8, 37, 64, 1):
         want = jax.jit(padded, static_argnums=2)(pairs[0], valid[0], chunk)
@@ -359,7 +360,7 @@ def test_pair_chunks_read_from_the_list_equal_padded_chunks():
         batched = jax.vmap(lambda p, v: sliced(p, v, chunk))(pairs, valid)
         np.testing.assert_array_equal(batched[1], padded(pairs[1], valid[1], chunk))
     start = jnp.ones((9, 2))
-    assert solver._scan_pair_chunks(None, start, pairs[0, :0], valid[0, :0], 8) is start
+    assert scan_row_chunks(None, start, pairs[0, :0], valid[0, :0], 8) is start
 
 
 def test_chunked_l2p_values_and_gradients(monkeypatch):

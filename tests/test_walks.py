@@ -146,12 +146,13 @@ def test_phantom_walk_far_list_every_source_once_pooled_by_level_and_chunked(mon
     nodes or its near leaves. The far pairs of all levels share one list (heap indices, a
     valid prefix, level after level, the order the M2L sums in); classifying a level's
     candidates in steps (``walks.LEVEL_CHUNK``, forced down to 48 here: 2 to 86 steps a
-    level, the last one padded) gives the same lists bitwise, and so does packing the split
-    candidates' children by their rank (``every_child_kept``) against compacting them one by
-    one, also when the candidates overflow; the same steps leave the mutual level
-    walk of the SPH neighbour search (four children, some masked) unchanged. Unused rows
-    of the lists are zeros (node 0: every gather of an invalid entry stays in range; the
-    leaf level's zeros are made from its candidates, ``walks._level_step``)."""
+    level, the last one overlapping the one before, its rows taken already masked) gives the
+    same lists bitwise, and so does packing the split candidates' children by their rank
+    (``every_child_kept``) against compacting them one by one, also when the candidates
+    overflow; the same steps leave the mutual level walk of the SPH neighbour search (four
+    children, some masked) unchanged. Unused rows of the lists are zeros (node 0: every
+    gather of an invalid entry stays in range; the leaf level's zeros are made from its
+    candidates, ``walks._level_step``)."""
     from fmmjax import walks
 
     n = 400
